@@ -1,0 +1,23 @@
+//! `liftrl`: one executable for every role and every user-facing command.
+//!
+//! The binary is glue: it parses arguments, validates them into library configs and calls the
+//! role crates (`simworker`, `actor`, `learner`) and `shared`. Each subcommand lives in one file
+//! under `cmd/` with its own `Args` and a `run(args) -> anyhow::Result<()>`. Errors are printed
+//! once, here, with their cause chain, and decide the exit code.
+
+mod cmd;
+
+use std::process::ExitCode;
+
+use clap::Parser;
+
+fn main() -> ExitCode {
+    let cli = cmd::Cli::parse();
+    match cmd::run(cli) {
+        Ok(()) => ExitCode::SUCCESS,
+        Err(err) => {
+            eprintln!("liftrl: error: {err:#}");
+            ExitCode::from(1)
+        }
+    }
+}
