@@ -1,0 +1,68 @@
+//! Shared-memory transport between the liftrl processes, on iceoryx2.
+//!
+//! # Services of one run
+//!
+//! Every service of a run is named `liftrl/<run id>/…`, so two runs on one machine never see
+//! each other's data. [`RunServices`] opens each of them with one function, so that every
+//! process builds a service with the same settings (iceoryx2 matches services on them).
+//!
+//! ```text
+//!  simworker w ── steps ───────────────► actor ── actions/w ──► simworker w
+//!       │          (obs + last chunk's      ▲          (k actions, log π, V,
+//!       │           rewards, in place)      │           policy version)
+//!       └────────────── steps, actions/w ───┼──────► learner (holds the samples of a
+//!                                           │                 segment and trains on them
+//!  liftrl swap ── weights ──────────────────┤                 in place)
+//!  learner ────── weights (history 1) ──────┘
+//!  actor ──────── actor_status (history 1) ─► launcher, liftrl swap
+//!  learner ────── metrics ──────────────────► launcher
+//! ```
+//!
+//! Payloads are in [`payload`]. Each role has an event *inbox* ([`Inbox`]): whoever sends
+//! something a role must react to rings its [`Doorbell`] after `send()`. Roles sleep on their
+//! inbox with a timeout (to notice a stop request); nobody spins.
+//!
+//! # Delivery
+//!
+//! `steps` and `actions/<w>` never overwrite: safe overflow is off and publishers use
+//! `RetryUntilDelivered`, so a consumer that falls behind makes its producer wait (memory stays
+//! bounded by the buffer sizes below). `weights`, `actor_status` and `metrics` keep only the
+//! newest sample (safe overflow on, history 1): a late joiner gets the latest one at once.
+
+mod inbox;
+pub mod payload;
+mod services;
+
+pub use inbox::{Doorbell, Inbox, InboxEvents};
+pub use services::{stream_publisher, stream_subscriber, Backpressure, fnv1a, 
+    ActionsPort, IpcError, MetricsPort, RunId, RunServices, StatusPort, StepsPort, TransportLimits, WeightsPort,
+};
+
+/// The iceoryx2 service type every liftrl process uses (inter-process, single-threaded ports).
+pub type Ipc = iceoryx2::service::ipc::Service;
+
+/// Event ids rung on inboxes.
+pub mod event {
+    /// A step sample was sent (to the actor and the learner).
+    pub const STEP: usize = 1;
+    /// An action sample was sent (to a worker and the learner).
+    pub const ACTIONS: usize = 2;
+    /// A weights sample was published (to the actor).
+    pub const WEIGHTS: usize = 3;
+    /// The actor published a new status (to `liftrl swap`, the launcher).
+    pub const STATUS: usize = 4;
+    /// The learner published iteration metrics (to the launcher).
+    pub const METRICS: usize = 5;
+    /// Stop now (clean shutdown: the learner writes a final checkpoint).
+    pub const STOP: usize = 6;
+    /// A role finished its start-up and its subscribers are connected.
+    pub const READY: usize = 7;
+    /// Largest id in use.
+    pub const MAX: usize = 15;
+}
+
+/// Quiets iceoryx2's start-up warning about a missing config file unless the user asked for
+/// its logs with `IOX2_LOG_LEVEL`.
+pub fn init_logging() {
+    iceoryx2::prelude::set_log_level_from_env_or(iceoryx2::prelude::LogLevel::Error);
+}
