@@ -65,7 +65,8 @@ pub enum Pushed {
         /// Segments the old incarnation had started and not finished.
         lost: u64,
     },
-    /// From an older incarnation than the one in progress: ignored.
+    /// From an older incarnation than the one in progress, or a re-send of a sample already
+    /// held: ignored.
     Stale,
     /// Out of order (should never happen on a lossless service): the stream was reset.
     Gap {
@@ -150,6 +151,8 @@ impl WorkerStream {
         if self.steps.is_empty() && self.actions.is_empty() {
             self.steps_base = h.seq;
             self.actions_base = h.seq;
+        } else if h.seq < expected {
+            return Pushed::Stale; // a re-send (to a restarted actor) of a step already held
         } else if h.seq != expected {
             self.reset(Some(h.incarnation));
             self.steps_base = h.seq;

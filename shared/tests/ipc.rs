@@ -70,8 +70,8 @@ fn a_consumer_that_stops_receiving_makes_the_producer_wait() {
         // Start-up handshake: a subscriber that has not seen this publisher yet would lose
         // samples once its queue is full, so the producer announces itself and waits.
         let acks = worker.inbox("worker/0").unwrap();
-        worker.doorbell("learner").unwrap().ring(event::READY).unwrap();
-        assert!(acks.wait(Duration::from_secs(10)).unwrap().has(event::READY));
+        worker.doorbell("learner").unwrap().ring(event::WORKER_READY).unwrap();
+        assert!(acks.wait(Duration::from_secs(10)).unwrap().has(event::LEARNER_READY));
         let mut delivered = 0usize;
         for seq in 0..100u64 {
             let mut s = publ.loan_slice_uninit(8).unwrap().write_from_fn(|_| 0.0);
@@ -86,9 +86,9 @@ fn a_consumer_that_stops_receiving_makes_the_producer_wait() {
         delivered
     });
     use iceoryx2::port::update_connections::UpdateConnections;
-    assert!(inbox.wait(Duration::from_secs(10)).unwrap().has(event::READY));
+    assert!(inbox.wait(Duration::from_secs(10)).unwrap().has(event::WORKER_READY));
     sub.update_connections().unwrap();
-    learner.doorbell("worker/0").unwrap().ring(event::READY).unwrap();
+    learner.doorbell("worker/0").unwrap().ring(event::LEARNER_READY).unwrap();
     // The producer fills the queue, then waits inside send(): nothing is overwritten.
     let t0 = Instant::now();
     while bp.waited_ns.load(Ordering::Relaxed) == 0 && t0.elapsed() < Duration::from_secs(10) {

@@ -55,8 +55,17 @@ pub mod event {
     pub const METRICS: usize = 5;
     /// Stop now (clean shutdown: the learner writes a final checkpoint).
     pub const STOP: usize = 6;
-    /// A role finished its start-up and its subscribers are connected.
-    pub const READY: usize = 7;
+    /// A simworker created its publisher: consumers connect to it (then answer with their own
+    /// READY). Start-up handshake: a subscriber that has not connected loses samples once its
+    /// queue is full, so a worker sends nothing before every consumer answered.
+    pub const WORKER_READY: usize = 7;
+    /// The actor is up (to the launcher) or connected to a new worker (to workers).
+    pub const ACTOR_READY: usize = 8;
+    /// The learner is up (to the launcher) or connected to a new worker (to workers).
+    pub const LEARNER_READY: usize = 9;
+    /// A restarted actor is up (to workers): it never saw their last step sample, so they send
+    /// their current observation again.
+    pub const ACTOR_RESTARTED: usize = 10;
     /// Largest id in use.
     pub const MAX: usize = 15;
 }

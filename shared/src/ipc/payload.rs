@@ -112,6 +112,17 @@ pub struct StepHeader {
     pub nonfinite_resets: u64,
     /// [`now_ns`] just before `send()`.
     pub sent_at_ns: u64,
+    /// [`now_ns`] when the worker took the action sample that drove the chunk whose rewards
+    /// this sample carries (0 if none): with that sample's `sent_at_ns` it times the
+    /// actor → worker leg of the transport.
+    pub actions_received_at_ns: u64,
+    /// `sent_at_ns` of that action sample.
+    pub actions_sent_at_ns: u64,
+    /// 1 if this re-sends the previous sample's observation (to a restarted actor); consumers
+    /// that already have this seq ignore it.
+    pub resend: u32,
+    /// Padding.
+    pub _pad: u32,
 }
 
 /// Slice layout of a step batch with E envs (struct of arrays, each field E × width floats).
@@ -422,6 +433,8 @@ pub struct IterationMetrics {
     pub lost_segments: u64,
     /// Segments dropped for exceeding the policy-lag bound so far.
     pub dropped_segments: u64,
+    /// Policy version in use after this iteration.
+    pub policy_version: u64,
 }
 
 #[cfg(test)]
