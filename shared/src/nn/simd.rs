@@ -1,0 +1,170 @@
+//! Run-time SIMD dispatch for the hand-written loops.
+//!
+//! The workspace builds for the baseline x86-64 target (SSE2), so LLVM would vectorise our loops
+//! 4 lanes wide. [`simd_fn!`] compiles a function body three times — AVX-512, AVX2+FMA and
+//! baseline — and picks the best the CPU offers at run time (faer does the same for its matmul
+//! kernels). Bodies are written as plain loops over slices with independent lanes (see
+//! [`dot`]), so every variant computes bit-identical results: no fused multiply-adds are
+//! introduced (Rust never contracts `a * b + c`), and reductions use a fixed 16-lane order.
+
+/// Instruction-set level picked at run time.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub(crate) enum Level {
+    /// AVX-512 F + VL, AVX2, FMA.
+    V4,
+    /// AVX2 + FMA.
+    V3,
+    /// Whatever the build target has (SSE2 on x86-64).
+    Base,
+}
+
+/// The best level this CPU supports (std caches the CPUID probe).
+#[inline]
+pub(crate) fn level() -> Level {
+    #[cfg(target_arch = "x86_64")]
+    {
+        if std::arch::is_x86_feature_detected!("avx512f")
+            && std::arch::is_x86_feature_detected!("avx512vl")
+            && std::arch::is_x86_feature_detected!("avx2")
+            && std::arch::is_x86_feature_detected!("fma")
+        {
+            return Level::V4;
+        }
+        if std::arch::is_x86_feature_detected!("avx2") && std::arch::is_x86_feature_detected!("fma")
+        {
+            return Level::V3;
+        }
+    }
+    Level::Base
+}
+
+/// Defines `fn name(args) -> ret { body }` compiled for each [`Level`] and dispatched at run
+/// time. The body must not be generic; helpers it calls must be `#[inline(always)]` so they are
+/// compiled with the caller's target features.
+macro_rules! simd_fn {
+    ($(#[$attr:meta])* $vis:vis fn $name:ident($($arg:ident: $ty:ty),* $(,)?) $(-> $ret:ty)? $body:block) => {
+        $(#[$attr])*
+        #[allow(clippy::too_many_arguments)]
+        $vis fn $name($($arg: $ty),*) $(-> $ret)? {
+            #[inline(always)]
+            #[allow(clippy::too_many_arguments)]
+            fn imp($($arg: $ty),*) $(-> $ret)? $body
+            #[cfg(target_arch = "x86_64")]
+            {
+                #[target_feature(enable = "avx512f,avx512vl,avx2,fma")]
+                #[allow(clippy::too_many_arguments)]
+                fn v4($($arg: $ty),*) $(-> $ret)? { imp($($arg),*) }
+                #[target_feature(enable = "avx2,fma")]
+                #[allow(clippy::too_many_arguments)]
+                fn v3($($arg: $ty),*) $(-> $ret)? { imp($($arg),*) }
+                match $crate::nn::simd::level() {
+                    // SAFETY: `level()` checked that the CPU has these features.
+                    $crate::nn::simd::Level::V4 => return unsafe { v4($($arg),*) },
+                    // SAFETY: as above.
+                    $crate::nn::simd::Level::V3 => return unsafe { v3($($arg),*) },
+                    $crate::nn::simd::Level::Base => {}
+                }
+            }
+            imp($($arg),*)
+        }
+    };
+}
+pub(crate) use simd_fn;
+
+/// Lanes of the fixed-order reductions.
+const LANES: usize = 16;
+
+/// `Σ a[i]·b[i]` in a fixed order: 16 independent partial sums (one AVX-512 register, two AVX2
+/// registers), then a pairwise tree. Vectorises at every level and gives the same bits at every
+/// level.
+#[inline(always)]
+pub(crate) fn dot(a: &[f32], b: &[f32]) -> f32 {
+    debug_assert_eq!(a.len(), b.len());
+    let mut acc = [0.0f32; LANES];
+    let (ca, cb) = (a.chunks_exact(LANES), b.chunks_exact(LANES));
+    let (ra, rb) = (ca.remainder(), cb.remainder());
+    for (x, y) in ca.zip(cb) {
+        for l in 0..LANES {
+            acc[l] += x[l] * y[l];
+        }
+    }
+    for l in 0..ra.len() {
+        acc[l] += ra[l] * rb[l];
+    }
+    reduce(acc)
+}
+
+/// `Σ a[i]` in the same fixed order as [`dot`].
+#[inline(always)]
+pub(crate) fn sum(a: &[f32]) -> f32 {
+    let mut acc = [0.0f32; LANES];
+    let ca = a.chunks_exact(LANES);
+    let ra = ca.remainder();
+    for x in ca {
+        for l in 0..LANES {
+            acc[l] += x[l];
+        }
+    }
+    for l in 0..ra.len() {
+        acc[l] += ra[l];
+    }
+    reduce(acc)
+}
+
+#[inline(always)]
+fn reduce(mut acc: [f32; LANES]) -> f32 {
+    let mut w = LANES / 2;
+    while w > 0 {
+        for l in 0..w {
+            acc[l] += acc[l + w];
+        }
+        w /= 2;
+    }
+    acc[0]
+}
+
+/// `y[i] += alpha · x[i]`.
+#[inline(always)]
+pub(crate) fn axpy(y: &mut [f32], alpha: f32, x: &[f32]) {
+    for (y, &x) in y.iter_mut().zip(x) {
+        *y += alpha * x;
+    }
+}
+
+/// `y[i] += x[i]`.
+#[inline(always)]
+pub(crate) fn add_assign(y: &mut [f32], x: &[f32]) {
+    for (y, &x) in y.iter_mut().zip(x) {
+        *y += x;
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    simd_fn! {
+        fn dispatched_dot(a: &[f32], b: &[f32]) -> f32 { dot(a, b) }
+    }
+
+    #[test]
+    fn reductions_match_f64_and_every_level_agrees() {
+        for n in [0usize, 1, 7, 16, 17, 64, 100] {
+            let a: Vec<f32> = (0..n).map(|i| ((i * 37 % 11) as f32 - 5.0) * 0.3).collect();
+            let b: Vec<f32> = (0..n).map(|i| ((i * 13 % 7) as f32 - 3.0) * 0.7).collect();
+            let exact: f64 = a.iter().zip(&b).map(|(&x, &y)| x as f64 * y as f64).sum();
+            let d = dot(&a, &b);
+            assert!(
+                (d as f64 - exact).abs() <= 1e-5 * (1.0 + exact.abs()),
+                "n={n}: {d} vs {exact}"
+            );
+            assert_eq!(
+                dispatched_dot(&a, &b).to_bits(),
+                d.to_bits(),
+                "levels disagree at n={n}"
+            );
+            let s: f64 = a.iter().map(|&x| x as f64).sum();
+            assert!((sum(&a) as f64 - s).abs() <= 1e-5 * (1.0 + s.abs()));
+        }
+    }
+}
