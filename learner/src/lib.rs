@@ -4,9 +4,17 @@
 //!
 //! - [`rollout`]: the storage — every worker's step and action samples, held in shared memory
 //!   and cut into segments (T chunk steps each).
+//! - [`ppo`]: the algorithm — chunk-level GAE, clipped surrogate, value loss, entropy, AdamW,
+//!   adaptive KL, actor freeze and learning-rate ramp.
+//! - [`runner`]: the process loop — collect, bound the policy lag, update, publish, log,
+//!   checkpoint.
+//! - [`metrics`]: the metrics CSV.
 //!
 //! The learner depends on `shared` only; it talks to the simworkers and the actor over iceoryx2.
 
 #![warn(missing_docs)]
 
+pub mod metrics;
+pub mod ppo;
 pub mod rollout;
+pub mod runner;

@@ -8,14 +8,22 @@
 //!
 //! - [`layout`]: the task's data contract — observation (36 floats, five token groups) and action
 //!   (8 floats) layouts, shared by the simulator, the model and every payload.
-//!
+//! - [`config`]: [`config::RunConfig`], the one config tree of a run (TOML), with its presets;
+//!   [`env_config`]: its `[env]` table, every parameter of the lift task, with Isaac Lab's
+//!   values as documented defaults.
+//! - [`ipc`]: the run's iceoryx2 services (names, settings, inboxes) and the `#[repr(C)]`
+//!   payloads that cross them, written and read in place.
 //! - [`nn`]: the transformer actor-critic ([`nn::ActorCritic`]) on faer with hand-written
 //!   gradients, its losses, AdamW, and safetensors checkpoints.
-//!
-//! (Further modules — config, IPC payloads, the transformer model, checkpoints, datasets — are
-//! listed here as they land.)
+//! - [`rundir`]: where a run keeps its config, checkpoints, metrics and logs.
+//! - [`fsutil`]: atomic file writes.
 
 #![warn(missing_docs)]
 
+pub mod config;
+pub mod env_config;
+pub mod fsutil;
+pub mod ipc;
 pub mod layout;
 pub mod nn;
+pub mod rundir;

@@ -1,0 +1,472 @@
+//! The learner process's loop: collect one segment per worker, train, publish, log, repeat.
+//!
+//! This file owns the plumbing (services, segment collection, the policy-lag bound, metrics,
+//! checkpoints, stopping); the algorithm itself is [`crate::ppo`]. One iteration:
+//!
+//! 1. **collect** — receive step and action samples of every worker into its
+//!    [`WorkerStream`] until each live worker has segment `i` complete. Segments older than
+//!    `i` (a restarted worker re-collecting one we already have) are dropped and counted; a
+//!    worker silent for `pipeline.worker_timeout_s` is left out of this iteration.
+//! 2. **check lag** — policy lag = learner version − the version that produced each chunk;
+//!    a segment whose lag exceeds `max_policy_lag` is dropped and counted.
+//! 3. **update** — PPO on the segments, in place in shared memory; between minibatches the
+//!    learner keeps receiving, so the workers collecting the next segment never wait on it.
+//! 4. **publish** — the new weights (version `i + 1`) to the actor; metrics to the launcher
+//!    and the CSV; a checkpoint every `run.checkpoint_every` iterations.
+
+use std::path::PathBuf;
+use std::sync::atomic::{AtomicBool, Ordering};
+use std::time::{Duration, Instant};
+
+use iceoryx2::port::publisher::Publisher;
+use iceoryx2::port::subscriber::Subscriber;
+use iceoryx2::port::update_connections::UpdateConnections;
+use shared::config::RunConfig;
+use shared::ipc::payload::{now_ns, weights_source, ActionHeader, IterationMetrics, StepHeader, StepLayout, Text256, WeightsHeader};
+use shared::ipc::{event, stream_subscriber, Doorbell, Inbox, Ipc, IpcError, RunServices};
+use shared::rundir::RunDir;
+
+use crate::metrics::{MetricsCsv, Row};
+use crate::ppo::{Ppo, PpoError, UpdateStats};
+use crate::rollout::{Pushed, Segment, WorkerStream};
+
+/// What the learner does with the segments.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum LearnerMode {
+    /// PPO updates (`liftrl train`).
+    Train,
+    /// Receive and account for segments, publish a new version per iteration without changing
+    /// the weights (`liftrl bench pipeline`: the transport and the hot-swap path at full rate).
+    ConsumeOnly,
+}
+
+/// What the learner needs to start.
+#[derive(Clone, Debug)]
+pub struct LearnerOptions {
+    /// The run directory.
+    pub run: RunDir,
+    /// The resolved config.
+    pub config: RunConfig,
+    /// Continue from the run's latest checkpoint.
+    pub resume: bool,
+    /// Initialise from this (pretrained) checkpoint.
+    pub init: Option<PathBuf>,
+    /// Train or only consume.
+    pub mode: LearnerMode,
+}
+
+/// Why the learner stopped working.
+#[derive(Debug, thiserror::Error)]
+pub enum LearnerError {
+    /// Transport failure.
+    #[error(transparent)]
+    Ipc(#[from] IpcError),
+    /// The algorithm failed (checkpoint, NaN, …).
+    #[error(transparent)]
+    Ppo(#[from] PpoError),
+    /// The metrics file could not be written.
+    #[error("learner: cannot write {path}: {source}")]
+    Metrics {
+        /// The CSV.
+        path: PathBuf,
+        /// The OS error.
+        source: std::io::Error,
+    },
+}
+
+/// Totals when the learner stops.
+#[derive(Clone, Copy, Debug, Default)]
+pub struct LearnerSummary {
+    /// Iteration reached.
+    pub iteration: u64,
+    /// Segments trained on.
+    pub segments: u64,
+    /// Segments lost to worker deaths.
+    pub lost_segments: u64,
+    /// Segments dropped as too old.
+    pub dropped_segments: u64,
+    /// Why it stopped: `true` = all iterations done, `false` = asked to stop.
+    pub finished: bool,
+}
+
+/// The learner's ports.
+struct Ports {
+    /// Keeps the node (and with it every port) alive.
+    _svc: RunServices,
+    inbox: Inbox,
+    steps: Subscriber<Ipc, [f32], StepHeader>,
+    actions: Vec<Subscriber<Ipc, [f32], ActionHeader>>,
+    weights: Publisher<Ipc, [f32], WeightsHeader>,
+    metrics: Publisher<Ipc, [u8], IterationMetrics>,
+    actor_bell: Doorbell,
+    launcher_bell: Doorbell,
+    worker_bells: Vec<Doorbell>,
+}
+
+impl Ports {
+    fn open(opts: &LearnerOptions, weights_len: usize) -> Result<Self, IpcError> {
+        let cfg = &opts.config;
+        let svc = RunServices::new(opts.run.run_id(), cfg.transport_limits(), "learner")?;
+        let buffer = cfg.transport_limits().stream_buffer();
+        let inbox = svc.inbox("learner")?;
+        let steps = stream_subscriber(&svc.steps()?, buffer)?;
+        let mut actions = Vec::new();
+        let mut worker_bells = Vec::new();
+        for w in 0..cfg.pipeline.workers {
+            actions.push(stream_subscriber(&svc.actions(w)?, buffer)?);
+            worker_bells.push(svc.doorbell(&format!("worker/{w}"))?);
+        }
+        let weights = svc
+            .weights()?
+            .publisher_builder()
+            .initial_max_slice_len(weights_len)
+            .max_loaned_samples(1)
+            .create()
+            .map_err(|e| IpcError::new("create publisher", "weights", e))?;
+        let metrics = svc
+            .metrics()?
+            .publisher_builder()
+            .initial_max_slice_len(1)
+            .create()
+            .map_err(|e| IpcError::new("create publisher", "metrics", e))?;
+        let actor_bell = svc.doorbell("actor")?;
+        let launcher_bell = svc.doorbell("launcher")?;
+        Ok(Self { _svc: svc, inbox, steps, actions, weights, metrics, actor_bell, launcher_bell, worker_bells })
+    }
+
+    /// Handles the inbox's control events and moves every waiting sample into the streams.
+    /// Returns true if a STOP arrived.
+    fn pump(&self, streams: &mut [WorkerStream], wait: Duration, acc: &mut Accounting) -> Result<bool, IpcError> {
+        let ev = if wait.is_zero() { self.inbox.poll()? } else { self.inbox.wait(wait)? };
+        if ev.has(event::WORKER_READY) {
+            // A (re)started worker: connect to its publisher and tell it we listen.
+            self.steps.update_connections().map_err(|e| IpcError::new("connect", "steps", e))?;
+            for a in &self.actions {
+                a.update_connections().map_err(|e| IpcError::new("connect", "actions", e))?;
+            }
+            for b in &self.worker_bells {
+                b.ring(event::LEARNER_READY)?;
+            }
+        }
+        if ev.has(event::ACTOR_READY) {
+            // A (re)started actor: hand it the latest weights (history) and connect to its
+            // action publishers.
+            self.weights.update_connections().map_err(|e| IpcError::new("connect", "weights", e))?;
+            for a in &self.actions {
+                a.update_connections().map_err(|e| IpcError::new("connect", "actions", e))?;
+            }
+            self.actor_bell.ring(event::WEIGHTS)?;
+        }
+        while let Some(s) = self.steps.receive().map_err(|e| IpcError::new("receive", "steps", e))? {
+            let w = s.user_header().worker as usize;
+            if let Some(st) = streams.get_mut(w) {
+                acc.note(w, st.push_step(s));
+            }
+        }
+        for (w, sub) in self.actions.iter().enumerate() {
+            while let Some(a) = sub.receive().map_err(|e| IpcError::new("receive", "actions", e))? {
+                acc.note(w, streams[w].push_action(a));
+            }
+        }
+        Ok(ev.has(event::STOP))
+    }
+
+    fn publish_weights(&self, flat: &[f32], version: u64, fingerprint: u64) -> Result<(), IpcError> {
+        let mut s = self
+            .weights
+            .loan_slice_uninit(flat.len())
+            .map_err(|e| IpcError::new("loan", "weights", e))?
+            .write_from_slice(flat);
+        *s.user_header_mut() = WeightsHeader {
+            version,
+            fingerprint,
+            n_floats: flat.len() as u64,
+            source: weights_source::LEARNER,
+            _pad: 0,
+            published_at_ns: now_ns(),
+            origin: Text256::new("learner"),
+        };
+        s.send().map_err(|e| IpcError::new("send", "weights", e))?;
+        self.actor_bell.ring(event::WEIGHTS)
+    }
+
+    fn publish_metrics(&self, m: IterationMetrics) -> Result<(), IpcError> {
+        let mut s = self.metrics.loan_slice(0).map_err(|e| IpcError::new("loan", "metrics", e))?;
+        *s.user_header_mut() = m;
+        s.send().map_err(|e| IpcError::new("send", "metrics", e))?;
+        self.launcher_bell.ring(event::METRICS)
+    }
+}
+
+/// Counters of what the streams reported.
+#[derive(Default)]
+struct Accounting {
+    lost_segments: u64,
+    dropped_segments: u64,
+    gaps: u64,
+}
+
+impl Accounting {
+    fn note(&mut self, worker: usize, p: Pushed) {
+        match p {
+            Pushed::Restarted { lost } => {
+                if lost > 0 {
+                    eprintln!("learner: worker {worker} restarted; its unfinished segment is lost");
+                }
+                self.lost_segments += lost;
+            }
+            Pushed::Gap { expected, got } => {
+                eprintln!("learner: worker {worker} skipped from seq {expected} to {got}; stream reset");
+                self.gaps += 1;
+                self.lost_segments += 1;
+            }
+            Pushed::Appended | Pushed::Stale => {}
+        }
+    }
+}
+
+/// Trains (or consumes) until the iterations are done, `stop` is set or a STOP arrives.
+pub fn run(opts: LearnerOptions, stop: &AtomicBool) -> Result<LearnerSummary, LearnerError> {
+    shared::ipc::init_logging();
+    let cfg = &opts.config;
+    let t_len = cfg.segment_len();
+    let workers = cfg.pipeline.workers;
+    let lag_bound = cfg.pipeline.lag_bound();
+
+    let mut ppo = if opts.resume {
+        let path = opts.run.latest_checkpoint().ok_or_else(|| PpoError::NoCheckpoint(opts.run.checkpoints()))?;
+        let p = Ppo::resume(cfg, &path)?;
+        eprintln!("learner: resumed from {} at iteration {}", path.display(), p.iteration());
+        p
+    } else if let Some(init) = &opts.init {
+        let p = Ppo::from_pretrained(cfg, init)?;
+        eprintln!("learner: initialised from {}", init.display());
+        p
+    } else {
+        Ppo::new(cfg)?
+    };
+    let flat_len = ppo.flat_len();
+    let ports = Ports::open(&opts, flat_len)?;
+    let mut flat = vec![0.0f32; flat_len];
+    ppo.export_flat(&mut flat);
+    ports.publish_weights(&flat, ppo.iteration(), ppo.fingerprint())?;
+    let mut csv = MetricsCsv::open(&opts.run.metrics()).map_err(|source| LearnerError::Metrics { path: opts.run.metrics(), source })?;
+    ports.launcher_bell.ring(event::LEARNER_READY)?;
+    eprintln!("learner: ready at iteration {} ({:?}, {} workers, segments of {t_len} chunk steps)", ppo.iteration(), opts.mode, workers);
+
+    let mut streams: Vec<WorkerStream> = (0..workers).map(|w| WorkerStream::new(w, t_len)).collect();
+    let mut acc = Accounting::default();
+    let mut summary = LearnerSummary::default();
+    let mut env_steps_total = ppo.env_steps();
+    let wall0 = Instant::now();
+    let worker_timeout = Duration::from_secs_f32(cfg.pipeline.worker_timeout_s);
+    let step_layout = StepLayout::new(cfg.pipeline.envs_per_worker);
+    let mut stopping = false;
+    let mut last_iter_end_s = 0.0f64;
+
+    while ppo.iteration() < cfg.run.iterations && !stopping {
+        let iteration = ppo.iteration();
+        // 1. collect one segment `iteration` per live worker.
+        let t_collect = Instant::now();
+        let mut got: Vec<Option<Segment>> = (0..workers).map(|_| None).collect();
+        loop {
+            if stop.load(Ordering::Relaxed) || ports.pump(&mut streams, Duration::from_millis(100), &mut acc)? {
+                stopping = true;
+                break;
+            }
+            for (w, st) in streams.iter_mut().enumerate() {
+                while got[w].is_none() {
+                    match st.ready() {
+                        Some(idx) if idx < iteration => {
+                            drop(st.take());
+                            acc.dropped_segments += 1;
+                        }
+                        Some(idx) if idx == iteration => got[w] = st.take(),
+                        _ => break,
+                    }
+                }
+            }
+            let have = got.iter().filter(|g| g.is_some()).count();
+            if have == workers {
+                break;
+            }
+            // Leave out workers that went silent, once the others delivered.
+            let silent = streams.iter().enumerate().filter(|(w, st)| got[*w].is_none() && st.last_seen.elapsed() > worker_timeout).count();
+            if have > 0 && have + silent == workers {
+                eprintln!("learner: iteration {iteration}: {silent} worker(s) silent for {} s, training without them", worker_timeout.as_secs());
+                break;
+            }
+        }
+        if stopping {
+            break;
+        }
+        let collect_s = t_collect.elapsed().as_secs_f64();
+
+        // 2. the lag bound.
+        let mut segments: Vec<Segment> = Vec::with_capacity(workers);
+        let (mut lag_min, mut lag_max, mut lag_sum, mut lag_n) = (u64::MAX, 0u64, 0u64, 0u64);
+        for seg in got.into_iter().flatten() {
+            let (vmin, _) = seg.versions();
+            let worst = iteration.saturating_sub(vmin);
+            if worst > lag_bound {
+                acc.dropped_segments += 1;
+                continue;
+            }
+            for a in &seg.actions {
+                let lag = iteration.saturating_sub(a.user_header().version);
+                lag_min = lag_min.min(lag);
+                lag_max = lag_max.max(lag);
+                lag_sum += lag;
+                lag_n += 1;
+            }
+            segments.push(seg);
+        }
+        if segments.is_empty() {
+            // Everything was too old (e.g. all workers restarted): collect again.
+            continue;
+        }
+
+        // Episode statistics and env steps of this data.
+        let mut ep = EpisodeTally::default();
+        for seg in &segments {
+            for s in &seg.steps[1..] {
+                let v = step_layout.view(s.payload());
+                ep.add(&v);
+            }
+        }
+        env_steps_total += ep.env_steps;
+
+        // 3. update, receiving between minibatches.
+        let t_update = Instant::now();
+        let mut pump_err = None;
+        let stats = match opts.mode {
+            LearnerMode::Train => ppo.update(&segments, &mut || {
+                if pump_err.is_none() {
+                    if let Err(e) = ports.pump(&mut streams, Duration::ZERO, &mut acc) {
+                        pump_err = Some(e);
+                    }
+                }
+            })?,
+            LearnerMode::ConsumeOnly => {
+                ppo.advance_without_update();
+                UpdateStats::default()
+            }
+        };
+        if let Some(e) = pump_err {
+            return Err(e.into());
+        }
+        let update_s = t_update.elapsed().as_secs_f64();
+        summary.segments += segments.len() as u64;
+        drop(segments); // release the samples: the workers' memory is free again
+
+        // 4. publish, log, checkpoint.
+        ppo.set_env_steps(env_steps_total);
+        let version = ppo.iteration();
+        ppo.export_flat(&mut flat);
+        ports.publish_weights(&flat, version, ppo.fingerprint())?;
+        let wall_s = wall0.elapsed().as_secs_f64();
+        // Wall time since the previous iteration ended: with asynchronous collection the data
+        // of this iteration was gathered while the previous update ran.
+        let iter_s = (wall_s - last_iter_end_s).max(1e-9);
+        last_iter_end_s = wall_s;
+        let env_steps_iter = ep.env_steps;
+        let lag_mean = if lag_n > 0 { lag_sum as f64 / lag_n as f64 } else { 0.0 };
+        let lag_min = if lag_n > 0 { lag_min } else { 0 };
+        let row = Row {
+            iteration: version,
+            env_steps: env_steps_total,
+            wall_s,
+            env_steps_per_s: env_steps_iter as f64 / iter_s,
+            collect_s,
+            update_s,
+            episodes: ep.episodes,
+            mean_return: ep.mean_return(),
+            success_rate: ep.rate(ep.success),
+            lift_rate: ep.rate(ep.lifted),
+            lag_min: lag_min as f64,
+            lag_mean,
+            lag_max: lag_max as f64,
+            lost_segments: acc.lost_segments,
+            dropped_segments: acc.dropped_segments,
+            segments: summary.segments,
+            loss_policy: stats.policy_loss,
+            loss_value: stats.value_loss,
+            loss_entropy: stats.entropy,
+            approx_kl: stats.approx_kl,
+            clip_fraction: stats.clip_fraction,
+            explained_variance: stats.explained_variance,
+            lr_actor: stats.actor_lr,
+            lr_critic: stats.critic_lr,
+            policy_version: version,
+        };
+        csv.write(&row).map_err(|source| LearnerError::Metrics { path: csv.path().to_path_buf(), source })?;
+        ports.publish_metrics(IterationMetrics {
+            iteration: version,
+            env_steps: env_steps_total,
+            env_steps_per_s: row.env_steps_per_s as f32,
+            mean_return: row.mean_return as f32,
+            success_rate: row.success_rate as f32,
+            lift_rate: row.lift_rate as f32,
+            lag_min: lag_min as f32,
+            lag_mean: lag_mean as f32,
+            lag_max: lag_max as f32,
+            lost_segments: acc.lost_segments,
+            dropped_segments: acc.dropped_segments,
+            policy_version: version,
+        })?;
+        if opts.mode == LearnerMode::Train && cfg.run.checkpoint_every > 0 && version % cfg.run.checkpoint_every == 0 {
+            ppo.save(&opts.run.checkpoint(version))?;
+        }
+    }
+
+    summary.iteration = ppo.iteration();
+    summary.lost_segments = acc.lost_segments;
+    summary.dropped_segments = acc.dropped_segments;
+    summary.finished = ppo.iteration() >= cfg.run.iterations;
+    if opts.mode == LearnerMode::Train {
+        let path = opts.run.final_checkpoint();
+        ppo.save(&path)?;
+        eprintln!("learner: final checkpoint {} (iteration {})", path.display(), ppo.iteration());
+    }
+    Ok(summary)
+}
+
+/// Finished episodes in an iteration's data.
+#[derive(Default)]
+struct EpisodeTally {
+    episodes: u64,
+    ret: f64,
+    success: u64,
+    lifted: u64,
+    env_steps: u64,
+}
+
+impl EpisodeTally {
+    fn add(&mut self, v: &shared::ipc::payload::StepView<'_>) {
+        for e in 0..v.reward.len() {
+            self.env_steps += v.steps[e] as u64;
+            if v.terminated[e] > 0.5 || v.truncated[e] > 0.5 {
+                self.episodes += 1;
+                self.ret += f64::from(v.ep_return[e]);
+                self.success += u64::from(v.ep_success[e] > 0.5);
+                self.lifted += u64::from(v.ep_lifted[e] > 0.5);
+            }
+        }
+    }
+
+    fn mean_return(&self) -> f64 {
+        if self.episodes > 0 {
+            self.ret / self.episodes as f64
+        } else {
+            f64::NAN
+        }
+    }
+
+    fn rate(&self, x: u64) -> f64 {
+        if self.episodes > 0 {
+            x as f64 / self.episodes as f64
+        } else {
+            f64::NAN
+        }
+    }
+}

@@ -1,0 +1,478 @@
+//! The run configuration: one serde tree, one TOML file per run.
+//!
+//! A run's config is resolved once, by `liftrl train`, from (in order) the defaults below, a
+//! named preset (an embedded TOML file under `shared/configs/`), an optional user TOML file and
+//! `--set table.key=value` overrides, validated, and written to `runs/<name>/config.toml`. Every
+//! process of the run reads that file; nothing else decides a setting.
+//!
+//! ```
+//! use shared::config::RunConfig;
+//! let cfg = RunConfig::resolve("default", None, &["ppo.gamma=0.99".into()]).unwrap();
+//! assert_eq!(cfg.ppo.gamma, 0.99);
+//! assert_eq!(cfg.ppo.clip, RunConfig::default().ppo.clip);
+//! ```
+//!
+//! Every table is `#[serde(default, deny_unknown_fields)]`: a missing key takes its default, an
+//! unknown key is an error that names it.
+
+use std::path::{Path, PathBuf};
+
+use serde::{Deserialize, Serialize};
+
+use crate::env_config::EnvConfig;
+use crate::nn::ModelConfig;
+
+/// The whole configuration of a run.
+#[derive(Clone, Debug, Default, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct RunConfig {
+    /// Seeds, lengths, checkpointing.
+    pub run: RunSection,
+    /// Processes and transport.
+    pub pipeline: PipelineConfig,
+    /// PPO hyper-parameters.
+    pub ppo: PpoConfig,
+    /// The task.
+    pub env: EnvConfig,
+    /// The transformer actor-critic.
+    pub model: ModelConfig,
+}
+
+/// Seeds, lengths and checkpointing.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct RunSection {
+    /// Master seed (default: `0`). Env, model and sampling seeds derive from it.
+    pub seed: u64,
+    /// PPO iterations to run (default: `1500`, rsl_rl's lift `max_iterations`).
+    pub iterations: u64,
+    /// Write a checkpoint every this many iterations (default: `50`); a final one is always
+    /// written when the run stops.
+    pub checkpoint_every: u64,
+    /// Record one evaluation episode (MCAP + PNG filmstrip) every this many iterations
+    /// (default: `0` = never).
+    pub record_every: u64,
+}
+
+impl Default for RunSection {
+    fn default() -> Self {
+        Self { seed: 0, iterations: 1500, checkpoint_every: 50, record_every: 0 }
+    }
+}
+
+/// Processes and transport.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct PipelineConfig {
+    /// Simworker processes (default: `2`: on a 2-core machine two workers keep both cores busy
+    /// while the actor answers one of them).
+    pub workers: usize,
+    /// Envs per simworker (default: `128`).
+    pub envs_per_worker: usize,
+    /// Rayon threads per simworker (default: `1`).
+    pub threads_per_worker: usize,
+    /// Threads of the actor's inference (default: `1`).
+    pub actor_threads: usize,
+    /// Threads of the learner (default: `1`).
+    pub learner_threads: usize,
+    /// Bound on the policy lag, in policy versions (default: `1`: workers collect the next
+    /// segment with the previous policy while the learner trains, as in Sample Factory). Data
+    /// older than this is dropped and counted.
+    pub max_policy_lag: u64,
+    /// Strict on-policy: workers wait for the new policy after every segment (default:
+    /// `false`). Same as `max_policy_lag = 0`.
+    pub sync: bool,
+    /// Seconds without data from a worker after which the learner trains without it
+    /// (default: `30`).
+    pub worker_timeout_s: f32,
+}
+
+impl Default for PipelineConfig {
+    fn default() -> Self {
+        Self {
+            workers: 2,
+            envs_per_worker: 128,
+            threads_per_worker: 1,
+            actor_threads: 1,
+            learner_threads: 1,
+            max_policy_lag: 1,
+            sync: false,
+            worker_timeout_s: 30.0,
+        }
+    }
+}
+
+impl PipelineConfig {
+    /// The lag bound in force (`0` under `sync`).
+    pub fn lag_bound(&self) -> u64 {
+        if self.sync {
+            0
+        } else {
+            self.max_policy_lag
+        }
+    }
+}
+
+/// How the learning rate follows the KL divergence between old and new policy.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum LrSchedule {
+    /// Constant learning rates.
+    Fixed,
+    /// rsl_rl's rule: after each minibatch, if KL > 2·desired_kl divide both rates by 1.5, if
+    /// KL < desired_kl/2 multiply them by 1.5 (clamped to [1e-5, 1e-2] for the actor rate; the
+    /// critic rate keeps its ratio to it).
+    Adaptive,
+}
+
+/// PPO hyper-parameters. Defaults are rsl_rl's Franka lift settings (DESIGN §6).
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct PpoConfig {
+    /// Discount per control step (default: `0.98`); a chunk of n steps is discounted by γⁿ.
+    pub gamma: f32,
+    /// GAE λ (default: `0.95`), applied per chunk step.
+    pub lam: f32,
+    /// Surrogate clip ε (default: `0.2`).
+    pub clip: f32,
+    /// Entropy bonus coefficient (default: `0.006`).
+    pub entropy_coef: f32,
+    /// Value loss coefficient (default: `1.0`).
+    pub value_coef: f32,
+    /// Clip the value loss around the old values (default: `true`).
+    pub clipped_value_loss: bool,
+    /// Epochs over each iteration's data (default: `5`).
+    pub epochs: usize,
+    /// Minibatches per epoch (default: `4`).
+    pub minibatches: usize,
+    /// Learning rate of the policy path (default: `1e-4`).
+    pub actor_lr: f32,
+    /// Learning rate of the value/Q heads (default: `1e-4`; seed 1 uses `2e-3` with
+    /// `actor_lr = 4e-5`, see the `seed1` preset).
+    pub critic_lr: f32,
+    /// Learning-rate schedule (default: `adaptive`).
+    pub schedule: LrSchedule,
+    /// Target KL of the adaptive schedule (default: `0.01`).
+    pub desired_kl: f32,
+    /// Gradient-norm clip (default: `1.0`).
+    pub max_grad_norm: f32,
+    /// Control steps per env per iteration (default: `24`); the segment has
+    /// `steps_per_env / k` chunk steps.
+    pub steps_per_env: usize,
+    /// Iterations at the start during which only the value heads learn (default: `0`; seed 1
+    /// uses `100` after offline pretraining).
+    pub freeze_actor_iters: u64,
+    /// Iterations after the freeze over which the actor rate ramps linearly from 0 to
+    /// `actor_lr` (default: `0`).
+    pub lr_ramp_iters: u64,
+}
+
+impl Default for PpoConfig {
+    fn default() -> Self {
+        Self {
+            gamma: 0.98,
+            lam: 0.95,
+            clip: 0.2,
+            entropy_coef: 0.006,
+            value_coef: 1.0,
+            clipped_value_loss: true,
+            epochs: 5,
+            minibatches: 4,
+            actor_lr: 1e-4,
+            critic_lr: 1e-4,
+            schedule: LrSchedule::Adaptive,
+            desired_kl: 0.01,
+            max_grad_norm: 1.0,
+            steps_per_env: 24,
+            freeze_actor_iters: 0,
+            lr_ramp_iters: 0,
+        }
+    }
+}
+
+/// A config that cannot be used, with the place and the reason.
+#[derive(Debug, thiserror::Error)]
+pub enum ConfigError {
+    /// The TOML did not parse or did not fit the tree.
+    #[error("config error in {source_name}: {message}")]
+    Parse {
+        /// File path or preset name.
+        source_name: String,
+        /// The parser's message (names the key).
+        message: String,
+    },
+    /// A `--set` override is malformed.
+    #[error("config error in --set {item:?}: {message}")]
+    Override {
+        /// The override as given.
+        item: String,
+        /// What is wrong.
+        message: String,
+    },
+    /// No such preset.
+    #[error("config error: unknown preset {name:?} (known: {known})")]
+    UnknownPreset {
+        /// The name given.
+        name: String,
+        /// The known names.
+        known: String,
+    },
+    /// A value is out of range.
+    #[error("config error: {field} = {value}: {expected}")]
+    Invalid {
+        /// Dotted field name.
+        field: String,
+        /// The value found.
+        value: String,
+        /// What was expected.
+        expected: String,
+    },
+    /// The file could not be read or written.
+    #[error("config error: {path}: {message}")]
+    Io {
+        /// The file.
+        path: PathBuf,
+        /// The OS error.
+        message: String,
+    },
+}
+
+/// The embedded presets: name, one-line description, TOML overrides of the defaults.
+pub const PRESETS: &[(&str, &str, &str)] = &[
+    ("default", "rsl_rl's Franka lift PPO settings (DESIGN §6)", ""),
+    ("seed1", "seed 1's online rates: actor 4e-5, critic 2e-3, actor frozen 100 iterations", include_str!("../configs/seed1.toml")),
+    ("reach", "reach-only reward (a quick learning check)", include_str!("../configs/reach.toml")),
+];
+
+impl RunConfig {
+    /// Defaults ← preset ← user file ← `--set` overrides, then [`validate`](Self::validate).
+    ///
+    /// `model.preset = "base"` (from any layer) starts the model table from that preset's
+    /// architecture; other `model.*` keys given explicitly still override it.
+    pub fn resolve(preset: &str, file: Option<&Path>, overrides: &[String]) -> Result<Self, ConfigError> {
+        let (_, _, preset_toml) = PRESETS.iter().find(|p| p.0 == preset).ok_or_else(|| ConfigError::UnknownPreset {
+            name: preset.to_string(),
+            known: PRESETS.iter().map(|p| p.0).collect::<Vec<_>>().join(", "),
+        })?;
+        let mut overlay = parse_table(preset_toml, &format!("preset {preset:?}"))?;
+        if let Some(path) = file {
+            let text = std::fs::read_to_string(path)
+                .map_err(|e| ConfigError::Io { path: path.to_path_buf(), message: e.to_string() })?;
+            let name = path.display().to_string();
+            let layer = parse_table(&text, &name)?;
+            // Check the file on its own first, so that an unknown key is reported against it.
+            Self::build(RunConfig::default(), layer.clone(), &[], &name)?;
+            merge(&mut overlay, layer);
+        }
+        Self::build(RunConfig::default(), overlay, overrides, "the merged config")
+    }
+
+    /// Reads a resolved config (a run's `config.toml`).
+    pub fn load(path: &Path) -> Result<Self, ConfigError> {
+        Self::load_with_overrides(path, &[])
+    }
+
+    /// Reads a resolved config and applies `--set` overrides (for `--resume`).
+    pub fn load_with_overrides(path: &Path, overrides: &[String]) -> Result<Self, ConfigError> {
+        let text = std::fs::read_to_string(path)
+            .map_err(|e| ConfigError::Io { path: path.to_path_buf(), message: e.to_string() })?;
+        let overlay = parse_table(&text, &path.display().to_string())?;
+        Self::build(RunConfig::default(), overlay, overrides, &path.display().to_string())
+    }
+
+    fn build(defaults: RunConfig, mut overlay: toml::Table, overrides: &[String], source_name: &str) -> Result<Self, ConfigError> {
+        let mut base = toml::Table::try_from(defaults).expect("the default config serialises");
+        for item in overrides {
+            apply_override(&base, &mut overlay, item)?;
+        }
+        // A model preset other than the default replaces the default architecture first.
+        let model = overlay.get("model").and_then(|m| m.as_table());
+        if let Some(name) = model.and_then(|m| m.get("preset")).and_then(|v| v.as_str()) {
+            let k = model.and_then(|m| m.get("chunk_len")).and_then(|v| v.as_integer()).unwrap_or(4);
+            let k = usize::try_from(k).map_err(|_| ConfigError::Invalid {
+                field: "model.chunk_len".into(),
+                value: k.to_string(),
+                expected: "a positive integer".into(),
+            })?;
+            let preset = ModelConfig::preset(name, k).map_err(|e| ConfigError::Invalid {
+                field: "model.preset".into(),
+                value: name.into(),
+                expected: e.to_string(),
+            })?;
+            base.insert("model".into(), toml::Value::try_from(preset).expect("a model config serialises"));
+        }
+        merge(&mut base, overlay);
+        let cfg: RunConfig = base
+            .try_into()
+            .map_err(|e: toml::de::Error| ConfigError::Parse { source_name: source_name.into(), message: e.message().to_string() })?;
+        cfg.validate()?;
+        Ok(cfg)
+    }
+
+    /// Writes the config atomically (temp file + rename).
+    pub fn save(&self, path: &Path) -> Result<(), ConfigError> {
+        let text = toml::to_string_pretty(self).expect("a config serialises");
+        crate::fsutil::write_atomic(path, text.as_bytes())
+            .map_err(|e| ConfigError::Io { path: path.to_path_buf(), message: e.to_string() })
+    }
+
+    /// Checks ranges across the tree.
+    pub fn validate(&self) -> Result<(), ConfigError> {
+        let invalid = |field: &str, value: String, expected: &str| ConfigError::Invalid {
+            field: field.into(),
+            value,
+            expected: expected.into(),
+        };
+        self.env.validate().map_err(|e| invalid("env", String::new(), &e.to_string()))?;
+        let p = &self.pipeline;
+        if p.workers == 0 || p.workers > 64 {
+            return Err(invalid("pipeline.workers", p.workers.to_string(), "expected 1..=64"));
+        }
+        if p.envs_per_worker == 0 || p.envs_per_worker > 65536 {
+            return Err(invalid("pipeline.envs_per_worker", p.envs_per_worker.to_string(), "expected 1..=65536"));
+        }
+        for (f, v) in [("pipeline.threads_per_worker", p.threads_per_worker), ("pipeline.actor_threads", p.actor_threads), ("pipeline.learner_threads", p.learner_threads)] {
+            if v == 0 {
+                return Err(invalid(f, v.to_string(), "expected at least 1"));
+            }
+        }
+        let o = &self.ppo;
+        let k = self.model.chunk_len;
+        if o.steps_per_env == 0 || o.steps_per_env % k != 0 {
+            return Err(invalid("ppo.steps_per_env", o.steps_per_env.to_string(), &format!("expected a positive multiple of model.chunk_len = {k}")));
+        }
+        if o.minibatches == 0 || o.epochs == 0 {
+            return Err(invalid("ppo.minibatches/epochs", format!("{}/{}", o.minibatches, o.epochs), "expected at least 1 each"));
+        }
+        for (f, v) in [("ppo.gamma", o.gamma), ("ppo.lam", o.lam)] {
+            if !(0.0..=1.0).contains(&v) {
+                return Err(invalid(f, v.to_string(), "expected 0..=1"));
+            }
+        }
+        for (f, v) in [("ppo.actor_lr", o.actor_lr), ("ppo.critic_lr", o.critic_lr), ("ppo.clip", o.clip), ("ppo.max_grad_norm", o.max_grad_norm)] {
+            if !(v.is_finite() && v > 0.0) {
+                return Err(invalid(f, v.to_string(), "expected a positive number"));
+            }
+        }
+        Ok(())
+    }
+
+    /// Chunk steps per rollout segment.
+    pub fn segment_len(&self) -> usize {
+        self.ppo.steps_per_env / self.model.chunk_len
+    }
+
+    /// The transport limits every process of this run derives its services from.
+    pub fn transport_limits(&self) -> crate::ipc::TransportLimits {
+        crate::ipc::TransportLimits {
+            workers: self.pipeline.workers,
+            segment_len: self.segment_len(),
+            max_policy_lag: self.pipeline.lag_bound() as usize,
+        }
+    }
+}
+
+fn parse_table(text: &str, source_name: &str) -> Result<toml::Table, ConfigError> {
+    text.parse::<toml::Table>()
+        .map_err(|e| ConfigError::Parse { source_name: source_name.to_string(), message: e.message().to_string() })
+}
+
+/// Overlays `top` onto `base`, table by table.
+fn merge(base: &mut toml::Table, top: toml::Table) {
+    for (k, v) in top {
+        match (base.get_mut(&k), v) {
+            (Some(toml::Value::Table(b)), toml::Value::Table(t)) => merge(b, t),
+            (_, v) => {
+                base.insert(k, v);
+            }
+        }
+    }
+}
+
+/// Applies `a.b.c=value` to `overlay`; the key must exist in `base` (the full default tree),
+/// so a typo is an error. The value is parsed as TOML (`0.99`, `true`, `"text"`, `[1, 2]`),
+/// falling back to a bare string.
+fn apply_override(base: &toml::Table, overlay: &mut toml::Table, item: &str) -> Result<(), ConfigError> {
+    let err = |m: &str| ConfigError::Override { item: item.to_string(), message: m.to_string() };
+    let (path, raw) = item.split_once('=').ok_or_else(|| err("expected key=value, e.g. ppo.gamma=0.99"))?;
+    let keys: Vec<&str> = path.trim().split('.').collect();
+    let value = format!("v = {}", raw.trim())
+        .parse::<toml::Table>()
+        .ok()
+        .and_then(|mut t| t.remove("v"))
+        .unwrap_or_else(|| toml::Value::String(raw.trim().to_string()));
+    let (last, parents) = keys.split_last().ok_or_else(|| err("empty key"))?;
+    let mut known = base;
+    let mut table = overlay;
+    for (i, k) in parents.iter().enumerate() {
+        known = match known.get(*k) {
+            Some(toml::Value::Table(t)) => t,
+            _ => return Err(err(&format!("no table `{}` in the config", keys[..=i].join(".")))),
+        };
+        table = table
+            .entry(k.to_string())
+            .or_insert_with(|| toml::Value::Table(toml::Table::new()))
+            .as_table_mut()
+            .ok_or_else(|| err(&format!("`{}` is not a table", keys[..=i].join("."))))?;
+    }
+    if !known.contains_key(*last) {
+        return Err(err(&format!("no key `{path}` in the config")));
+    }
+    table.insert(last.to_string(), value);
+    Ok(())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn defaults_are_rsl_rl_lift() {
+        let c = RunConfig::default();
+        assert_eq!((c.ppo.gamma, c.ppo.lam, c.ppo.clip, c.ppo.entropy_coef), (0.98, 0.95, 0.2, 0.006));
+        assert_eq!((c.ppo.epochs, c.ppo.minibatches, c.ppo.steps_per_env), (5, 4, 24));
+        assert_eq!((c.ppo.actor_lr, c.ppo.desired_kl, c.ppo.max_grad_norm), (1e-4, 0.01, 1.0));
+        assert_eq!(c.ppo.schedule, LrSchedule::Adaptive);
+        assert_eq!(c.pipeline.max_policy_lag, 1);
+        c.validate().unwrap();
+    }
+
+    #[test]
+    fn every_preset_resolves_and_round_trips_through_toml() {
+        for (name, _, _) in PRESETS {
+            let c = RunConfig::resolve(name, None, &[]).unwrap();
+            let back: RunConfig = toml::from_str(&toml::to_string_pretty(&c).unwrap()).unwrap();
+            assert_eq!(back, c, "preset {name}");
+        }
+        let s = RunConfig::resolve("seed1", None, &[]).unwrap();
+        assert_eq!((s.ppo.actor_lr, s.ppo.critic_lr, s.ppo.freeze_actor_iters), (4e-5, 2e-3, 100));
+    }
+
+    #[test]
+    fn a_model_preset_sets_the_architecture_and_explicit_keys_still_win() {
+        let c = RunConfig::resolve("default", None, &["model.preset=base".into(), "model.chunk_len=8".into()]).unwrap();
+        assert_eq!((c.model.d_model, c.model.d_ff, c.model.chunk_len), (128, 256, 8));
+        let c = RunConfig::resolve("default", None, &["model.preset=base".into(), "model.d_ff=64".into()]).unwrap();
+        assert_eq!((c.model.d_model, c.model.d_ff), (128, 64));
+    }
+
+    #[test]
+    fn bad_input_names_the_key() {
+        let e = RunConfig::resolve("default", None, &["ppo.gama=0.9".into()]).unwrap_err().to_string();
+        assert!(e.contains("ppo.gama"), "{e}");
+        let e = RunConfig::resolve("default", None, &["ppo.gamma=1.5".into()]).unwrap_err().to_string();
+        assert!(e.contains("ppo.gamma") && e.contains("0..=1"), "{e}");
+        let e = RunConfig::resolve("nope", None, &[]).unwrap_err().to_string();
+        assert!(e.contains("nope") && e.contains("seed1"), "{e}");
+        let e = RunConfig::resolve("default", None, &["ppo.steps_per_env=10".into()]).unwrap_err().to_string();
+        assert!(e.contains("multiple of model.chunk_len"), "{e}");
+        let e = RunConfig::resolve("default", None, &["model.preset=huge".into()]).unwrap_err().to_string();
+        assert!(e.contains("model.preset") && e.contains("huge"), "{e}");
+        let dir = std::env::temp_dir().join(format!("liftrl-cfg-{}", std::process::id()));
+        std::fs::create_dir_all(&dir).unwrap();
+        let f = dir.join("typo.toml");
+        std::fs::write(&f, "[ppo]\nepochz = 3\n").unwrap();
+        let e = RunConfig::resolve("default", Some(&f), &[]).unwrap_err().to_string();
+        assert!(e.contains("typo.toml") && e.contains("epochz"), "{e}");
+    }
+}

@@ -1,0 +1,128 @@
+//! The run directory: everything a run leaves on disk, at fixed places.
+//!
+//! ```text
+//! runs/<name>/
+//!   config.toml          the resolved config every process reads
+//!   metrics.csv          one row per learner iteration (appended on --resume)
+//!   checkpoints/
+//!     iter_000050.safetensors   periodic; `latest` is the highest iteration
+//!     final.safetensors          written when the run stops
+//!   logs/<role>.log      stdout+stderr of each process (appended across restarts)
+//!   recordings/          evaluation episodes (`--record-every`)
+//!   launcher.pid         pid of the live launcher (a second launcher refuses to start)
+//! ```
+
+use std::path::{Path, PathBuf};
+
+use crate::ipc::RunId;
+
+/// Paths of one run directory.
+#[derive(Clone, Debug, PartialEq, Eq)]
+pub struct RunDir {
+    root: PathBuf,
+}
+
+impl RunDir {
+    /// The run living in `root` (not created).
+    pub fn new(root: impl Into<PathBuf>) -> Self {
+        Self { root: root.into() }
+    }
+
+    /// The folder.
+    pub fn root(&self) -> &Path {
+        &self.root
+    }
+
+    /// The run id its services are named under.
+    pub fn run_id(&self) -> RunId {
+        RunId::for_run_dir(&self.root)
+    }
+
+    /// Creates the folder and its subfolders.
+    pub fn create(&self) -> std::io::Result<()> {
+        for d in [self.checkpoints(), self.logs(), self.recordings()] {
+            std::fs::create_dir_all(d)?;
+        }
+        Ok(())
+    }
+
+    /// `config.toml`.
+    pub fn config(&self) -> PathBuf {
+        self.root.join("config.toml")
+    }
+
+    /// `metrics.csv`.
+    pub fn metrics(&self) -> PathBuf {
+        self.root.join("metrics.csv")
+    }
+
+    /// `checkpoints/`.
+    pub fn checkpoints(&self) -> PathBuf {
+        self.root.join("checkpoints")
+    }
+
+    /// `logs/`.
+    pub fn logs(&self) -> PathBuf {
+        self.root.join("logs")
+    }
+
+    /// `recordings/`.
+    pub fn recordings(&self) -> PathBuf {
+        self.root.join("recordings")
+    }
+
+    /// `launcher.pid`.
+    pub fn pid_file(&self) -> PathBuf {
+        self.root.join("launcher.pid")
+    }
+
+    /// Log file of `role` (`learner`, `actor`, `worker-0`, …).
+    pub fn log(&self, role: &str) -> PathBuf {
+        self.logs().join(format!("{role}.log"))
+    }
+
+    /// The periodic checkpoint of `iteration`.
+    pub fn checkpoint(&self, iteration: u64) -> PathBuf {
+        self.checkpoints().join(format!("iter_{iteration:06}.safetensors"))
+    }
+
+    /// The checkpoint written when the run stops.
+    pub fn final_checkpoint(&self) -> PathBuf {
+        self.checkpoints().join("final.safetensors")
+    }
+
+    /// The checkpoint a resume continues from: `final.safetensors` if it is the newest,
+    /// otherwise the periodic one with the highest iteration (by file modification time, so a
+    /// resumed run that wrote new periodic checkpoints after an old final one picks those).
+    pub fn latest_checkpoint(&self) -> Option<PathBuf> {
+        let entries = std::fs::read_dir(self.checkpoints()).ok()?;
+        entries
+            .filter_map(|e| e.ok())
+            .map(|e| e.path())
+            .filter(|p| p.extension().is_some_and(|x| x == "safetensors"))
+            .filter_map(|p| Some((std::fs::metadata(&p).ok()?.modified().ok()?, p)))
+            .max()
+            .map(|(_, p)| p)
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn latest_checkpoint_is_the_newest_file() {
+        let dir = std::env::temp_dir().join(format!("liftrl-rundir-{}", std::process::id()));
+        let rd = RunDir::new(&dir);
+        rd.create().unwrap();
+        assert_eq!(rd.latest_checkpoint(), None);
+        std::fs::write(rd.checkpoint(50), b"a").unwrap();
+        std::thread::sleep(std::time::Duration::from_millis(20));
+        std::fs::write(rd.final_checkpoint(), b"b").unwrap();
+        assert_eq!(rd.latest_checkpoint(), Some(rd.final_checkpoint()));
+        std::thread::sleep(std::time::Duration::from_millis(20));
+        std::fs::write(rd.checkpoint(100), b"c").unwrap();
+        assert_eq!(rd.latest_checkpoint(), Some(rd.checkpoint(100)));
+        std::fs::remove_dir_all(&dir).unwrap();
+    }
+}
