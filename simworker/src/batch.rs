@@ -1,0 +1,363 @@
+//! N independent lift envs stepped in parallel, with struct-of-arrays output buffers.
+//!
+//! [`BatchEnv::step_chunk`] plays a chunk of `k` actions per env open-loop (the chunk-level MDP
+//! of DESIGN §6): env `i` plays `actions[i·k·8 ..][.. k·8]` step by step; if its episode ends
+//! inside the chunk, the rest of its chunk is skipped and it auto-resets. Envs run in parallel on
+//! the rayon pool the call is made from (`ThreadPool::install` chooses it); each env is its own
+//! rapier world with its own RNG, so results do not depend on the thread count or on the other
+//! envs.
+//!
+//! After each call, [`BatchBuffers`] holds per env: the observation after the chunk, the
+//! discounted chunk reward, the steps played, how the episode ended (if it did) and its
+//! statistics. The buffers are sized once in [`BatchEnv::new`]; stepping allocates nothing (a
+//! unit test counts allocations; rapier itself still allocates a few small buffers per physics
+//! step, see the crate docs).
+//!
+//! The curriculum is driven by the common step counter ([`BatchEnv::common_step_counter`]):
+//! `+k` per chunk, like Isaac Lab's `common_step_counter` (control steps per env). A restarted
+//! worker restores it with [`BatchEnv::set_common_step_counter`].
+
+use std::path::Path;
+use std::sync::Arc;
+
+use rayon::prelude::*;
+use shared::env_config::EnvConfig;
+use shared::layout::{ACT_DIM, OBS_DIM};
+
+use crate::env::{EpisodeEnd, LiftEnv, StageTimes};
+use crate::error::EnvError;
+use crate::reward::{RewardTerms, RewardWeights, NUM_REWARD_TERMS};
+use crate::robot::RobotModel;
+use crate::snapshot::SceneSnapshot;
+
+/// Per-env outputs of the last [`BatchEnv::step_chunk`], struct of arrays (`N` = envs).
+/// This is the layout that will live in shared memory.
+#[derive(Clone, Debug, Default, PartialEq)]
+pub struct BatchBuffers {
+    /// `N×36`: observation after the chunk (the new episode's first if the episode ended).
+    pub obs: Vec<f32>,
+    /// `N`: `Σ_j γ^j r_j` over the control steps played in the chunk.
+    pub reward: Vec<f32>,
+    /// `N`: control steps actually played (`1..=k`).
+    pub steps: Vec<u32>,
+    /// `N`: 1 if the episode ended by failure (the cube fell) in this chunk.
+    pub terminated: Vec<u8>,
+    /// `N`: 1 if the episode ended by time-out in this chunk (also set for the rare
+    /// `bad_action`/`bad_state` ends). Never both flags at once.
+    pub truncated: Vec<u8>,
+    /// `N`: undiscounted return of the episode that just ended (valid where it ended).
+    pub ep_return: Vec<f32>,
+    /// `N`: length (control steps) of the episode that just ended.
+    pub ep_length: Vec<u32>,
+    /// `N`: 1 if the episode that just ended succeeded (cube within the threshold of the goal
+    /// at its time-out).
+    pub ep_success: Vec<u8>,
+    /// `N`: 1 if the cube was lifted at some point of the episode that just ended.
+    pub ep_lifted: Vec<u8>,
+    /// `N`: 1 if the episode ended because an action was NaN/inf (not applied; env reset).
+    pub bad_action: Vec<u8>,
+    /// `N`: 1 if the episode ended because the physics state became non-finite (env rebuilt).
+    pub bad_state: Vec<u8>,
+    /// `N×6`: unweighted reward terms of the last control step played (reach, lift, goal,
+    /// precise, action_rate, joint_vel).
+    pub reward_terms: Vec<f32>,
+}
+
+impl BatchBuffers {
+    fn new(n: usize) -> Self {
+        Self {
+            obs: vec![0.0; n * OBS_DIM],
+            reward: vec![0.0; n],
+            steps: vec![0; n],
+            terminated: vec![0; n],
+            truncated: vec![0; n],
+            ep_return: vec![0.0; n],
+            ep_length: vec![0; n],
+            ep_success: vec![0; n],
+            ep_lifted: vec![0; n],
+            bad_action: vec![0; n],
+            bad_state: vec![0; n],
+            reward_terms: vec![0.0; n * NUM_REWARD_TERMS],
+        }
+    }
+
+    /// Whether env `i`'s episode ended in the last chunk.
+    pub fn done(&self, i: usize) -> bool {
+        self.terminated[i] != 0 || self.truncated[i] != 0
+    }
+}
+
+/// What one env's chunk produced (scratch, scattered into the SoA buffers).
+#[derive(Clone, Copy, Debug, Default)]
+struct ChunkOut {
+    reward: f32,
+    steps: u32,
+    terms: RewardTerms,
+    end: Option<EpisodeEnd>,
+}
+
+/// N lift envs. See the module docs.
+pub struct BatchEnv {
+    cfg: Arc<EnvConfig>,
+    model: Arc<RobotModel>,
+    envs: Vec<LiftEnv>,
+    out: Vec<ChunkOut>,
+    buffers: BatchBuffers,
+    common_step_counter: u64,
+    bad_action_resets: u64,
+    bad_state_resets: u64,
+}
+
+impl BatchEnv {
+    /// `num_envs` envs of the embedded Franka URDF; env `i` is seeded from `(seed, i)`.
+    pub fn new(cfg: &EnvConfig, num_envs: usize, seed: u64) -> Result<Self, EnvError> {
+        Self::with_robot(cfg, Arc::new(RobotModel::embedded()?), num_envs, seed)
+    }
+
+    /// Like [`BatchEnv::new`] with the robot loaded from a URDF file.
+    pub fn with_urdf(cfg: &EnvConfig, urdf: &Path, num_envs: usize, seed: u64) -> Result<Self, EnvError> {
+        Self::with_robot(cfg, Arc::new(RobotModel::from_file(urdf)?), num_envs, seed)
+    }
+
+    /// Like [`BatchEnv::new`] with an already loaded robot.
+    pub fn with_robot(cfg: &EnvConfig, model: Arc<RobotModel>, num_envs: usize, seed: u64) -> Result<Self, EnvError> {
+        if num_envs == 0 {
+            return Err(EnvError::NoEnvs);
+        }
+        cfg.validate()?;
+        let cfg = Arc::new(cfg.clone());
+        let envs = (0..num_envs)
+            .into_par_iter()
+            .map(|i| LiftEnv::new(cfg.clone(), model.clone(), seed, i))
+            .collect::<Result<Vec<_>, _>>()?;
+        let mut batch = Self {
+            cfg,
+            model,
+            envs,
+            out: vec![ChunkOut::default(); num_envs],
+            buffers: BatchBuffers::new(num_envs),
+            common_step_counter: 0,
+            bad_action_resets: 0,
+            bad_state_resets: 0,
+        };
+        for (env, obs) in batch.envs.iter().zip(batch.buffers.obs.chunks_mut(OBS_DIM)) {
+            env.observe(obs);
+        }
+        Ok(batch)
+    }
+
+    /// Number of envs.
+    pub fn num_envs(&self) -> usize {
+        self.envs.len()
+    }
+
+    /// Plays `k` actions per env (`actions`: `N×k×8`, env-major then step), each env's chunk
+    /// discounted by `gamma`, and fills [`BatchEnv::buffers`]. See the module docs.
+    pub fn step_chunk(&mut self, actions: &[f32], k: usize, gamma: f32) {
+        let n = self.envs.len();
+        assert!(k >= 1, "a chunk has at least one action");
+        assert_eq!(actions.len(), n * k * ACT_DIM, "actions must be num_envs × k × {ACT_DIM}");
+        let weights = RewardWeights::at_step(&self.cfg.reward, self.common_step_counter);
+        self.envs
+            .par_iter_mut()
+            .zip(actions.par_chunks(k * ACT_DIM))
+            .zip(self.buffers.obs.par_chunks_mut(OBS_DIM))
+            .zip(self.out.par_iter_mut())
+            .for_each(|(((env, chunk), obs), out)| {
+                *out = play_chunk(env, chunk, &weights, gamma);
+                env.observe(obs);
+            });
+        self.common_step_counter += k as u64;
+
+        let b = &mut self.buffers;
+        for (i, o) in self.out.iter().enumerate() {
+            b.reward[i] = o.reward;
+            b.steps[i] = o.steps;
+            b.reward_terms[i * NUM_REWARD_TERMS..(i + 1) * NUM_REWARD_TERMS].copy_from_slice(&o.terms.to_array());
+            let e = o.end.unwrap_or_default();
+            b.terminated[i] = e.terminated as u8;
+            b.truncated[i] = e.truncated as u8;
+            b.ep_return[i] = e.ep_return;
+            b.ep_length[i] = e.ep_length;
+            b.ep_success[i] = e.success as u8;
+            b.ep_lifted[i] = e.lifted as u8;
+            b.bad_action[i] = e.bad_action as u8;
+            b.bad_state[i] = e.bad_state as u8;
+            self.bad_action_resets += e.bad_action as u64;
+            self.bad_state_resets += e.bad_state as u64;
+        }
+    }
+
+    /// One control step per env (`actions`: `N×8`): `step_chunk(actions, 1, 1.0)`.
+    pub fn step(&mut self, actions: &[f32]) {
+        self.step_chunk(actions, 1, 1.0);
+    }
+
+    /// Outputs of the last step.
+    pub fn buffers(&self) -> &BatchBuffers {
+        &self.buffers
+    }
+
+    /// Control steps played per env so far (drives the reward curriculum).
+    pub fn common_step_counter(&self) -> u64 {
+        self.common_step_counter
+    }
+
+    /// Restores the counter (a restarted worker continues the curriculum where it was).
+    pub fn set_common_step_counter(&mut self, n: u64) {
+        self.common_step_counter = n;
+    }
+
+    /// Episodes ended (and envs reset) because of a non-finite action, since creation.
+    pub fn bad_action_resets(&self) -> u64 {
+        self.bad_action_resets
+    }
+
+    /// Episodes ended (and worlds rebuilt) because of a non-finite physics state, since creation.
+    pub fn bad_state_resets(&self) -> u64 {
+        self.bad_state_resets
+    }
+
+    /// Env `i`.
+    pub fn env(&self, i: usize) -> &LiftEnv {
+        &self.envs[i]
+    }
+
+    /// Env `i`, mutably (tests and tools: place the cube, reset).
+    pub fn env_mut(&mut self, i: usize) -> &mut LiftEnv {
+        &mut self.envs[i]
+    }
+
+    /// Scene snapshot of env `i` (poses and shapes, for visualisation).
+    pub fn snapshot(&self, i: usize) -> SceneSnapshot {
+        self.envs[i].snapshot()
+    }
+
+    /// The config the envs run.
+    pub fn config(&self) -> &EnvConfig {
+        &self.cfg
+    }
+
+    /// The robot the envs simulate.
+    pub fn model(&self) -> &Arc<RobotModel> {
+        &self.model
+    }
+
+    /// Stage times summed over all envs since the last call (CPU time, so with several threads
+    /// the sum exceeds the wall time), and resets them.
+    pub fn take_stage_times(&mut self) -> StageTimes {
+        let mut total = StageTimes::default();
+        for env in &mut self.envs {
+            total.add(&env.times_mut().take());
+        }
+        total
+    }
+}
+
+/// Plays one env's chunk; stops at the end of an episode.
+fn play_chunk(env: &mut LiftEnv, chunk: &[f32], weights: &RewardWeights, gamma: f32) -> ChunkOut {
+    let mut out = ChunkOut::default();
+    let mut discount = 1.0;
+    for a in chunk.chunks_exact(ACT_DIM) {
+        let a: &[f32; ACT_DIM] = a.try_into().expect("chunks of ACT_DIM");
+        let r = env.step(a, weights);
+        out.reward += discount * r.reward;
+        discount *= gamma;
+        out.steps += 1;
+        out.terms = r.terms;
+        if r.end.is_some() {
+            out.end = r.end;
+            break;
+        }
+    }
+    out
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::alloc_count;
+
+    fn random_actions(n: usize, k: usize, step: u64) -> Vec<f32> {
+        // A cheap deterministic sequence in [-1, 1], with the gripper sign flipping.
+        (0..n * k * ACT_DIM)
+            .map(|i| {
+                let x = (i as u64 + 1).wrapping_mul(0x9E37_79B9_7F4A_7C15).wrapping_add(step.wrapping_mul(0xD1B5_4A32_D192_ED03));
+                ((x >> 40) as f32 / (1u64 << 24) as f32) * 2.0 - 1.0
+            })
+            .collect()
+    }
+
+    /// Stepping allocates nothing outside rapier's own physics step, on a 2-thread pool,
+    /// through episode ends and resets. rapier's allocations are reported, not asserted.
+    #[test]
+    fn stepping_allocates_nothing_outside_rapier() {
+        let cfg = EnvConfig { episode_length_s: 0.2, ..EnvConfig::default() }; // resets every 10 steps
+        let pool = rayon::ThreadPoolBuilder::new()
+            .num_threads(2)
+            .start_handler(|_| alloc_count::measure_this_thread())
+            .build()
+            .unwrap();
+        let mut batch = pool.install(|| BatchEnv::new(&cfg, 8, 3)).unwrap();
+        let chunks: Vec<Vec<f32>> = (0..40).map(|s| random_actions(8, 2, s)).collect();
+        // Warm up: rapier's internal buffers and rayon's queues reach their steady sizes.
+        pool.install(|| {
+            for a in &chunks[..20] {
+                batch.step_chunk(a, 2, 0.99);
+            }
+        });
+        let before = alloc_count::counts();
+        pool.install(|| {
+            for a in &chunks[20..] {
+                batch.step_chunk(a, 2, 0.99);
+            }
+        });
+        let after = alloc_count::counts();
+        let ours = after.0 - before.0;
+        let rapier = after.1 - before.1;
+        let physics_steps = 20 * 8 * 2 * cfg.decimation as u64;
+        eprintln!("allocations in 20 chunks: ours {ours}, rapier {rapier} ({:.1} per physics step)", rapier as f64 / physics_steps as f64);
+        assert!(batch.buffers().truncated.iter().any(|&t| t != 0), "the window must include resets");
+        assert_eq!(ours, 0, "BatchEnv::step_chunk allocated outside rapier");
+    }
+
+    /// `step_chunk(k)` equals `k` single steps of the same env (same seed and index) with the
+    /// discounted sum, cut at the episode end; and it does not depend on the other envs.
+    #[test]
+    fn chunk_is_discounted_and_stops_at_the_episode_end() {
+        let cfg = EnvConfig { episode_length_s: 0.1, ..EnvConfig::default() }; // 5 control steps
+        let (n, k, gamma) = (3, 4, 0.9f32);
+        let mut batch = BatchEnv::new(&cfg, n, 11).unwrap();
+        let cfg_arc = Arc::new(cfg.clone());
+        let mut singles: Vec<LiftEnv> =
+            (0..n).map(|i| LiftEnv::new(cfg_arc.clone(), batch.model().clone(), 11, i).unwrap()).collect();
+        let weights = RewardWeights::at_step(&cfg.reward, 0);
+        let mut short_chunks = 0;
+        for c in 0..4u64 {
+            let actions = random_actions(n, k, c);
+            batch.step_chunk(&actions, k, gamma);
+            let b = batch.buffers();
+            for (i, env) in singles.iter_mut().enumerate() {
+                let (mut reward, mut discount, mut steps, mut ended) = (0.0f32, 1.0f32, 0u32, false);
+                for a in actions[i * k * ACT_DIM..(i + 1) * k * ACT_DIM].chunks_exact(ACT_DIM) {
+                    let r = env.step(a.try_into().unwrap(), &weights);
+                    reward += discount * r.reward;
+                    discount *= gamma;
+                    steps += 1;
+                    if r.end.is_some() {
+                        ended = true;
+                        break;
+                    }
+                }
+                assert_eq!(b.steps[i], steps, "env {i} chunk {c}");
+                assert_eq!(b.reward[i].to_bits(), reward.to_bits(), "env {i} chunk {c}");
+                assert_eq!(b.done(i), ended);
+                let mut obs = [0.0; OBS_DIM];
+                env.observe(&mut obs);
+                assert_eq!(&b.obs[i * OBS_DIM..(i + 1) * OBS_DIM], &obs[..]);
+                short_chunks += (steps < k as u32) as u32;
+            }
+        }
+        assert!(short_chunks > 0, "5-step episodes must cut some 4-step chunks short");
+    }
+}
