@@ -6,6 +6,8 @@
 //! once, here, with their cause chain, and decide the exit code.
 
 mod cmd;
+mod launch;
+mod progress;
 
 use std::process::ExitCode;
 

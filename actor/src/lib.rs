@@ -128,9 +128,10 @@ pub fn run(opts: ActorOptions, stop: &AtomicBool) -> Result<ActorSummary, ActorE
     let mut status = ActorStatus { actor_incarnation: opts.incarnation, ..Default::default() };
 
     // Wait for the learner's first weights (a restarted actor gets the latest from the
-    // service's history).
+    // service's history, which the learner hands over when told we are here).
     if opts.checkpoint.is_none() {
         let t0 = Instant::now();
+        let mut last_ring = None::<Instant>;
         const WAIT: u64 = 120;
         loop {
             if stop.load(Ordering::Relaxed) {
@@ -142,14 +143,15 @@ pub fn run(opts: ActorOptions, stop: &AtomicBool) -> Result<ActorSummary, ActorE
             if t0.elapsed() > Duration::from_secs(WAIT) {
                 return Err(ActorError::NoWeights(WAIT));
             }
+            if let (Some(b), true) = (&learner_bell, last_ring.is_none_or(|t| t.elapsed() > Duration::from_secs(1))) {
+                b.ring(event::ACTOR_READY)?;
+                last_ring = Some(Instant::now());
+            }
             inbox.wait(Duration::from_millis(100))?;
         }
     }
     publish_status(&status_pub, &status)?;
     launcher_bell.ring(event::ACTOR_READY)?;
-    if let Some(b) = &learner_bell {
-        b.ring(event::ACTOR_READY)?;
-    }
     if opts.incarnation > 0 {
         for b in &worker_bells {
             b.ring(event::ACTOR_RESTARTED)?;

@@ -91,8 +91,8 @@ impl Row {
             f(self.approx_kl),
             f(self.clip_fraction),
             f(self.explained_variance),
-            format!("{:e}", self.lr_actor),
-            format!("{:e}", self.lr_critic),
+            format!("{:.4e}", self.lr_actor),
+            format!("{:.4e}", self.lr_critic),
             self.policy_version.to_string(),
         ]
     }

@@ -302,16 +302,18 @@ impl Ppo {
         actor_trains
     }
 
-    /// rsl_rl's adaptive rule on the factor, keeping the actor rate within [1e-5, 1e-2].
+    /// rsl_rl's adaptive rule on the factor, keeping the actor rate within [1e-5, 1e-2]; the
+    /// target is per control step, so a chunk's is `desired_kl · k`.
     fn adapt(&mut self, kl: f32) {
         let c = &self.cfg;
         if c.schedule != LrSchedule::Adaptive || !kl.is_finite() {
             return;
         }
         let (lo, hi) = (1e-5 / c.actor_lr, 1e-2 / c.actor_lr);
-        if kl > 2.0 * c.desired_kl {
+        let target = c.desired_kl * self.action_layout.chunk_len as f32;
+        if kl > 2.0 * target {
             self.kl_scale = (self.kl_scale / 1.5).max(lo.min(1.0));
-        } else if kl < 0.5 * c.desired_kl && kl > 0.0 {
+        } else if kl < 0.5 * target && kl > 0.0 {
             self.kl_scale = (self.kl_scale * 1.5).min(hi.max(1.0));
         }
     }

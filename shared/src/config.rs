@@ -152,7 +152,9 @@ pub struct PpoConfig {
     pub critic_lr: f32,
     /// Learning-rate schedule (default: `adaptive`).
     pub schedule: LrSchedule,
-    /// Target KL of the adaptive schedule (default: `0.01`).
+    /// Target KL of the adaptive schedule per control step (default: `0.01`, rsl_rl's). The
+    /// KL of a chunk of k autoregressive actions is the sum of its steps' KLs, so the chunk
+    /// target is `desired_kl · k`; the clip range applies to the chunk ratio as DESIGN §6 says.
     pub desired_kl: f32,
     /// Gradient-norm clip (default: `1.0`).
     pub max_grad_norm: f32,

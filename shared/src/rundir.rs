@@ -9,7 +9,7 @@
 //!     final.safetensors          written when the run stops
 //!   logs/<role>.log      stdout+stderr of each process (appended across restarts)
 //!   recordings/          evaluation episodes (`--record-every`)
-//!   launcher.pid         pid of the live launcher (a second launcher refuses to start)
+//!   processes.json       role → pid and incarnation of every live process
 //! ```
 
 use std::path::{Path, PathBuf};
@@ -71,9 +71,9 @@ impl RunDir {
         self.root.join("recordings")
     }
 
-    /// `launcher.pid`.
-    pub fn pid_file(&self) -> PathBuf {
-        self.root.join("launcher.pid")
+    /// `processes.json`: role → pid and incarnation of each live process.
+    pub fn processes(&self) -> PathBuf {
+        self.root.join("processes.json")
     }
 
     /// Log file of `role` (`learner`, `actor`, `worker-0`, …).

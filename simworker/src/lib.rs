@@ -18,6 +18,8 @@
 //! - [`kinematics`] and [`expert`]: the arm's kinematics from the DH parameters and the scripted
 //!   [`expert::Expert`] (damped-least-squares IK, friction grasp), which acts from observations
 //!   like a policy.
+//! - [`process`]: the simworker process — the envs of one worker slot driven chunk by chunk
+//!   by the actor over shared memory.
 //! - [`snapshot`]: a serialisable [`snapshot::SceneSnapshot`] of one env for visualisation.
 //!
 //! ```
@@ -58,6 +60,7 @@ pub mod env;
 pub mod error;
 pub mod expert;
 pub mod kinematics;
+pub mod process;
 pub mod reward;
 pub mod robot;
 pub mod snapshot;

@@ -2,10 +2,17 @@
 
 mod bench_policy;
 mod bench_sim;
+mod roles;
+mod serve;
+mod swap;
+mod train;
 
 use clap::{Parser, Subcommand};
 
 /// Transformer RL for a simulated Franka Panda lifting a cube, on one machine.
+///
+/// `liftrl train` starts the whole pipeline (simworkers, actor, learner) with one command;
+/// `liftrl bench …` measures it; `liftrl swap` pushes a checkpoint into a running actor.
 #[derive(Parser, Debug)]
 #[command(name = "liftrl", version, about, long_about = None)]
 pub struct Cli {
@@ -15,9 +22,22 @@ pub struct Cli {
 
 #[derive(Subcommand, Debug)]
 enum Command {
+    /// Train with PPO: simworkers + actor + learner on this machine (Ctrl-C stops with a final
+    /// checkpoint; --resume continues).
+    Train(train::Args),
+    /// Run a fixed policy on the simworkers (no learner) and accept `liftrl swap`.
+    Serve(serve::Args),
+    /// Push a checkpoint into the running actor of a `train` or `serve` run.
+    Swap(swap::Args),
     /// Measure throughput: the simulator, the policy, or the whole pipeline.
     #[command(subcommand)]
     Bench(Bench),
+    /// Role process (started by `train`/`serve`): step one worker's envs.
+    Simworker(roles::SimworkerArgs),
+    /// Role process (started by `train`/`serve`): chunked inference for every worker.
+    Actor(roles::ActorArgs),
+    /// Role process (started by `train`): PPO updates, weights, checkpoints, metrics.
+    Learner(roles::LearnerArgs),
 }
 
 #[derive(Subcommand, Debug)]
@@ -31,7 +51,13 @@ enum Bench {
 /// Dispatches a parsed command line.
 pub fn run(cli: Cli) -> anyhow::Result<()> {
     match cli.command {
+        Command::Train(a) => train::run(a),
+        Command::Serve(a) => serve::run(a),
+        Command::Swap(a) => swap::run(a),
         Command::Bench(Bench::Sim(a)) => bench_sim::run(a),
         Command::Bench(Bench::Policy(a)) => bench_policy::run(a),
+        Command::Simworker(a) => roles::simworker(a),
+        Command::Actor(a) => roles::actor(a),
+        Command::Learner(a) => roles::learner(a),
     }
 }

@@ -2,7 +2,7 @@
 
 use std::time::Duration;
 
-use iceoryx2::port::listener::Listener;
+use iceoryx2::port::listener::{Listener, ListenerWaitError};
 use iceoryx2::port::notifier::Notifier;
 use iceoryx2::prelude::EventId;
 
@@ -53,10 +53,12 @@ impl Inbox {
             return Ok(ev);
         }
         let mut ev = InboxEvents::default();
-        self.listener
-            .timed_wait(|a| ev.0 |= 1 << (a.id.as_value() & 31), timeout)
-            .map_err(|e| IpcError::new("wait on inbox", &self.name, e))?;
-        Ok(ev)
+        match self.listener.timed_wait(|a| ev.0 |= 1 << (a.id.as_value() & 31), timeout) {
+            Ok(_) => Ok(ev),
+            // A signal (Ctrl-C, SIGTERM) cut the sleep short: the caller checks its stop flag.
+            Err(ListenerWaitError::InterruptSignal) => Ok(ev),
+            Err(e) => Err(IpcError::new("wait on inbox", &self.name, e)),
+        }
     }
 }
 

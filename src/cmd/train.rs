@@ -1,0 +1,154 @@
+//! `liftrl train`: multi-process PPO on one machine.
+//!
+//! Resolves the config, creates the run directory, starts the learner and the actor, then the
+//! simworkers once both are ready, shows a live progress line from the learner's metrics,
+//! restarts a simworker or actor that dies, and on Ctrl-C / SIGTERM stops everything with a
+//! final checkpoint (`liftrl train --resume runs/<name>` continues from it).
+
+use std::ffi::OsString;
+use std::path::PathBuf;
+use std::sync::atomic::Ordering;
+
+use anyhow::{bail, Context};
+use shared::config::RunConfig;
+use shared::rundir::RunDir;
+
+use crate::launch::{stop_flag, Launched, Topology};
+use crate::progress::Progress;
+
+/// Arguments of `liftrl train`.
+#[derive(clap::Args, Debug)]
+pub struct Args {
+    /// Config preset to start from: `default` (rsl_rl's lift PPO), `seed1` (seed 1's online
+    /// rates and actor freeze), `reach` (reach-only reward, a quick learning check).
+    #[arg(long, default_value = "default")]
+    pub preset: String,
+    /// A TOML file with overrides on top of the preset (same tables as `config.toml`).
+    #[arg(long, value_name = "FILE")]
+    pub config: Option<PathBuf>,
+    /// Override one config value, e.g. `--set ppo.gamma=0.99` (repeatable; applied last).
+    #[arg(long = "set", value_name = "KEY=VALUE")]
+    pub set: Vec<String>,
+    /// Run name: the run lives in `<runs-dir>/<name>` (default: the start time).
+    #[arg(long)]
+    pub name: Option<String>,
+    /// Folder that holds the runs.
+    #[arg(long, default_value = "runs", value_name = "DIR")]
+    pub runs_dir: PathBuf,
+    /// Continue the run in this directory from its latest checkpoint (iteration counters,
+    /// optimiser and RNG state); its `config.toml` is used, plus any `--set`.
+    #[arg(long, value_name = "RUN_DIR", conflicts_with_all = ["preset", "config", "name"])]
+    pub resume: Option<PathBuf>,
+    /// PPO iterations (overrides `run.iterations`).
+    #[arg(long)]
+    pub iterations: Option<u64>,
+    /// Simworker processes (overrides `pipeline.workers`).
+    #[arg(long)]
+    pub workers: Option<usize>,
+    /// Envs per simworker (overrides `pipeline.envs_per_worker`).
+    #[arg(long)]
+    pub envs: Option<usize>,
+    /// Master seed (overrides `run.seed`).
+    #[arg(long)]
+    pub seed: Option<u64>,
+    /// Strict on-policy collection: workers wait for every update.
+    #[arg(long)]
+    pub sync: bool,
+    /// Bound on the policy lag in versions (overrides `pipeline.max_policy_lag`).
+    #[arg(long)]
+    pub max_policy_lag: Option<u64>,
+    /// No live progress line (the metrics CSV is still written).
+    #[arg(long)]
+    pub quiet: bool,
+}
+
+/// Runs `liftrl train`.
+pub fn run(args: Args) -> anyhow::Result<()> {
+    let stop = stop_flag()?;
+    let (run, cfg, resume) = prepare(&args)?;
+    let mut learner_args: Vec<OsString> = Vec::new();
+    if resume {
+        learner_args.push("--resume".into());
+    }
+    let mut launched = Launched::start(&run, &cfg, Topology { learner: Some(learner_args), actor: Vec::new() })?;
+    eprintln!(
+        "liftrl: training in {} ({} workers × {} envs, k = {}, {} iterations); Ctrl-C stops with a final checkpoint",
+        run.root().display(),
+        cfg.pipeline.workers,
+        cfg.pipeline.envs_per_worker,
+        cfg.model.chunk_len,
+        cfg.run.iterations
+    );
+    let mut progress = Progress::new(cfg.run.iterations, args.quiet);
+    let outcome = launched.watch(&stop, || false, |m| progress.update(m));
+    progress.finish();
+    let stopped_by_user = stop.load(Ordering::Relaxed);
+    launched.shutdown();
+    outcome?;
+    if stopped_by_user {
+        eprintln!("liftrl: stopped; continue with `liftrl train --resume {}`", run.root().display());
+    } else {
+        eprintln!("liftrl: done; checkpoints in {}", run.checkpoints().display());
+    }
+    Ok(())
+}
+
+/// Resolves the config and prepares the run directory.
+fn prepare(args: &Args) -> anyhow::Result<(RunDir, RunConfig, bool)> {
+    let mut overrides = args.set.clone();
+    let mut flag = |key: &str, v: Option<String>| {
+        if let Some(v) = v {
+            overrides.push(format!("{key}={v}"));
+        }
+    };
+    flag("run.iterations", args.iterations.map(|v| v.to_string()));
+    flag("pipeline.workers", args.workers.map(|v| v.to_string()));
+    flag("pipeline.envs_per_worker", args.envs.map(|v| v.to_string()));
+    flag("run.seed", args.seed.map(|v| v.to_string()));
+    flag("pipeline.max_policy_lag", args.max_policy_lag.map(|v| v.to_string()));
+    if args.sync {
+        overrides.push("pipeline.sync=true".into());
+    }
+    if let Some(dir) = &args.resume {
+        let run = RunDir::new(dir);
+        if !run.config().exists() {
+            bail!("--resume {}: no config.toml there; is it a run directory?", dir.display());
+        }
+        if run.latest_checkpoint().is_none() {
+            bail!("--resume {}: no checkpoint in {}", dir.display(), run.checkpoints().display());
+        }
+        let cfg = RunConfig::load_with_overrides(&run.config(), &overrides)?;
+        cfg.save(&run.config())?;
+        return Ok((run, cfg, true));
+    }
+    let cfg = RunConfig::resolve(&args.preset, args.config.as_deref(), &overrides)?;
+    let name = args.name.clone().unwrap_or_else(timestamp_name);
+    let run = RunDir::new(args.runs_dir.join(&name));
+    if run.root().exists() {
+        bail!(
+            "run directory {} already exists; pick another --name or continue it with --resume {}",
+            run.root().display(),
+            run.root().display()
+        );
+    }
+    run.create().with_context(|| format!("cannot create the run directory {}", run.root().display()))?;
+    cfg.save(&run.config())?;
+    Ok((run, cfg, false))
+}
+
+fn timestamp_name() -> String {
+    let secs = std::time::SystemTime::now().duration_since(std::time::UNIX_EPOCH).map(|d| d.as_secs()).unwrap_or(0);
+    let (d, s) = (secs / 86_400, secs % 86_400);
+    // Civil date from days since 1970-01-01 (Howard Hinnant's algorithm).
+    let z = d as i64 + 719_468;
+    let era = z.div_euclid(146_097);
+    let doe = z - era * 146_097;
+    let yoe = (doe - doe / 1460 + doe / 36_524 - doe / 146_096) / 365;
+    let doy = doe - (365 * yoe + yoe / 4 - yoe / 100);
+    let mp = (5 * doy + 2) / 153;
+    let day = doy - (153 * mp + 2) / 5 + 1;
+    let month = if mp < 10 { mp + 3 } else { mp - 9 };
+    let year = yoe + era * 400 + i64::from(month <= 2);
+    format!("{year:04}-{month:02}-{day:02}_{:02}-{:02}-{:02}", s / 3600, s % 3600 / 60, s % 60)
+}
+
