@@ -1,0 +1,51 @@
+//! The scripted expert's success rate: the proof that the friction grasp works. Run in release.
+
+use shared::env_config::EnvConfig;
+use shared::layout::ACT_DIM;
+use simworker::batch::BatchEnv;
+use simworker::expert::Expert;
+
+/// Success rate and lift rate of the expert over `episodes` episodes per env.
+fn expert_rates(n: usize, episodes: usize, seed: u64, noise_std: f32) -> (f64, f64, usize) {
+    let cfg = EnvConfig::default();
+    let mut batch = BatchEnv::new(&cfg, n, seed).unwrap();
+    let mut expert = Expert::new(&cfg, batch.model(), n, seed, noise_std);
+    let mut actions = vec![0.0; n * ACT_DIM];
+    let mut finished = vec![0usize; n];
+    let (mut total, mut success, mut lifted) = (0usize, 0usize, 0usize);
+    while finished.iter().any(|&f| f < episodes) {
+        expert.act(&batch.buffers().obs, &mut actions);
+        batch.step(&actions);
+        let b = batch.buffers();
+        for i in 0..n {
+            if b.done(i) {
+                expert.episode_ended(i);
+                if finished[i] < episodes {
+                    total += 1;
+                    success += b.ep_success[i] as usize;
+                    lifted += b.ep_lifted[i] as usize;
+                }
+                finished[i] += 1;
+            }
+        }
+    }
+    (success as f64 / total as f64, lifted as f64 / total as f64, total)
+}
+
+/// ≥ 95 % of 1024 randomised episodes (cube spawn and goal drawn per episode) end with the cube
+/// within 4 cm of the goal. Nothing attaches the cube: it is held by pad friction alone.
+#[test]
+fn expert_succeeds_in_at_least_95_percent_of_1024_episodes() {
+    let (success, lifted, total) = expert_rates(64, 16, 2024, 0.0);
+    eprintln!("expert: {total} episodes, success {:.3}, lifted {:.3}", success, lifted);
+    assert_eq!(total, 1024);
+    assert!(success >= 0.95, "success rate {success}");
+}
+
+/// With action noise (for diverse demonstrations) the expert still mostly succeeds.
+#[test]
+fn noisy_expert_still_mostly_succeeds() {
+    let (success, _, total) = expert_rates(32, 4, 77, 0.02);
+    eprintln!("noisy expert (std 0.02): {total} episodes, success {success:.3}");
+    assert!(success >= 0.9, "success rate {success}");
+}
