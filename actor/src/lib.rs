@@ -53,6 +53,8 @@ pub struct ActorOptions {
     pub checkpoint: Option<PathBuf>,
     /// No learner in this run: use the checkpoint, publish the serve metrics yourself.
     pub no_learner: bool,
+    /// Act with the mean action instead of sampling ("without sampling").
+    pub mean_action: bool,
 }
 
 /// Why the actor stopped working.
@@ -205,7 +207,8 @@ pub fn run(opts: ActorOptions, stop: &AtomicBool) -> Result<ActorSummary, ActorE
             let t0 = Instant::now();
             {
                 let a = action_layout.view_mut(out.payload_mut());
-                model.act(&mut ws, view.obs, ActMode::Sample(&mut rng), a.actions, a.logp, a.value).map_err(ActorError::Model)?;
+                let mode = if opts.mean_action { ActMode::Mean } else { ActMode::Sample(&mut rng) };
+                model.act(&mut ws, view.obs, mode, a.actions, a.logp, a.value).map_err(ActorError::Model)?;
             }
             let infer_ns = t0.elapsed().as_nanos() as u64;
             *out.user_header_mut() = ActionHeader {
@@ -221,6 +224,7 @@ pub fn run(opts: ActorOptions, stop: &AtomicBool) -> Result<ActorSummary, ActorE
                 infer_ns,
                 sent_at_ns: now_ns(),
                 step_sent_at_ns: h.sent_at_ns,
+                payload_copied_bytes: 0,
             };
             drop(step);
             out.send().map_err(|e| IpcError::new("send", "actions", e))?;

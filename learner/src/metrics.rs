@@ -13,6 +13,11 @@ pub const COLUMNS: &[&str] = &[
     "perf/env_steps_per_s",
     "perf/collect_s",
     "perf/update_s",
+    "perf/sim_s",
+    "perf/wait_s",
+    "perf/infer_s",
+    "perf/transport_s",
+    "data/payload_copied_bytes",
     "train/episodes",
     "train/mean_return",
     "train/success_rate",
@@ -34,6 +39,24 @@ pub const COLUMNS: &[&str] = &[
     "policy_version",
 ];
 
+/// Time spent in each pipeline stage by the processes that produced an iteration's data,
+/// summed over all its chunks (seconds of process time, so with W workers the physics sum can
+/// exceed the wall time), from the timestamps in the sample headers.
+#[derive(Clone, Copy, Debug, Default)]
+pub struct StageSums {
+    /// Workers stepping physics (apply actions, step, observe, reward, reset).
+    pub sim_s: f64,
+    /// Workers waiting for action samples (transport + the actor's queue + inference).
+    pub wait_s: f64,
+    /// The actor's inference.
+    pub infer_s: f64,
+    /// Both transport legs: worker send → actor receive, actor send → worker receive
+    /// (including the wake-ups).
+    pub transport_s: f64,
+    /// Payload bytes copied by producers (0 = everything written in place).
+    pub payload_copied_bytes: u64,
+}
+
 /// One row; fields follow [`COLUMNS`].
 #[derive(Clone, Debug, Default)]
 #[allow(missing_docs)]
@@ -44,6 +67,7 @@ pub struct Row {
     pub env_steps_per_s: f64,
     pub collect_s: f64,
     pub update_s: f64,
+    pub stages: StageSums,
     pub episodes: u64,
     pub mean_return: f64,
     pub success_rate: f64,
@@ -66,7 +90,7 @@ pub struct Row {
 }
 
 impl Row {
-    fn values(&self) -> [String; 25] {
+    fn values(&self) -> [String; 30] {
         let f = |x: f64| if x.is_finite() { format!("{x:.6}") } else { String::new() };
         [
             self.iteration.to_string(),
@@ -75,6 +99,11 @@ impl Row {
             format!("{:.1}", self.env_steps_per_s),
             format!("{:.4}", self.collect_s),
             format!("{:.4}", self.update_s),
+            format!("{:.6}", self.stages.sim_s),
+            format!("{:.6}", self.stages.wait_s),
+            format!("{:.6}", self.stages.infer_s),
+            format!("{:.6}", self.stages.transport_s),
+            self.stages.payload_copied_bytes.to_string(),
             self.episodes.to_string(),
             f(self.mean_return),
             f(self.success_rate),
@@ -98,34 +127,132 @@ impl Row {
     }
 }
 
-/// Appends rows to a metrics CSV, flushing each one (a killed run keeps every finished row).
-pub struct MetricsCsv {
+/// An append-only CSV file, flushed after every row (a killed run keeps every finished row).
+pub struct CsvLog {
     out: BufWriter<File>,
     path: PathBuf,
 }
 
-impl MetricsCsv {
-    /// Opens `path` for appending, writing the header if the file is new or empty.
-    pub fn open(path: &Path) -> std::io::Result<Self> {
+impl CsvLog {
+    /// Opens `path` for appending, writing `columns` as the header if the file is new or empty.
+    pub fn open(path: &Path, columns: &[&str]) -> std::io::Result<Self> {
         let fresh = std::fs::metadata(path).map(|m| m.len() == 0).unwrap_or(true);
         let file = OpenOptions::new().create(true).append(true).open(path)?;
         let mut out = BufWriter::new(file);
         if fresh {
-            writeln!(out, "{}", COLUMNS.join(","))?;
+            writeln!(out, "{}", columns.join(","))?;
             out.flush()?;
         }
         Ok(Self { out, path: path.to_path_buf() })
     }
 
-    /// Appends one row.
-    pub fn write(&mut self, row: &Row) -> std::io::Result<()> {
-        writeln!(self.out, "{}", row.values().join(","))?;
+    /// Appends one row of already formatted values.
+    pub fn write_row<S: AsRef<str>>(&mut self, values: &[S]) -> std::io::Result<()> {
+        for (i, v) in values.iter().enumerate() {
+            if i > 0 {
+                self.out.write_all(b",")?;
+            }
+            self.out.write_all(v.as_ref().as_bytes())?;
+        }
+        self.out.write_all(b"\n")?;
         self.out.flush()
     }
 
     /// The file.
     pub fn path(&self) -> &Path {
         &self.path
+    }
+}
+
+/// The metrics CSV.
+pub struct MetricsCsv(CsvLog);
+
+impl MetricsCsv {
+    /// Opens (appends to) the metrics CSV at `path`.
+    pub fn open(path: &Path) -> std::io::Result<Self> {
+        CsvLog::open(path, COLUMNS).map(Self)
+    }
+
+    /// Appends one row.
+    pub fn write(&mut self, row: &Row) -> std::io::Result<()> {
+        self.0.write_row(&row.values())
+    }
+
+    /// The file.
+    pub fn path(&self) -> &Path {
+        self.0.path()
+    }
+}
+
+/// Columns of `segments.csv`.
+pub const SEGMENT_COLUMNS: &[&str] =
+    &["iteration", "worker", "incarnation", "segment", "first_seq", "last_seq", "min_version", "max_version", "fate"];
+
+/// What became of a segment.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum Fate {
+    /// Trained on.
+    Trained,
+    /// Older than the iteration being collected (a restarted worker re-collected it).
+    Stale,
+    /// Produced by a policy older than the lag bound allows.
+    TooOld,
+    /// The worker died before finishing it.
+    Lost,
+}
+
+impl Fate {
+    fn as_str(self) -> &'static str {
+        match self {
+            Fate::Trained => "trained",
+            Fate::Stale => "stale",
+            Fate::TooOld => "too_old",
+            Fate::Lost => "lost",
+        }
+    }
+}
+
+/// One row of `segments.csv`.
+#[derive(Clone, Copy, Debug, Default)]
+#[allow(missing_docs)]
+pub struct SegmentRow {
+    pub iteration: u64,
+    pub worker: usize,
+    pub incarnation: u32,
+    pub segment: u64,
+    pub first_seq: Option<u64>,
+    pub last_seq: Option<u64>,
+    pub versions: Option<(u64, u64)>,
+}
+
+/// The segments CSV.
+pub struct SegmentLog(CsvLog);
+
+impl SegmentLog {
+    /// Opens (appends to) the segment log at `path`.
+    pub fn open(path: &Path) -> std::io::Result<Self> {
+        CsvLog::open(path, SEGMENT_COLUMNS).map(Self)
+    }
+
+    /// Appends one row.
+    pub fn write(&mut self, r: &SegmentRow, fate: Fate) -> std::io::Result<()> {
+        let opt = |v: Option<u64>| v.map(|x| x.to_string()).unwrap_or_default();
+        self.0.write_row(&[
+            r.iteration.to_string(),
+            r.worker.to_string(),
+            r.incarnation.to_string(),
+            r.segment.to_string(),
+            opt(r.first_seq),
+            opt(r.last_seq),
+            opt(r.versions.map(|v| v.0)),
+            opt(r.versions.map(|v| v.1)),
+            fate.as_str().to_string(),
+        ])
+    }
+
+    /// The file.
+    pub fn path(&self) -> &Path {
+        self.0.path()
     }
 }
 

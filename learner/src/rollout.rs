@@ -60,10 +60,11 @@ impl Segment {
 pub enum Pushed {
     /// Appended in order.
     Appended,
-    /// A new incarnation of the worker began; `lost` partial segments of the old one dropped.
+    /// A new incarnation of the worker began; the old one's unfinished segment, if any, was
+    /// dropped.
     Restarted {
-        /// Segments the old incarnation had started and not finished.
-        lost: u64,
+        /// The old incarnation and the index of the segment it had started and not finished.
+        lost: Option<(u32, u64)>,
     },
     /// From an older incarnation than the one in progress, or a re-send of a sample already
     /// held: ignored.
@@ -117,21 +118,19 @@ impl WorkerStream {
         match self.incarnation {
             Some(cur) if incarnation < cur => None,
             Some(cur) if incarnation == cur => Some(Pushed::Appended),
-            _ => {
-                let lost = self.unfinished_segments();
-                let had_one = self.incarnation.is_some();
+            old => {
+                let lost = self.unfinished_segment().zip(old).map(|(s, inc)| (inc, s));
                 self.reset(Some(incarnation));
-                Some(if had_one { Pushed::Restarted { lost } } else { Pushed::Appended })
+                Some(if old.is_some() { Pushed::Restarted { lost } } else { Pushed::Appended })
             }
         }
     }
 
-    /// Segments started (a step sample held) but not complete.
-    fn unfinished_segments(&self) -> u64 {
-        match self.steps.front() {
-            Some(s) if !(self.steps.len() == 1 && s.user_header().step_in_segment == 0 && self.actions.is_empty()) => 1,
-            _ => 0,
-        }
+    /// Index of the segment started (more than its first step sample held) but not complete.
+    fn unfinished_segment(&self) -> Option<u64> {
+        let s = self.steps.front()?.user_header();
+        let only_boundary = self.steps.len() == 1 && s.step_in_segment == 0 && self.actions.is_empty();
+        (!only_boundary).then_some(s.segment)
     }
 
     fn reset(&mut self, incarnation: Option<u32>) {

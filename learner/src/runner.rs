@@ -26,7 +26,7 @@ use shared::ipc::payload::{now_ns, weights_source, ActionHeader, IterationMetric
 use shared::ipc::{event, stream_subscriber, Doorbell, Inbox, Ipc, IpcError, RunServices};
 use shared::rundir::RunDir;
 
-use crate::metrics::{MetricsCsv, Row};
+use crate::metrics::{Fate, MetricsCsv, Row, SegmentLog, SegmentRow, StageSums};
 use crate::ppo::{Ppo, PpoError, UpdateStats};
 use crate::rollout::{Pushed, Segment, WorkerStream};
 
@@ -198,29 +198,61 @@ impl Ports {
     }
 }
 
-/// Counters of what the streams reported.
-#[derive(Default)]
+/// Counters of what the streams reported, and the segment log.
 struct Accounting {
     lost_segments: u64,
     dropped_segments: u64,
-    gaps: u64,
+    log: SegmentLog,
+    /// Iteration being collected (for the log).
+    iteration: u64,
+    /// First write error of the log (reported at the end of the iteration).
+    log_error: Option<std::io::Error>,
 }
 
 impl Accounting {
     fn note(&mut self, worker: usize, p: Pushed) {
         match p {
-            Pushed::Restarted { lost } => {
-                if lost > 0 {
-                    eprintln!("learner: worker {worker} restarted; its unfinished segment is lost");
-                }
-                self.lost_segments += lost;
+            Pushed::Restarted { lost: Some((incarnation, segment)) } => {
+                eprintln!("learner: worker {worker} restarted; segment {segment} of incarnation {incarnation} is lost");
+                self.lost_segments += 1;
+                let row = SegmentRow { iteration: self.iteration, worker, incarnation, segment, ..Default::default() };
+                self.log(&row, Fate::Lost);
             }
             Pushed::Gap { expected, got } => {
                 eprintln!("learner: worker {worker} skipped from seq {expected} to {got}; stream reset");
-                self.gaps += 1;
                 self.lost_segments += 1;
             }
-            Pushed::Appended | Pushed::Stale => {}
+            Pushed::Restarted { lost: None } | Pushed::Appended | Pushed::Stale => {}
+        }
+    }
+
+    fn log(&mut self, row: &SegmentRow, fate: Fate) {
+        if let Err(e) = self.log.write(row, fate) {
+            self.log_error.get_or_insert(e);
+        }
+    }
+
+    fn segment(&mut self, seg: &Segment, fate: Fate) {
+        let row = SegmentRow {
+            iteration: self.iteration,
+            worker: seg.worker,
+            incarnation: seg.steps[0].user_header().incarnation,
+            segment: seg.index,
+            first_seq: Some(seg.steps[0].user_header().seq),
+            last_seq: seg.actions.last().map(|a| a.user_header().seq),
+            versions: Some(seg.versions()),
+        };
+        match fate {
+            Fate::Stale | Fate::TooOld => self.dropped_segments += 1,
+            Fate::Trained | Fate::Lost => {}
+        }
+        self.log(&row, fate);
+    }
+
+    fn check(&mut self) -> Result<(), LearnerError> {
+        match self.log_error.take() {
+            Some(source) => Err(LearnerError::Metrics { path: self.log.path().to_path_buf(), source }),
+            None => Ok(()),
         }
     }
 }
@@ -255,7 +287,8 @@ pub fn run(opts: LearnerOptions, stop: &AtomicBool) -> Result<LearnerSummary, Le
     eprintln!("learner: ready at iteration {} ({:?}, {} workers, segments of {t_len} chunk steps)", ppo.iteration(), opts.mode, workers);
 
     let mut streams: Vec<WorkerStream> = (0..workers).map(|w| WorkerStream::new(w, t_len)).collect();
-    let mut acc = Accounting::default();
+    let segment_log = SegmentLog::open(&opts.run.segments()).map_err(|source| LearnerError::Metrics { path: opts.run.segments(), source })?;
+    let mut acc = Accounting { lost_segments: 0, dropped_segments: 0, log: segment_log, iteration: 0, log_error: None };
     let mut summary = LearnerSummary::default();
     let mut env_steps_total = ppo.env_steps();
     let wall0 = Instant::now();
@@ -266,6 +299,7 @@ pub fn run(opts: LearnerOptions, stop: &AtomicBool) -> Result<LearnerSummary, Le
 
     while ppo.iteration() < cfg.run.iterations && !stopping {
         let iteration = ppo.iteration();
+        acc.iteration = iteration;
         // 1. collect one segment `iteration` per live worker.
         let t_collect = Instant::now();
         let mut got: Vec<Option<Segment>> = (0..workers).map(|_| None).collect();
@@ -278,8 +312,9 @@ pub fn run(opts: LearnerOptions, stop: &AtomicBool) -> Result<LearnerSummary, Le
                 while got[w].is_none() {
                     match st.ready() {
                         Some(idx) if idx < iteration => {
-                            drop(st.take());
-                            acc.dropped_segments += 1;
+                            if let Some(seg) = st.take() {
+                                acc.segment(&seg, Fate::Stale);
+                            }
                         }
                         Some(idx) if idx == iteration => got[w] = st.take(),
                         _ => break,
@@ -309,9 +344,10 @@ pub fn run(opts: LearnerOptions, stop: &AtomicBool) -> Result<LearnerSummary, Le
             let (vmin, _) = seg.versions();
             let worst = iteration.saturating_sub(vmin);
             if worst > lag_bound {
-                acc.dropped_segments += 1;
+                acc.segment(&seg, Fate::TooOld);
                 continue;
             }
+            acc.segment(&seg, Fate::Trained);
             for a in &seg.actions {
                 let lag = iteration.saturating_sub(a.user_header().version);
                 lag_min = lag_min.min(lag);
@@ -326,12 +362,23 @@ pub fn run(opts: LearnerOptions, stop: &AtomicBool) -> Result<LearnerSummary, Le
             continue;
         }
 
-        // Episode statistics and env steps of this data.
+        // Episode statistics, env steps and stage times of this data.
         let mut ep = EpisodeTally::default();
+        let mut stages = StageSums::default();
         for seg in &segments {
             for s in &seg.steps[1..] {
-                let v = step_layout.view(s.payload());
-                ep.add(&v);
+                ep.add(&step_layout.view(s.payload()));
+                let h = s.user_header();
+                stages.sim_s += h.sim_ns as f64 * 1e-9;
+                stages.wait_s += h.wait_ns as f64 * 1e-9;
+                stages.transport_s += h.actions_received_at_ns.saturating_sub(h.actions_sent_at_ns) as f64 * 1e-9;
+                stages.payload_copied_bytes += h.payload_copied_bytes;
+            }
+            for a in &seg.actions {
+                let h = a.user_header();
+                stages.infer_s += h.infer_ns as f64 * 1e-9;
+                stages.transport_s += h.received_at_ns.saturating_sub(h.step_sent_at_ns) as f64 * 1e-9;
+                stages.payload_copied_bytes += h.payload_copied_bytes;
             }
         }
         env_steps_total += ep.env_steps;
@@ -355,6 +402,7 @@ pub fn run(opts: LearnerOptions, stop: &AtomicBool) -> Result<LearnerSummary, Le
         if let Some(e) = pump_err {
             return Err(e.into());
         }
+        acc.check()?;
         let update_s = t_update.elapsed().as_secs_f64();
         summary.segments += segments.len() as u64;
         drop(segments); // release the samples: the workers' memory is free again
@@ -379,6 +427,7 @@ pub fn run(opts: LearnerOptions, stop: &AtomicBool) -> Result<LearnerSummary, Le
             env_steps_per_s: env_steps_iter as f64 / iter_s,
             collect_s,
             update_s,
+            stages,
             episodes: ep.episodes,
             mean_return: ep.mean_return(),
             success_rate: ep.rate(ep.success),

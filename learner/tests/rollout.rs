@@ -89,7 +89,7 @@ fn a_restart_drops_and_counts_the_unfinished_segment_and_ignores_the_old_incarna
     r.exchange(&mut st, 0, 1, 0, 1, 0);
     // Worker 0 dies mid-segment; incarnation 1 starts over at segment 5 (the learner's version).
     let (p, _) = r.exchange(&mut st, 1, 0, 5, 0, 5);
-    assert_eq!(p, Pushed::Restarted { lost: 1 });
+    assert_eq!(p, Pushed::Restarted { lost: Some((0, 0)) });
     // A late answer to the dead incarnation is ignored.
     let (ps, pa) = r.exchange(&mut st, 0, 2, 0, 2, 0);
     assert_eq!((ps, pa), (Pushed::Stale, Pushed::Stale));

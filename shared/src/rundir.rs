@@ -4,6 +4,7 @@
 //! runs/<name>/
 //!   config.toml          the resolved config every process reads
 //!   metrics.csv          one row per learner iteration (appended on --resume)
+//!   segments.csv         one row per rollout segment received (trained, dropped or lost)
 //!   checkpoints/
 //!     iter_000050.safetensors   periodic; `latest` is the highest iteration
 //!     final.safetensors          written when the run stops
@@ -54,6 +55,11 @@ impl RunDir {
     /// `metrics.csv`.
     pub fn metrics(&self) -> PathBuf {
         self.root.join("metrics.csv")
+    }
+
+    /// `segments.csv`: every rollout segment the learner received and what became of it.
+    pub fn segments(&self) -> PathBuf {
+        self.root.join("segments.csv")
     }
 
     /// `checkpoints/`.

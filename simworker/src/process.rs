@@ -182,6 +182,7 @@ pub fn run(opts: WorkerOptions, stop: &AtomicBool) -> Result<WorkerSummary, Work
         let chunk: &[f32] = action_layout.view(actions.payload()).actions;
         pool.install(|| env.step_chunk(chunk, k, gamma));
         let env_steps = write_step(env.buffers(), step_layout.view_mut(sample.payload_mut()), true);
+        let copied = (step_layout.len() * size_of::<f32>()) as u64;
         let sim_ns = t0.elapsed().as_nanos() as u64;
         let actions_sent_at = actions.user_header().sent_at_ns;
         drop(actions);
@@ -205,6 +206,7 @@ pub fn run(opts: WorkerOptions, stop: &AtomicBool) -> Result<WorkerSummary, Work
             actions_received_at_ns: received_at,
             actions_sent_at_ns: actions_sent_at,
             resend: 0,
+            payload_copied_bytes: copied,
             ..header
         };
         summary.chunks += 1;

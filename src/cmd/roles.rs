@@ -66,6 +66,9 @@ pub struct ActorArgs {
     /// The run has no learner (serve).
     #[arg(long)]
     no_learner: bool,
+    /// Act with the mean action instead of sampling.
+    #[arg(long)]
+    mean_action: bool,
 }
 
 /// Runs the actor.
@@ -75,7 +78,14 @@ pub fn actor(args: ActorArgs) -> anyhow::Result<()> {
     // In a serve run the launcher passes the checkpoint; a restarted actor prefers the last
     // one a swap installed (kept in the run directory), so swaps survive actor restarts.
     let checkpoint = args.checkpoint.map(|c| actor::latest_serving_checkpoint(&run).unwrap_or(c));
-    let opts = actor::ActorOptions { run, config, incarnation: args.common.incarnation, checkpoint, no_learner: args.no_learner };
+    let opts = actor::ActorOptions {
+        run,
+        config,
+        incarnation: args.common.incarnation,
+        checkpoint,
+        no_learner: args.no_learner,
+        mean_action: args.mean_action,
+    };
     actor::run(opts, &stop)?;
     Ok(())
 }

@@ -32,6 +32,9 @@ pub struct Args {
     /// Folder that holds the runs.
     #[arg(long, default_value = "runs", value_name = "DIR")]
     pub runs_dir: PathBuf,
+    /// Act with the mean action instead of sampling.
+    #[arg(long)]
+    pub mean_action: bool,
     /// Override one config value (repeatable), e.g. `--set env.success_threshold=0.05`.
     #[arg(long = "set", value_name = "KEY=VALUE")]
     pub set: Vec<String>,
@@ -59,7 +62,11 @@ pub fn run(args: Args) -> anyhow::Result<()> {
     run.create().with_context(|| format!("cannot create {}", run.root().display()))?;
     cfg.save(&run.config())?;
     let ckpt = std::path::absolute(&args.checkpoint)?;
-    let mut launched = Launched::start(&run, &cfg, Topology { learner: None, actor: vec!["--checkpoint".into(), ckpt.into_os_string()] })?;
+    let mut actor_args = vec!["--checkpoint".into(), ckpt.into_os_string()];
+    if args.mean_action {
+        actor_args.push("--mean-action".into());
+    }
+    let mut launched = Launched::start(&run, &cfg, Topology { learner: None, actor: actor_args })?;
     eprintln!(
         "liftrl: serving {} in {} ({} workers × {} envs); push another policy with `liftrl swap --run {} <checkpoint>`",
         args.checkpoint.display(),

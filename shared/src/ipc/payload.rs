@@ -123,6 +123,9 @@ pub struct StepHeader {
     pub resend: u32,
     /// Padding.
     pub _pad: u32,
+    /// Payload bytes the worker copied into this sample from memory of its own (0 when the
+    /// envs write their outputs straight into the loaned sample).
+    pub payload_copied_bytes: u64,
 }
 
 /// Slice layout of a step batch with E envs (struct of arrays, each field E × width floats).
@@ -269,6 +272,9 @@ pub struct ActionHeader {
     pub sent_at_ns: u64,
     /// `sent_at_ns` of the step sample this answers (for the worker's transport timing).
     pub step_sent_at_ns: u64,
+    /// Payload bytes the actor copied into this sample from memory of its own (0: the model
+    /// writes its outputs straight into the loaned sample).
+    pub payload_copied_bytes: u64,
 }
 
 /// Slice layout of an action batch: E envs, chunk length k.

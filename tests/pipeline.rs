@@ -1,0 +1,216 @@
+//! The multi-process pipeline with real processes: `liftrl train` (learner + actor +
+//! simworkers over iceoryx2), its failure handling, stopping and resuming, isolation between
+//! runs, and back-pressure. Every test runs in its own temp dir under a deadline.
+
+mod util;
+
+use std::collections::HashMap;
+use std::path::Path;
+use std::time::Duration;
+
+use util::*;
+
+const LONG: Duration = Duration::from_secs(240);
+
+fn args(v: &[String]) -> Vec<&str> {
+    v.iter().map(|s| s.as_str()).collect()
+}
+
+/// segments.csv of a run.
+fn segments(run: &Path) -> Vec<HashMap<String, String>> {
+    read_csv(&run.join("segments.csv"))
+}
+
+/// Every trained segment of each worker incarnation arrives once, in order, with contiguous
+/// step sequence numbers.
+fn assert_segments_once_in_order(run: &Path) {
+    let rows = segments(run);
+    assert!(!rows.is_empty(), "no segments logged");
+    let mut last: HashMap<(String, String), (u64, u64)> = HashMap::new();
+    let mut seen = std::collections::HashSet::new();
+    for r in rows.iter().filter(|r| r["fate"] == "trained") {
+        let key = (r["worker"].clone(), r["incarnation"].clone());
+        let seg: u64 = r["segment"].parse().unwrap();
+        let first: u64 = r["first_seq"].parse().unwrap();
+        let last_seq: u64 = r["last_seq"].parse().unwrap();
+        assert!(seen.insert((key.clone(), seg)), "segment {seg} of {key:?} trained twice");
+        if let Some(&(prev_seg, prev_last)) = last.get(&key) {
+            assert_eq!(seg, prev_seg + 1, "segments of {key:?} out of order or missing: {prev_seg} then {seg}");
+            assert_eq!(first, prev_last + 1, "steps of {key:?} not contiguous: {prev_last} then {first}");
+        }
+        last.insert(key, (seg, last_seq));
+    }
+}
+
+#[test]
+fn train_runs_end_to_end_and_every_segment_arrives_once_in_order() {
+    let dir = TempDir::new("e2e");
+    let a = small_train_args(dir.path(), "run", "12");
+    let out = run(&args(&a), LONG);
+    let stderr = String::from_utf8_lossy(&out.stderr);
+    assert!(out.status.success(), "train failed: {stderr}");
+    let run_dir = dir.path().join("run");
+    let metrics = read_csv(&run_dir.join("metrics.csv"));
+    assert_eq!(column::<u64>(&metrics, "iteration"), (1..=12).collect::<Vec<_>>());
+    // Two workers, 12 iterations: 24 segments trained, none lost or dropped.
+    let rows = segments(&run_dir);
+    assert_eq!(rows.iter().filter(|r| r["fate"] == "trained").count(), 24, "{rows:?}");
+    assert!(rows.iter().all(|r| r["fate"] == "trained"));
+    assert_segments_once_in_order(&run_dir);
+    // The policy lag is measured and bounded (default bound 1).
+    let lag_max: Vec<f64> = column(&metrics, "lag/max");
+    assert!(lag_max.iter().all(|&l| l <= 1.0), "{lag_max:?}");
+    // 2 workers × 4 envs × 8 control steps per iteration.
+    let steps: Vec<u64> = column(&metrics, "env_steps");
+    assert_eq!(*steps.last().unwrap(), 12 * 2 * 4 * 8);
+    assert!(run_dir.join("checkpoints/final.safetensors").exists());
+}
+
+#[test]
+fn sync_mode_trains_strictly_on_policy() {
+    let dir = TempDir::new("sync");
+    let mut a = small_train_args(dir.path(), "run", "6");
+    a.push("--sync".into());
+    let out = run(&args(&a), LONG);
+    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    let metrics = read_csv(&dir.path().join("run/metrics.csv"));
+    let lag_max: Vec<f64> = column(&metrics, "lag/max");
+    assert_eq!(lag_max, vec![0.0; 6]);
+}
+
+#[test]
+fn ctrl_c_writes_a_final_checkpoint_and_resume_continues_from_it() {
+    let dir = TempDir::new("resume");
+    let a = small_train_args(dir.path(), "run", "100000");
+    let mut p = Proc::start(dir.path(), "train", &args(&a));
+    let run_dir = dir.path().join("run");
+    wait_for(LONG, || (iterations(&run_dir) >= 3).then_some(())).expect("3 iterations");
+    signal(p.pid(), SIGINT);
+    let status = p.wait(Duration::from_secs(60)).expect("train stops after Ctrl-C");
+    assert!(status.success(), "{}", p.log());
+    assert!(p.log().contains("--resume"), "the stop message says how to resume: {}", p.log());
+    let final_ckpt = run_dir.join("checkpoints/final.safetensors");
+    assert!(final_ckpt.exists());
+    let done = iterations(&run_dir) as u64;
+    assert!(done >= 3);
+
+    let target = (done + 2).to_string();
+    let out = run(
+        &["train", "--resume", run_dir.to_str().unwrap(), "--iterations", &target, "--quiet"],
+        LONG,
+    );
+    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    let metrics = read_csv(&run_dir.join("metrics.csv"));
+    let its: Vec<u64> = column(&metrics, "iteration");
+    assert_eq!(its, (1..=done + 2).collect::<Vec<_>>(), "the resumed run continues the iteration count");
+    let steps: Vec<u64> = column(&metrics, "env_steps");
+    assert!(steps.windows(2).all(|w| w[1] > w[0]), "env steps continue: {steps:?}");
+}
+
+#[test]
+fn a_killed_simworker_is_restarted_and_its_lost_segment_is_counted() {
+    let dir = TempDir::new("kill-worker");
+    let a = small_train_args(dir.path(), "run", "40");
+    let mut p = Proc::start(dir.path(), "train", &args(&a));
+    let run_dir = dir.path().join("run");
+    wait_for(LONG, || (iterations(&run_dir) >= 3).then_some(())).expect("3 iterations");
+    let (pid, inc) = processes(&run_dir)["worker-0"];
+    assert_eq!(inc, 0);
+    signal(pid, SIGKILL);
+    wait_for(Duration::from_secs(60), || (processes(&run_dir).get("worker-0")?.1 == 1).then_some(())).expect("worker-0 restarted");
+    let status = p.wait(LONG).expect("the run finishes");
+    assert!(status.success(), "{}", p.log());
+    assert!(p.log().contains("worker-0 process died"), "{}", p.log());
+    let metrics = read_csv(&run_dir.join("metrics.csv"));
+    assert_eq!(column::<u64>(&metrics, "iteration").last(), Some(&40));
+    let rows = segments(&run_dir);
+    let lost = rows.iter().filter(|r| r["fate"] == "lost").count();
+    let lost_metric: u64 = *column::<u64>(&metrics, "data/lost_segments").last().unwrap();
+    assert!(lost >= 1 && lost as u64 == lost_metric, "lost segments logged {lost}, counted {lost_metric}");
+    assert!(rows.iter().any(|r| r["worker"] == "0" && r["incarnation"] == "1" && r["fate"] == "trained"), "the new worker's data is trained on");
+    assert_segments_once_in_order(&run_dir);
+}
+
+#[test]
+fn a_killed_actor_is_restarted_with_the_latest_weights() {
+    let dir = TempDir::new("kill-actor");
+    let a = small_train_args(dir.path(), "run", "30");
+    let mut p = Proc::start(dir.path(), "train", &args(&a));
+    let run_dir = dir.path().join("run");
+    wait_for(LONG, || (iterations(&run_dir) >= 4).then_some(())).expect("4 iterations");
+    let (pid, _) = processes(&run_dir)["actor"];
+    let version_at_kill = iterations(&run_dir) as u64;
+    signal(pid, SIGKILL);
+    let status = p.wait(LONG).expect("the run finishes");
+    assert!(status.success(), "{}", p.log());
+    let log = std::fs::read_to_string(run_dir.join("logs/actor.log")).unwrap();
+    let restarted = log.lines().find(|l| l.contains("ready (incarnation 1")).expect("the actor restarted");
+    let version: u64 = restarted.rsplit(' ').next().unwrap().trim_end_matches(')').parse().unwrap();
+    assert!(version >= version_at_kill, "restarted with policy version {version}, the learner was at {version_at_kill}: {restarted}");
+    assert_eq!(column::<u64>(&read_csv(&run_dir.join("metrics.csv")), "iteration").last(), Some(&30));
+}
+
+#[test]
+fn two_runs_at_the_same_time_do_not_see_each_other() {
+    let dir = TempDir::new("two-runs");
+    let a = small_train_args(dir.path(), "a", "8");
+    let mut b = small_train_args(dir.path(), "b", "8");
+    // Different batch sizes: a sample crossing runs would be refused loudly by the actor.
+    let i = b.iter().position(|s| s == "--envs").unwrap();
+    b[i + 1] = "6".into();
+    let mut pa = Proc::start(dir.path(), "a", &args(&a));
+    let mut pb = Proc::start(dir.path(), "b", &args(&b));
+    for (p, name, envs) in [(&mut pa, "a", 4u64), (&mut pb, "b", 6)] {
+        let status = p.wait(LONG).expect("run finishes");
+        assert!(status.success(), "{name}: {}", p.log());
+        let run_dir = dir.path().join(name);
+        let actor_log = std::fs::read_to_string(run_dir.join("logs/actor.log")).unwrap();
+        assert!(!actor_log.contains("ignoring"), "{name}'s actor saw foreign data: {actor_log}");
+        let metrics = read_csv(&run_dir.join("metrics.csv"));
+        assert_eq!(*column::<u64>(&metrics, "env_steps").last().unwrap(), 8 * 2 * envs * 8);
+        assert_segments_once_in_order(&run_dir);
+    }
+}
+
+#[test]
+fn a_learner_that_stops_consuming_makes_the_workers_wait() {
+    let dir = TempDir::new("backpressure");
+    let a = small_train_args(dir.path(), "run", "100000");
+    let mut p = Proc::start(dir.path(), "train", &args(&a));
+    let run_dir = dir.path().join("run");
+    wait_for(LONG, || (iterations(&run_dir) >= 2).then_some(())).expect("2 iterations");
+    let learner = processes(&run_dir)["learner"].0;
+    let worker = processes(&run_dir)["worker-0"].0;
+    signal(learner, SIGSTOP);
+    // The workers fill the learner's queues, then wait: their CPU time stops growing.
+    std::thread::sleep(Duration::from_secs(3));
+    let cpu1 = cpu_ticks(worker);
+    let rss1 = rss_kb(worker);
+    std::thread::sleep(Duration::from_secs(3));
+    let cpu2 = cpu_ticks(worker);
+    let rss2 = rss_kb(worker);
+    signal(learner, SIGCONT);
+    // Waiting is sleeping (back-off), not stepping: at most a few ticks in 3 s (100 ticks/s).
+    assert!(cpu2 - cpu1 < 60, "worker kept running while the learner was stopped: {cpu1} → {cpu2} ticks");
+    assert!(rss2 <= rss1 + 1024, "worker memory grew while waiting: {rss1} → {rss2} kB");
+    // And the run goes on once the learner consumes again.
+    let resumed_at = iterations(&run_dir);
+    wait_for(LONG, || (iterations(&run_dir) >= resumed_at + 2).then_some(())).expect("the run resumes");
+    signal(p.pid(), SIGINT);
+    assert!(p.wait(Duration::from_secs(60)).expect("stops").success(), "{}", p.log());
+    assert_segments_once_in_order(&run_dir);
+}
+
+/// utime + stime of a process, in clock ticks.
+fn cpu_ticks(pid: u32) -> u64 {
+    let stat = std::fs::read_to_string(format!("/proc/{pid}/stat")).unwrap();
+    let after = &stat[stat.rfind(')').unwrap() + 2..];
+    let f: Vec<&str> = after.split(' ').collect();
+    f[11].parse::<u64>().unwrap() + f[12].parse::<u64>().unwrap()
+}
+
+/// Resident set size of a process, kB.
+fn rss_kb(pid: u32) -> u64 {
+    let status = std::fs::read_to_string(format!("/proc/{pid}/status")).unwrap();
+    status.lines().find(|l| l.starts_with("VmRSS:")).and_then(|l| l.split_whitespace().nth(1)).unwrap().parse().unwrap()
+}

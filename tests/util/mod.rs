@@ -1,0 +1,200 @@
+//! Helpers for the integration tests: the real binary, a temp dir per test, processes that are
+//! killed when the test ends (so a failing test leaves nothing running), waiting with a
+//! deadline (so a hang fails instead of stalling CI), and readers for a run's files.
+
+#![allow(dead_code)]
+
+use std::collections::HashMap;
+use std::path::{Path, PathBuf};
+use std::process::{Child, Command, ExitStatus, Output, Stdio};
+use std::time::{Duration, Instant};
+
+/// The `liftrl` binary under test.
+pub fn liftrl() -> Command {
+    let mut c = Command::new(env!("CARGO_BIN_EXE_liftrl"));
+    c.env("IOX2_LOG_LEVEL", "Error");
+    c
+}
+
+/// Runs `liftrl args…` to completion with a deadline; returns its output.
+pub fn run(args: &[&str], timeout: Duration) -> Output {
+    let child = liftrl().args(args).stdout(Stdio::piped()).stderr(Stdio::piped()).spawn().expect("start liftrl");
+    let pid = child.id();
+    let (tx, rx) = std::sync::mpsc::channel();
+    std::thread::spawn(move || {
+        let _ = tx.send(child.wait_with_output());
+    });
+    match rx.recv_timeout(timeout) {
+        Ok(out) => out.expect("wait for liftrl"),
+        Err(_) => {
+            signal(pid, SIGKILL);
+            panic!("liftrl {args:?} did not finish within {timeout:?}");
+        }
+    }
+}
+
+/// Sends `sig` to `pid`.
+pub fn signal(pid: u32, sig: i32) {
+    // SAFETY: kill(2) has no memory effects on this process.
+    unsafe {
+        libc::kill(pid as libc::pid_t, sig);
+    }
+}
+
+pub use libc::{SIGCONT, SIGINT, SIGKILL, SIGSTOP, SIGTERM};
+
+/// A temporary folder, removed when dropped.
+pub struct TempDir(PathBuf);
+
+impl TempDir {
+    /// A new empty folder named after the test.
+    pub fn new(tag: &str) -> Self {
+        let base = std::env::temp_dir().join("liftrl-tests");
+        std::fs::create_dir_all(&base).unwrap();
+        let stamp = std::time::SystemTime::now().duration_since(std::time::UNIX_EPOCH).unwrap().as_nanos();
+        let dir = base.join(format!("{tag}-{}-{stamp}", std::process::id()));
+        std::fs::create_dir_all(&dir).unwrap();
+        Self(dir)
+    }
+
+    /// The folder.
+    pub fn path(&self) -> &Path {
+        &self.0
+    }
+}
+
+impl Drop for TempDir {
+    fn drop(&mut self) {
+        if std::env::var_os("LIFTRL_KEEP_TEST_DIRS").is_none() {
+            let _ = std::fs::remove_dir_all(&self.0);
+        }
+    }
+}
+
+/// A background `liftrl` process, killed (with its children, which die with it) when dropped.
+pub struct Proc {
+    child: Option<Child>,
+    pub stderr_path: PathBuf,
+}
+
+impl Proc {
+    /// Starts `liftrl args…`, stderr and stdout to `<dir>/<tag>.log`.
+    pub fn start(dir: &Path, tag: &str, args: &[&str]) -> Self {
+        let log = dir.join(format!("{tag}.log"));
+        let f = std::fs::File::create(&log).unwrap();
+        let child = liftrl().args(args).stdin(Stdio::null()).stdout(f.try_clone().unwrap()).stderr(f).spawn().expect("start liftrl");
+        Self { child: Some(child), stderr_path: log }
+    }
+
+    /// Its pid.
+    pub fn pid(&self) -> u32 {
+        self.child.as_ref().unwrap().id()
+    }
+
+    /// Waits for it to exit, up to `timeout`.
+    pub fn wait(&mut self, timeout: Duration) -> Option<ExitStatus> {
+        let t0 = Instant::now();
+        let child = self.child.as_mut().unwrap();
+        loop {
+            if let Some(s) = child.try_wait().unwrap() {
+                return Some(s);
+            }
+            if t0.elapsed() > timeout {
+                return None;
+            }
+            std::thread::sleep(Duration::from_millis(50));
+        }
+    }
+
+    /// Its output so far.
+    pub fn log(&self) -> String {
+        std::fs::read_to_string(&self.stderr_path).unwrap_or_default()
+    }
+}
+
+impl Drop for Proc {
+    fn drop(&mut self) {
+        if let Some(mut c) = self.child.take() {
+            if c.try_wait().ok().flatten().is_none() {
+                signal(c.id(), SIGTERM);
+                let t0 = Instant::now();
+                while c.try_wait().ok().flatten().is_none() && t0.elapsed() < Duration::from_secs(20) {
+                    std::thread::sleep(Duration::from_millis(50));
+                }
+                let _ = c.kill();
+                let _ = c.wait();
+            }
+        }
+    }
+}
+
+/// Polls `f` every 50 ms until it returns `Some` or `timeout` passes.
+pub fn wait_for<T>(timeout: Duration, mut f: impl FnMut() -> Option<T>) -> Option<T> {
+    let t0 = Instant::now();
+    loop {
+        if let Some(v) = f() {
+            return Some(v);
+        }
+        if t0.elapsed() > timeout {
+            return None;
+        }
+        std::thread::sleep(Duration::from_millis(50));
+    }
+}
+
+/// A CSV file as rows of column → value.
+pub fn read_csv(path: &Path) -> Vec<HashMap<String, String>> {
+    let text = std::fs::read_to_string(path).unwrap_or_default();
+    let mut lines = text.lines();
+    let Some(header) = lines.next() else { return Vec::new() };
+    let cols: Vec<&str> = header.split(',').collect();
+    lines
+        .filter(|l| !l.is_empty())
+        .map(|l| cols.iter().zip(l.split(',')).map(|(c, v)| (c.to_string(), v.to_string())).collect())
+        .collect()
+}
+
+/// Column `col` of every row, parsed.
+pub fn column<T: std::str::FromStr>(rows: &[HashMap<String, String>], col: &str) -> Vec<T> {
+    rows.iter().filter_map(|r| r.get(col)?.parse().ok()).collect()
+}
+
+/// `processes.json` of a run: role → (pid, incarnation).
+pub fn processes(run: &Path) -> HashMap<String, (u32, u32)> {
+    let text = std::fs::read_to_string(run.join("processes.json")).unwrap_or_default();
+    let v: serde_json::Value = serde_json::from_str(&text).unwrap_or(serde_json::Value::Null);
+    v.as_object()
+        .map(|m| {
+            m.iter()
+                .filter_map(|(k, v)| Some((k.clone(), (v["pid"].as_u64()? as u32, v["incarnation"].as_u64()? as u32))))
+                .collect()
+        })
+        .unwrap_or_default()
+}
+
+/// Iterations finished so far (rows of the metrics CSV).
+pub fn iterations(run: &Path) -> usize {
+    read_csv(&run.join("metrics.csv")).len()
+}
+
+/// Arguments of a small, fast training run in `runs/<name>` under `dir`.
+pub fn small_train_args<'a>(dir: &'a Path, name: &'a str, iterations: &'a str) -> Vec<String> {
+    vec![
+        "train".into(),
+        "--runs-dir".into(),
+        dir.display().to_string(),
+        "--name".into(),
+        name.into(),
+        "--iterations".into(),
+        iterations.into(),
+        "--workers".into(),
+        "2".into(),
+        "--envs".into(),
+        "4".into(),
+        "--set".into(),
+        "ppo.steps_per_env=8".into(),
+        "--set".into(),
+        "run.checkpoint_every=1000".into(),
+        "--quiet".into(),
+    ]
+}
