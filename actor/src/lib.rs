@@ -172,6 +172,9 @@ pub fn run(opts: ActorOptions, stop: &AtomicBool) -> Result<ActorSummary, ActorE
         if ev.has(event::STOP) {
             break;
         }
+        // A late subscriber of the status (a `liftrl swap`) gets the latest one from history
+        // once the publisher sees it.
+        status_pub.update_connections().map_err(|e| IpcError::new("connect", "actor_status", e))?;
         if ev.has(event::WORKER_READY) {
             // A (re)started worker: connect to its publisher, then tell it we listen.
             steps_sub.update_connections().map_err(|e| IpcError::new("connect", "steps", e))?;

@@ -138,6 +138,9 @@ impl Ports {
     /// Returns true if a STOP arrived.
     fn pump(&self, streams: &mut [WorkerStream], wait: Duration, acc: &mut Accounting) -> Result<bool, IpcError> {
         let ev = if wait.is_zero() { self.inbox.poll()? } else { self.inbox.wait(wait)? };
+        // Late subscribers of the latest-only services get the newest sample from history.
+        self.weights.update_connections().map_err(|e| IpcError::new("connect", "weights", e))?;
+        self.metrics.update_connections().map_err(|e| IpcError::new("connect", "metrics", e))?;
         if ev.has(event::WORKER_READY) {
             // A (re)started worker: connect to its publisher and tell it we listen.
             self.steps.update_connections().map_err(|e| IpcError::new("connect", "steps", e))?;

@@ -2,7 +2,7 @@
 //! killed when the test ends (so a failing test leaves nothing running), waiting with a
 //! deadline (so a hang fails instead of stalling CI), and readers for a run's files.
 
-#![allow(dead_code)]
+#![allow(dead_code, unused_imports)]
 
 use std::collections::HashMap;
 use std::path::{Path, PathBuf};
