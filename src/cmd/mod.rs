@@ -1,7 +1,10 @@
 //! The subcommands, one file each.
 
+mod bench_pipeline;
 mod bench_policy;
 mod bench_sim;
+mod record;
+mod render;
 mod roles;
 mod serve;
 mod swap;
@@ -32,6 +35,10 @@ enum Command {
     /// Measure throughput: the simulator, the policy, or the whole pipeline.
     #[command(subcommand)]
     Bench(Bench),
+    /// Record episodes of a policy as MCAP for Foxglove (scene, transforms, per-step data).
+    Record(record::Args),
+    /// Render one episode of a policy as a PNG filmstrip (side and top views).
+    Render(render::Args),
     /// Role process (started by `train`/`serve`): step one worker's envs.
     Simworker(roles::SimworkerArgs),
     /// Role process (started by `train`/`serve`): chunked inference for every worker.
@@ -46,6 +53,8 @@ enum Bench {
     Sim(bench_sim::Args),
     /// Time transformer inference (chunks/s) and a PPO training step (samples/s).
     Policy(bench_policy::Args),
+    /// Env-steps/s of the whole multi-process pipeline vs the same work in one process.
+    Pipeline(bench_pipeline::Args),
 }
 
 /// Dispatches a parsed command line.
@@ -56,6 +65,9 @@ pub fn run(cli: Cli) -> anyhow::Result<()> {
         Command::Swap(a) => swap::run(a),
         Command::Bench(Bench::Sim(a)) => bench_sim::run(a),
         Command::Bench(Bench::Policy(a)) => bench_policy::run(a),
+        Command::Bench(Bench::Pipeline(a)) => bench_pipeline::run(a),
+        Command::Record(a) => record::run(a),
+        Command::Render(a) => render::run(a),
         Command::Simworker(a) => roles::simworker(a),
         Command::Actor(a) => roles::actor(a),
         Command::Learner(a) => roles::learner(a),
