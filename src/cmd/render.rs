@@ -1,0 +1,53 @@
+//! `liftrl render`: one episode as a PNG filmstrip.
+
+use std::path::PathBuf;
+
+use crate::viz::{self, filmstrip, ActionChoice, PolicySpec};
+
+/// What `liftrl render --help` explains after the options.
+const HELP: &str = "\
+A row of 8 frames: evenly spaced control steps, plus the grasp (the first step closing the
+gripper with the TCP within 2 cm of the cube) and the lift (the first step earning the lift
+term after the cube rested) when they happen. Each frame has a side view (x-z) and a top view
+(x-y) of the links, fingers, cube, goal (green circle: the success radius) and TCP (black dot),
+captioned with its step and reward. The title gives the policy, the seed, the return and how
+the episode ended.
+
+Example: liftrl render --policy expert --seed 7 --out filmstrip.png";
+
+/// Render one episode as a PNG filmstrip; see [`HELP`].
+#[derive(clap::Args, Debug)]
+#[command(after_long_help = HELP)]
+pub struct Args {
+    /// `random` (uniform actions), `expert` (the scripted grasp) or a checkpoint
+    /// `.safetensors` file.
+    #[arg(long, value_parser = PolicySpec::parse)]
+    policy: PolicySpec,
+    /// Seed of the env (cube spawn, goal) and of the policy's random draws.
+    #[arg(long, default_value_t = 0)]
+    seed: u64,
+    /// Output PNG (written atomically; its folder must exist).
+    #[arg(long)]
+    out: PathBuf,
+    /// With a checkpoint: act with the policy's mean instead of sampling.
+    #[arg(long)]
+    mean_action: bool,
+    /// Take the task's parameters from this run config (a run's `config.toml`, its `[env]`
+    /// table); default: the built-in task.
+    #[arg(long)]
+    config: Option<PathBuf>,
+}
+
+/// Runs the command.
+pub fn run(args: Args) -> anyhow::Result<()> {
+    viz::check_output(&args.out)?;
+    let cfg = viz::env_config(args.config.as_deref())?;
+    let choice = ActionChoice::from_flag(&args.policy, args.mean_action)?;
+    let episodes = viz::play(&args.policy, choice, &cfg, args.seed, 1)?;
+    let title = viz::filmstrip_title(&args.policy, choice, args.seed);
+    let bytes = filmstrip::render(&episodes[0], &cfg, &title)?;
+    viz::write_output(&args.out, &bytes)?;
+    let (w, h) = filmstrip::size(episodes[0].frames.len());
+    println!("wrote {} ({w}×{h} px, episode of {} steps, return {:.2})", args.out.display(), episodes[0].frames.len(), episodes[0].end.ep_return);
+    Ok(())
+}
