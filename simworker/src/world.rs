@@ -23,7 +23,8 @@
 //! - **Table.** A fixed box whose top is at z = 0; the world has no floor, a cube pushed off the
 //!   table falls and the env terminates the episode.
 //! - **Cube.** A dynamic box with the configured mass and friction. Grasping is friction only:
-//!   nothing ever attaches the cube to the hand.
+//!   nothing ever attaches the cube to the hand. It may sleep once at rest (`scene.cube_can_sleep`);
+//!   the robot never sleeps (its drive targets change every step).
 //!
 //! Gravity is −z (rapier's default is −y). CCD is off: nothing here moves fast enough to tunnel
 //! through 4 cm of cube or 5 cm of table in 0.01 s.
@@ -227,7 +228,7 @@ impl World {
         let [sx, sy, sz] = cfg.scene.cube_spawn;
         let cube = physics
             .bodies
-            .insert(RigidBodyBuilder::dynamic().translation(Vector::new(sx, sy, sz)).can_sleep(false).build());
+            .insert(RigidBodyBuilder::dynamic().translation(Vector::new(sx, sy, sz)).can_sleep(cfg.scene.cube_can_sleep).build());
         physics.colliders.insert_with_parent(
             ColliderBuilder::cuboid(h, h, h).mass(cfg.scene.cube_mass).friction(cfg.scene.cube_friction).build(),
             cube,

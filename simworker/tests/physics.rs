@@ -53,10 +53,11 @@ fn zero_action_holds_the_default_pose_for_five_seconds() {
 }
 
 /// A cube dropped (tilted, from 13 cm) onto the table comes to rest on a face, then moves less
-/// than 1 mm over 5 s.
+/// than 1 mm over 5 s. Sleeping is off here, so the contacts themselves must hold it still.
 #[test]
 fn dropped_cube_comes_to_rest_and_stays() {
-    let cfg = EnvConfig { episode_length_s: 20.0, ..EnvConfig::default() };
+    let mut cfg = EnvConfig { episode_length_s: 20.0, ..EnvConfig::default() };
+    cfg.scene.cube_can_sleep = false;
     let weights = RewardWeights::at_step(&cfg.reward, 0);
     let half = cfg.scene.cube_size / 2.0;
     let mut env = env_with(cfg, 2);

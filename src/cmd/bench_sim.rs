@@ -23,16 +23,8 @@ use simworker::env::StageTimes;
 use simworker::expert::Expert;
 
 /// Step batched lift envs with a random or scripted policy and report env-steps/s.
-///
-/// Env-steps are control steps (0.02 s of simulated time = 2 physics steps) summed over all
-/// envs. `us_per_env_step` is the core time one control step of one env costs
-/// (`threads / env_steps_per_s`), comparable across thread counts. Progress goes to stderr,
-/// the report to stdout.
-///
-/// Examples:
-///   liftrl bench sim --envs 64 --threads 1 --seconds 10 --json
-///   liftrl bench sim --policy expert --envs 64 --threads 2 --seconds 20
 #[derive(clap::Args, Debug)]
+#[command(after_help = AFTER_HELP)]
 pub struct Args {
     /// Envs in the batch (each its own rapier world).
     #[arg(long, default_value_t = 64)]
@@ -63,6 +55,17 @@ pub struct Args {
     #[arg(long)]
     json: bool,
 }
+
+/// What the numbers mean, shown after the options.
+const AFTER_HELP: &str = "\
+Env-steps are control steps (0.02 s of simulated time = 2 physics steps) summed over all envs.
+us_per_env_step is the core time one control step of one env costs (threads / env_steps_per_s),
+comparable across thread counts. Progress goes to stderr, the report to stdout. Timings move
+with the machine's load: the report includes the load average.
+
+Examples:
+  liftrl bench sim --envs 64 --threads 1 --seconds 10 --json
+  liftrl bench sim --policy expert --envs 64 --threads 2 --seconds 20";
 
 /// The policy that produces the actions.
 #[derive(clap::ValueEnum, Clone, Copy, Debug, PartialEq, Eq)]
