@@ -1,10 +1,350 @@
-//! (to be written)
+//! `liftrl bench policy`: throughput of the transformer actor-critic on this machine.
+//!
+//! Two measurements, each repeated and reported as the median (with the spread):
+//! - **inference**: [`ActorCritic::act`] on a batch of observations — sample a whole chunk
+//!   autoregressively, its log-probability and V(s) — in chunks/s (one chunk per observation);
+//! - **training**: one PPO minibatch step — teacher-forced forward, Gaussian log π(chunk),
+//!   clipped surrogate, entropy bonus, clipped value loss, backward, gradient clipping, AdamW —
+//!   in samples/s.
+//!
+//! GFLOP/s are the model's counted matmul + attention FLOPs ([`ActorCritic::flops`]) times the
+//! rate, next to the machine's peak (AVX-512: 2 FMA units × 16 f32 lanes × 2 = 64 FLOP/cycle per
+//! core, at the clock `/proc/cpuinfo` reports). Progress goes to stderr, the result to stdout.
 
-/// Arguments.
+use std::time::{Duration, Instant};
+
+use anyhow::Context;
+use rand::{Rng, SeedableRng};
+use shared::nn::loss::{
+    gaussian_entropy, gaussian_log_prob, gaussian_log_prob_backward, ppo_clip_loss, value_loss,
+};
+use shared::nn::{
+    ActMode, ActorCritic, AdamW, AdamWConfig, HeadGradBuf, InferWorkspace, ModelConfig,
+    TrainWorkspace,
+};
+
+/// Time transformer inference (chunks/s) and a PPO training step (samples/s).
+///
+/// Runs on a rayon pool of `--threads` threads; the batch is split between them. Timings are
+/// noisy when other processes use the cores: each figure is the median of `--repeat` runs, the
+/// report includes the load average, and every rate is also given per CPU-second of this
+/// process (what an idle machine would show, roughly).
+///
+/// Example: `liftrl bench policy --preset small --batch 64 --threads 1 --json`
 #[derive(clap::Args, Debug)]
-pub struct Args {}
+pub struct Args {
+    /// Model preset: `small` (d 64, ff 128) or `base` (d 128, ff 256); both 4 heads, 2+2 layers.
+    #[arg(long, default_value = "small", value_parser = ["small", "base"])]
+    preset: String,
+    /// Actions per chunk (k), 1..=16.
+    #[arg(long, default_value_t = 4)]
+    chunk_len: usize,
+    /// Inference batch: observations per `act` call.
+    #[arg(long, default_value_t = 64)]
+    batch: usize,
+    /// Training minibatch (samples per PPO step).
+    #[arg(long, default_value_t = 512)]
+    minibatch: usize,
+    /// Threads of the rayon pool (= shards the batch is split into).
+    #[arg(long, default_value_t = 1)]
+    threads: usize,
+    /// Seconds per timed run.
+    #[arg(long, default_value_t = 1.0)]
+    seconds: f64,
+    /// Timed runs per measurement; the median is reported.
+    #[arg(long, default_value_t = 5)]
+    repeat: usize,
+    /// Only measure inference.
+    #[arg(long, conflicts_with = "train_only")]
+    infer_only: bool,
+    /// Only measure training.
+    #[arg(long)]
+    train_only: bool,
+    /// Print one JSON object instead of a table.
+    #[arg(long)]
+    json: bool,
+}
+
+/// Median and spread of one measurement, per wall-clock second and per CPU second.
+struct Rate {
+    median: f64,
+    min: f64,
+    max: f64,
+    /// Median items per CPU-second of this process (all threads), if measurable.
+    cpu_median: Option<f64>,
+}
+
+fn median(mut v: Vec<f64>) -> (f64, f64, f64) {
+    v.sort_by(f64::total_cmp);
+    (v[v.len() / 2], v[0], v[v.len() - 1])
+}
+
+/// CPU time of every thread of this process, in seconds (`/proc/self/task/*/schedstat`:
+/// nanoseconds on a CPU), where available.
+fn cpu_seconds() -> Option<f64> {
+    let mut ns = 0u64;
+    for task in std::fs::read_dir("/proc/self/task").ok()? {
+        let stat = std::fs::read_to_string(task.ok()?.path().join("schedstat")).ok()?;
+        ns += stat.split_whitespace().next()?.parse::<u64>().ok()?;
+    }
+    Some(ns as f64 * 1e-9)
+}
+
+/// Runs `step` (which handles `units` items) repeatedly for `seconds`, `repeat` times, after a
+/// warm-up; returns the rates of the runs.
+fn measure(
+    what: &str,
+    units: usize,
+    seconds: f64,
+    repeat: usize,
+    mut step: impl FnMut() -> anyhow::Result<()>,
+) -> anyhow::Result<Rate> {
+    let warm = Instant::now();
+    while warm.elapsed() < Duration::from_secs_f64((seconds / 4.0).min(0.5)) {
+        step()?;
+    }
+    let (mut wall, mut cpu) = (Vec::with_capacity(repeat), Vec::with_capacity(repeat));
+    for r in 0..repeat {
+        let (t0, c0, mut n) = (Instant::now(), cpu_seconds(), 0usize);
+        while t0.elapsed().as_secs_f64() < seconds {
+            step()?;
+            n += 1;
+        }
+        let rate = (n * units) as f64 / t0.elapsed().as_secs_f64();
+        let cpu_rate = c0
+            .zip(cpu_seconds())
+            .map(|(a, b)| (n * units) as f64 / (b - a).max(1e-9));
+        eprintln!(
+            "  {what} run {}/{repeat}: {rate:.0}/s wall, {}/s CPU ({n} calls)",
+            r + 1,
+            cpu_rate.map_or("?".into(), |c| format!("{c:.0}"))
+        );
+        wall.push(rate);
+        cpu.extend(cpu_rate);
+    }
+    let (median_w, min, max) = median(wall);
+    let cpu_median = (cpu.len() == repeat).then(|| median(cpu).0);
+    Ok(Rate {
+        median: median_w,
+        min,
+        max,
+        cpu_median,
+    })
+}
+
+/// Core clock in GHz from `/proc/cpuinfo`, when available.
+fn clock_ghz() -> Option<f64> {
+    let info = std::fs::read_to_string("/proc/cpuinfo").ok()?;
+    let mhz = info
+        .lines()
+        .find(|l| l.starts_with("cpu MHz"))?
+        .split(':')
+        .nth(1)?
+        .trim()
+        .parse::<f64>()
+        .ok()?;
+    Some(mhz / 1000.0)
+}
+
+fn load_avg() -> Option<f64> {
+    std::fs::read_to_string("/proc/loadavg")
+        .ok()?
+        .split_whitespace()
+        .next()?
+        .parse()
+        .ok()
+}
 
 /// Runs the command.
-pub fn run(_args: Args) -> anyhow::Result<()> {
-    anyhow::bail!("not implemented yet")
+pub fn run(args: Args) -> anyhow::Result<()> {
+    anyhow::ensure!(
+        args.batch > 0 && args.minibatch > 0,
+        "--batch and --minibatch must be positive"
+    );
+    anyhow::ensure!(args.threads > 0, "--threads must be positive");
+    anyhow::ensure!(
+        args.repeat > 0 && args.seconds > 0.0,
+        "--repeat and --seconds must be positive"
+    );
+    let cfg = ModelConfig::preset(&args.preset, args.chunk_len).context("invalid model options")?;
+    let mut model = ActorCritic::new(cfg, 0)?;
+    let pool = rayon::ThreadPoolBuilder::new()
+        .num_threads(args.threads)
+        .build()
+        .context("building the thread pool")?;
+    let (k, a) = (args.chunk_len, shared::layout::ACT_DIM);
+    let obs_dim = shared::layout::OBS_DIM;
+    let flops = model.flops();
+    let load = load_avg();
+    eprintln!(
+        "bench policy: preset {} (k = {k}, {} params), batch {}, minibatch {}, {} thread(s), load average {}",
+        args.preset,
+        model.num_params(),
+        args.batch,
+        args.minibatch,
+        args.threads,
+        load.map_or("unknown".into(), |l| format!("{l:.2}"))
+    );
+
+    let mut rng = rand::rngs::StdRng::seed_from_u64(1);
+    // Synthetic inputs (unit variance): only the shapes matter for timing.
+    let mut uniform = |n: usize, scale: f32| -> Vec<f32> {
+        (0..n)
+            .map(|_| scale * rng.random_range(-1.7f32..1.7))
+            .collect()
+    };
+    // Observations of the right scale for a normaliser that has seen them.
+    let warm_obs = uniform(1024 * obs_dim, 1.0);
+    model.obs_norm_mut().update(&warm_obs);
+
+    let infer = if args.train_only {
+        None
+    } else {
+        let b = args.batch;
+        let obs = uniform(b * obs_dim, 1.0);
+        let mut ws = InferWorkspace::with_threads(&model, b, args.threads);
+        let (mut act, mut logp, mut value) = (vec![0.0; b * k * a], vec![0.0; b], vec![0.0; b]);
+        let mut sample_rng = rand::rngs::StdRng::seed_from_u64(2);
+        eprintln!("inference (sample + log π + V), batch {b}:");
+        let rate = pool.install(|| {
+            measure("inference", b, args.seconds, args.repeat, || {
+                model.act(
+                    &mut ws,
+                    &obs,
+                    ActMode::Sample(&mut sample_rng),
+                    &mut act,
+                    &mut logp,
+                    &mut value,
+                )?;
+                Ok(())
+            })
+        })?;
+        Some(rate)
+    };
+
+    let train = if args.infer_only {
+        None
+    } else {
+        let b = args.minibatch;
+        let obs = uniform(b * obs_dim, 1.0);
+        let adv = uniform(b, 1.0);
+        let returns = uniform(b, 1.0);
+        // Old log-probabilities and values from the model itself, as in a rollout.
+        let (mut actions, mut logp_old, mut v_old) =
+            (vec![0.0; b * k * a], vec![0.0; b], vec![0.0; b]);
+        let mut iws = InferWorkspace::with_threads(&model, b, args.threads);
+        let mut sample_rng = rand::rngs::StdRng::seed_from_u64(3);
+        pool.install(|| {
+            model.act(
+                &mut iws,
+                &obs,
+                ActMode::Sample(&mut sample_rng),
+                &mut actions,
+                &mut logp_old,
+                &mut v_old,
+            )
+        })?;
+        let mut ws = TrainWorkspace::with_threads(&model, b, args.threads);
+        let mut opt = AdamW::new(model.layout(), AdamWConfig::default());
+        let mut d = HeadGradBuf::new(model.config(), b);
+        let (mut logp, mut d_logp) = (vec![0.0; b], vec![0.0; b]);
+        let mut grads = vec![0.0; model.num_params()];
+        eprintln!("training (PPO minibatch step), minibatch {b}:");
+        let rate = pool.install(|| {
+            measure("training", b, args.seconds, args.repeat, || {
+                d.zero();
+                d_logp.fill(0.0);
+                grads.fill(0.0);
+                let h = model.forward_train(&mut ws, &obs, &actions, false)?;
+                gaussian_log_prob(h.mu, h.log_std, &actions, &mut logp);
+                ppo_clip_loss(&logp, &logp_old, &adv, 0.2, 1.0, &mut d_logp);
+                gaussian_log_prob_backward(
+                    h.mu,
+                    h.log_std,
+                    &actions,
+                    &d_logp,
+                    &mut d.mu,
+                    &mut d.log_std,
+                );
+                gaussian_entropy(h.log_std, b, -0.006, &mut d.log_std);
+                value_loss(h.value, &returns, Some((&v_old, 0.2)), 1.0, &mut d.value);
+                model.backward(&mut ws, &d.without_q(), &mut grads)?;
+                opt.step(model.params_mut(), &mut grads)?;
+                Ok(())
+            })
+        })?;
+        Some(rate)
+    };
+
+    let peak = clock_ghz().map(|ghz| ghz * 64.0);
+    let gflops = |rate: &Rate, per: u64| rate.median * per as f64 / 1e9;
+    if args.json {
+        let mut o = serde_json::json!({
+            "preset": args.preset,
+            "chunk_len": k,
+            "params": model.num_params(),
+            "batch": args.batch,
+            "minibatch": args.minibatch,
+            "threads": args.threads,
+            "repeat": args.repeat,
+            "seconds": args.seconds,
+            "load_avg_1m": load,
+            "peak_gflops_per_thread": peak,
+            "flops_per_chunk": flops.infer_per_chunk,
+            "flops_per_train_sample": flops.train_step_per_sample,
+        });
+        if let Some(r) = &infer {
+            o["infer_chunks_per_s"] = r.median.into();
+            o["infer_chunks_per_cpu_s"] = r.cpu_median.into();
+            o["infer_chunks_per_s_min"] = r.min.into();
+            o["infer_chunks_per_s_max"] = r.max.into();
+            o["infer_gflops"] = gflops(r, flops.infer_per_chunk).into();
+        }
+        if let Some(r) = &train {
+            o["train_samples_per_s"] = r.median.into();
+            o["train_samples_per_cpu_s"] = r.cpu_median.into();
+            o["train_samples_per_s_min"] = r.min.into();
+            o["train_samples_per_s_max"] = r.max.into();
+            o["train_gflops"] = gflops(r, flops.train_step_per_sample).into();
+        }
+        println!("{o}");
+    } else {
+        let peak_all = peak.map(|p| p * args.threads as f64);
+        let pct = |g: f64| {
+            peak_all.map_or(String::new(), |p| {
+                format!(" ({:.0}% of {p:.0} GFLOP/s peak)", 100.0 * g / p)
+            })
+        };
+        println!(
+            "preset {} k={k} ({} params), {} thread(s)",
+            args.preset,
+            model.num_params(),
+            args.threads
+        );
+        if let Some(r) = &infer {
+            let g = gflops(r, flops.infer_per_chunk);
+            println!(
+                "inference  batch {:>5}: {:>9.0} chunks/s  [{:.0} – {:.0}]  {g:.1} GFLOP/s{}; {} chunks per CPU-second",
+                args.batch,
+                r.median,
+                r.min,
+                r.max,
+                pct(g),
+                r.cpu_median.map_or("?".into(), |c| format!("{c:.0}"))
+            );
+        }
+        if let Some(r) = &train {
+            let g = gflops(r, flops.train_step_per_sample);
+            println!(
+                "training   batch {:>5}: {:>9.0} samples/s [{:.0} – {:.0}]  {g:.1} GFLOP/s{}; {} samples per CPU-second",
+                args.minibatch,
+                r.median,
+                r.min,
+                r.max,
+                pct(g),
+                r.cpu_median.map_or("?".into(), |c| format!("{c:.0}"))
+            );
+        }
+    }
+    Ok(())
 }

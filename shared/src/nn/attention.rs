@@ -1,38 +1,47 @@
-//! Multi-head scaled dot-product attention: self (full or causal) and cross, for the
-//! teacher-forced training pass and for the one-query-per-step KV-cache decode.
+//! Multi-head scaled dot-product attention — self (full or causal) and cross — for the
+//! teacher-forced training pass and the one-query-per-step KV-cache decode.
 //!
-//! Sequences here are tiny (5 encoder tokens, at most k + 1 = 17 decoder tokens), so the
-//! kernels are hand-written loops per (sequence, head, query) rather than batched matmuls: the
-//! scores of one query fit in a stack array and the head dimension (16–32) is one or two SIMD
-//! registers. The projections around attention (QKV, output) are the big matmuls, done by
-//! [`super::ops::Linear`] over all tokens at once.
+//! Sequences are tiny (5 encoder tokens, at most k + 1 = 17 decoder tokens), so a per-sequence
+//! matmul would be all overhead. Instead the kernels put **samples in SIMD lanes**: buffers
+//! are feature-major with token-major rows (see [`super::ops`]), so feature `c` of token `t`
+//! for samples `b .. b+16` is one contiguous run of 16 floats. For each (head, query token) and
+//! each block of 16 samples, the scores against the ≤ 32 keys, the softmax and the weighted sum
+//! are plain vertical vector arithmetic — no transposes, no horizontal reductions.
 //!
-//! Buffers are row-major rows of width C = heads · dh, in three roles:
-//! - queries: row `b·tq + i` of `q` (row stride `ldq`), head `h` at columns `h·dh..(h+1)·dh`;
-//! - keys / values: row `b·kv_rows + j` of `k` / `v` (row stride `ldkv`); `kv_rows ≥ tk` lets the
-//!   decode step read a KV cache that reserves room for the whole chunk;
-//! - output: row `b·tq + i` of `y`, contiguous `[n·tq, C]`.
+//! Addressing (feature stride `ld`, `n` samples per token, `n` a multiple of [`LANES`]):
+//! - queries `q[c·ldq + i·n + b]`, `i < tq`;
+//! - keys / values `k[c·ldkv + j·n + b]`, `j < tk` (the KV cache reserves more tokens than
+//!   `tk`; only the first `tk` are read);
+//! - output `y[c·ldy + i·n + b]`;
+//! - probabilities `att[((h·tq + i)·tk + j)·n + b]`.
 //!
-//! For self-attention `q`, `k`, `v` are the three thirds of one `[N, 3C]` QKV buffer (sub-slices
-//! starting at column 0, C, 2C, all with stride 3C); for cross-attention `q` is `[N, C]` and
-//! `k`, `v` the halves of a `[N_enc, 2C]` KV buffer.
+//! For self-attention `q`, `k`, `v` are the three `[C, N]` thirds of one `[3C, N]` QKV buffer,
+//! for cross-attention `q` is `[C, N_dec]` and `k`, `v` the halves of a `[2C, N_enc]` buffer.
 
-use super::simd::{axpy, dot, simd_fn};
+// The lane loops index several fixed-size arrays in lockstep; iterator zips would hide that.
+#![allow(clippy::needless_range_loop)]
+
+use super::simd::{exp_fast, simd_fn};
+
+/// Samples per SIMD block; the sample count of every call must be a multiple of it (the model
+/// pads batches).
+pub const LANES: usize = 16;
 
 /// Most keys one query can see (`max(ENC_TOKENS, MAX_CHUNK_LEN + 1)`, rounded up).
 pub const MAX_KEYS: usize = 32;
 
+/// Largest head width a config may ask for.
+pub const MAX_HEAD_DIM: usize = 256;
+
 /// Geometry of one attention call.
 #[derive(Clone, Copy, Debug)]
 pub struct AttnDims {
-    /// Sequences (samples).
+    /// Samples per token (a multiple of [`LANES`]).
     pub n: usize,
-    /// Queries per sequence.
+    /// Query tokens.
     pub tq: usize,
-    /// Keys per sequence.
+    /// Key tokens.
     pub tk: usize,
-    /// Rows per sequence in the key/value buffers (`≥ tk`).
-    pub kv_rows: usize,
     /// Heads.
     pub heads: usize,
     /// Width of one head.
@@ -42,9 +51,6 @@ pub struct AttnDims {
 }
 
 impl AttnDims {
-    fn c(&self) -> usize {
-        self.heads * self.dh
-    }
     fn visible(&self, i: usize) -> usize {
         if self.causal {
             i + 1
@@ -52,97 +58,101 @@ impl AttnDims {
             self.tk
         }
     }
-    /// Multiply-adds of the forward (scores + weighted sum), exact for the causal case.
-    pub fn macs(&self) -> usize {
+    /// Multiply-adds of the forward per sample (scores + weighted sum), exact for causal.
+    pub fn macs_per_sample(&self) -> usize {
         let pairs: usize = (0..self.tq).map(|i| self.visible(i)).sum();
-        2 * self.n * self.heads * pairs * self.dh
+        2 * self.heads * pairs * self.dh
     }
+}
+
+type Lanes = [f32; LANES];
+
+#[inline(always)]
+fn load(s: &[f32], at: usize) -> &Lanes {
+    s[at..at + LANES].try_into().expect("LANES floats")
+}
+
+#[inline(always)]
+fn load_mut(s: &mut [f32], at: usize) -> &mut Lanes {
+    (&mut s[at..at + LANES]).try_into().expect("LANES floats")
 }
 
 simd_fn! {
-    /// `y = softmax(q·kᵀ/√dh [+ causal mask]) · v`, per sequence and head. If `att` is not empty
-    /// it receives the probabilities `[n, heads, tq, tk]` (zeros where masked) for the backward.
+    /// `y = softmax(q·kᵀ/√dh [+ causal mask]) · v` for every sample, head and query. If `att`
+    /// is not empty it receives the probabilities (zeros where masked) for the backward.
     pub fn attention_forward(
-        y: &mut [f32], // [n·tq, C]
-        q: &[f32],     // rows b·tq + i, stride ldq
+        y: &mut [f32], // [C, ldy]
+        ldy: usize,
+        q: &[f32], // [C, ldq]
         ldq: usize,
-        k: &[f32], // rows b·kv_rows + j, stride ldkv
-        v: &[f32], // rows b·kv_rows + j, stride ldkv
+        k: &[f32], // [C, ldkv]
+        v: &[f32], // [C, ldkv]
         ldkv: usize,
-        att: &mut [f32], // [n, heads, tq, tk] or empty
+        att: &mut [f32], // [heads, tq, tk, n] or empty
         d: AttnDims,
     ) {
-        let (c, dh) = (d.c(), d.dh);
+        let (n, dh) = (d.n, d.dh);
+        debug_assert!(n % LANES == 0 && d.tk <= MAX_KEYS);
         let scale = 1.0 / (dh as f32).sqrt();
-        let mut s = [0.0f32; MAX_KEYS];
-        for b in 0..d.n {
-            for h in 0..d.heads {
-                for i in 0..d.tq {
-                    let qrow = (b * d.tq + i) * ldq + h * dh;
-                    let qi = &q[qrow..qrow + dh];
-                    let jn = d.visible(i);
-                    let mut mx = f32::NEG_INFINITY;
-                    for j in 0..jn {
-                        let kr = (b * d.kv_rows + j) * ldkv + h * dh;
-                        s[j] = dot(qi, &k[kr..kr + dh]) * scale;
-                        mx = mx.max(s[j]);
-                    }
-                    let mut z = 0.0;
+        let mut s = [[0.0f32; LANES]; MAX_KEYS];
+        for h in 0..d.heads {
+            for i in 0..d.tq {
+                let jn = d.visible(i);
+                for b in (0..n).step_by(LANES) {
+                    // Scores: s[j] = Σ_e q_e·k_je / √dh, lanes = samples.
                     for sj in &mut s[..jn] {
-                        *sj = (*sj - mx).exp();
-                        z += *sj;
+                        *sj = [0.0; LANES];
                     }
-                    let inv = 1.0 / z;
-                    let yrow = (b * d.tq + i) * c + h * dh;
-                    let yi = &mut y[yrow..yrow + dh];
-                    yi.fill(0.0);
-                    for j in 0..jn {
-                        s[j] *= inv;
-                        let vr = (b * d.kv_rows + j) * ldkv + h * dh;
-                        axpy(yi, s[j], &v[vr..vr + dh]);
+                    for e in h * dh..(h + 1) * dh {
+                        let qe = load(q, e * ldq + i * n + b);
+                        for (j, sj) in s[..jn].iter_mut().enumerate() {
+                            let ke = load(k, e * ldkv + j * n + b);
+                            for l in 0..LANES {
+                                sj[l] += qe[l] * ke[l];
+                            }
+                        }
+                    }
+                    // Softmax over j, per lane.
+                    let mut mx = [f32::NEG_INFINITY; LANES];
+                    for sj in &s[..jn] {
+                        for l in 0..LANES {
+                            mx[l] = mx[l].max(sj[l]);
+                        }
+                    }
+                    let mut z = [0.0f32; LANES];
+                    for sj in &mut s[..jn] {
+                        for l in 0..LANES {
+                            sj[l] = exp_fast((sj[l] - mx[l]) * scale);
+                            z[l] += sj[l];
+                        }
+                    }
+                    for l in 0..LANES {
+                        z[l] = 1.0 / z[l];
+                    }
+                    for sj in &mut s[..jn] {
+                        for l in 0..LANES {
+                            sj[l] *= z[l];
+                        }
+                    }
+                    // y_i = Σ_j p_j v_j.
+                    for e in h * dh..(h + 1) * dh {
+                        let mut acc = [0.0f32; LANES];
+                        for (j, pj) in s[..jn].iter().enumerate() {
+                            let ve = load(v, e * ldkv + j * n + b);
+                            for l in 0..LANES {
+                                acc[l] += pj[l] * ve[l];
+                            }
+                        }
+                        *load_mut(y, e * ldy + i * n + b) = acc;
                     }
                     if !att.is_empty() {
-                        let a = &mut att[((b * d.heads + h) * d.tq + i) * d.tk..][..d.tk];
-                        a[..jn].copy_from_slice(&s[..jn]);
-                        a[jn..].fill(0.0);
+                        for j in 0..d.tk {
+                            let p = if j < jn { s[j] } else { [0.0; LANES] };
+                            *load_mut(att, ((h * d.tq + i) * d.tk + j) * n + b) = p;
+                        }
                     }
                 }
             }
-        }
-    }
-}
-
-/// Where [`attention_backward`] writes dq, dk, dv (replacing what was there).
-pub enum AttnGrad<'a> {
-    /// Self-attention: one `[n·t, 3C]` buffer, `dq | dk | dv` per row (the QKV layout).
-    Fused(&'a mut [f32]),
-    /// Cross-attention: `dq [n·tq, C]` and `dkv [n·kv_rows, 2C]` (`dk | dv` per row).
-    Split {
-        /// Query gradients.
-        dq: &'a mut [f32],
-        /// Key | value gradients.
-        dkv: &'a mut [f32],
-    },
-}
-
-impl AttnGrad<'_> {
-    fn zero(&mut self) {
-        match self {
-            AttnGrad::Fused(g) => g.fill(0.0),
-            AttnGrad::Split { dkv, .. } => dkv.fill(0.0),
-        }
-    }
-    fn q(&mut self, row: usize, col: usize, c: usize, dh: usize) -> &mut [f32] {
-        match self {
-            AttnGrad::Fused(g) => &mut g[row * 3 * c + col..][..dh],
-            AttnGrad::Split { dq, .. } => &mut dq[row * c + col..][..dh],
-        }
-    }
-    /// Key (`part` 0) or value (`part` 1) gradient slot.
-    fn kv(&mut self, part: usize, row: usize, col: usize, c: usize, dh: usize) -> &mut [f32] {
-        match self {
-            AttnGrad::Fused(g) => &mut g[row * 3 * c + (1 + part) * c + col..][..dh],
-            AttnGrad::Split { dkv, .. } => &mut dkv[row * 2 * c + part * c + col..][..dh],
         }
     }
 }
@@ -151,50 +161,85 @@ simd_fn! {
     /// Backward of [`attention_forward`] from the cached probabilities `att` and the forward's
     /// inputs. With `p = att` and `dp_j = dy·v_j`: `dv_j = Σ_i p_ij dy_i`,
     /// `ds_ij = p_ij (dp_ij − Σ_j' p_ij' dp_ij') / √dh`, `dq_i = Σ_j ds_ij k_j`,
-    /// `dk_j = Σ_i ds_ij q_i`. Replaces the contents of `g`.
+    /// `dk_j = Σ_i ds_ij q_i`. Replaces the first `tk` key tokens of `dk`, `dv` and all of `dq`
+    /// (`dq` has `q`'s layout, `dk`/`dv` have `k`'s).
     pub fn attention_backward(
-        g: AttnGrad<'_>,
-        dy: &[f32], // [n·tq, C]
+        dq: &mut [f32],
+        dk: &mut [f32],
+        dv: &mut [f32],
+        dy: &[f32], // [C, ldy]
+        ldy: usize,
         q: &[f32],
         ldq: usize,
         k: &[f32],
         v: &[f32],
         ldkv: usize,
-        att: &[f32], // [n, heads, tq, tk]
+        att: &[f32], // [heads, tq, tk, n]
         d: AttnDims,
     ) {
-        let mut g = g;
-        let (c, dh) = (d.c(), d.dh);
+        let (n, dh) = (d.n, d.dh);
+        debug_assert!(n % LANES == 0 && d.tk <= MAX_KEYS);
         let scale = 1.0 / (dh as f32).sqrt();
-        g.zero();
-        let mut dp = [0.0f32; MAX_KEYS];
-        for b in 0..d.n {
-            for h in 0..d.heads {
-                for i in 0..d.tq {
-                    let jn = d.visible(i);
-                    let p = &att[((b * d.heads + h) * d.tq + i) * d.tk..][..jn];
-                    let yrow = (b * d.tq + i) * c + h * dh;
-                    let dyi = &dy[yrow..yrow + dh];
-                    let mut sp = 0.0;
+        let c = d.heads * dh;
+        for e in 0..c {
+            for j in 0..d.tk {
+                dk[e * ldkv + j * n..e * ldkv + (j + 1) * n].fill(0.0);
+                dv[e * ldkv + j * n..e * ldkv + (j + 1) * n].fill(0.0);
+            }
+        }
+        let mut p = [[0.0f32; LANES]; MAX_KEYS];
+        let mut ds = [[0.0f32; LANES]; MAX_KEYS];
+        for h in 0..d.heads {
+            for i in 0..d.tq {
+                let jn = d.visible(i);
+                for b in (0..n).step_by(LANES) {
+                    for (j, pj) in p[..jn].iter_mut().enumerate() {
+                        *pj = *load(att, ((h * d.tq + i) * d.tk + j) * n + b);
+                    }
+                    // dp_j = Σ_e dy_e·v_je (into ds), dv_je += p_j·dy_e.
+                    for dsj in &mut ds[..jn] {
+                        *dsj = [0.0; LANES];
+                    }
+                    for e in h * dh..(h + 1) * dh {
+                        let dye = *load(dy, e * ldy + i * n + b);
+                        for j in 0..jn {
+                            let ve = load(v, e * ldkv + j * n + b);
+                            for l in 0..LANES {
+                                ds[j][l] += dye[l] * ve[l];
+                            }
+                            let dve = load_mut(dv, e * ldkv + j * n + b);
+                            for l in 0..LANES {
+                                dve[l] += p[j][l] * dye[l];
+                            }
+                        }
+                    }
+                    // ds_j = p_j (dp_j − Σ p·dp) / √dh.
+                    let mut sp = [0.0f32; LANES];
                     for j in 0..jn {
-                        let vr = (b * d.kv_rows + j) * ldkv + h * dh;
-                        dp[j] = dot(dyi, &v[vr..vr + dh]);
-                        sp += p[j] * dp[j];
-                        axpy(g.kv(1, b * d.kv_rows + j, h * dh, c, dh), p[j], dyi);
+                        for l in 0..LANES {
+                            sp[l] += p[j][l] * ds[j][l];
+                        }
                     }
                     for j in 0..jn {
-                        dp[j] = p[j] * (dp[j] - sp) * scale; // now ds_ij
+                        for l in 0..LANES {
+                            ds[j][l] = p[j][l] * (ds[j][l] - sp[l]) * scale;
+                        }
                     }
-                    let qrow = (b * d.tq + i) * ldq + h * dh;
-                    let qi = &q[qrow..qrow + dh];
-                    let dqi = g.q(b * d.tq + i, h * dh, c, dh);
-                    dqi.fill(0.0);
-                    for j in 0..jn {
-                        let kr = (b * d.kv_rows + j) * ldkv + h * dh;
-                        axpy(dqi, dp[j], &k[kr..kr + dh]);
-                    }
-                    for j in 0..jn {
-                        axpy(g.kv(0, b * d.kv_rows + j, h * dh, c, dh), dp[j], qi);
+                    // dq_e = Σ_j ds_j k_je, dk_je += ds_j q_e.
+                    for e in h * dh..(h + 1) * dh {
+                        let qe = *load(q, e * ldq + i * n + b);
+                        let mut acc = [0.0f32; LANES];
+                        for j in 0..jn {
+                            let ke = load(k, e * ldkv + j * n + b);
+                            for l in 0..LANES {
+                                acc[l] += ds[j][l] * ke[l];
+                            }
+                            let dke = load_mut(dk, e * ldkv + j * n + b);
+                            for l in 0..LANES {
+                                dke[l] += ds[j][l] * qe[l];
+                            }
+                        }
+                        *load_mut(dq, e * ldq + i * n + b) = acc;
                     }
                 }
             }
@@ -207,161 +252,125 @@ mod tests {
     use super::*;
     use crate::nn::testutil::{check_grad, project, randn};
 
-    /// Self-attention through a fused QKV buffer, full and causal.
+    /// Self-attention through a `[3C, N]` QKV buffer, full and causal.
     #[test]
     fn self_attention_gradients() {
         for causal in [false, true] {
-            let (n, t, heads, dh) = (2, 4, 2, 3);
-            let c = heads * dh;
+            let (n, t, heads, dh) = (16, 4, 2, 3);
+            let (c, nn) = (heads * dh, n * t);
             let d = AttnDims {
                 n,
                 tq: t,
                 tk: t,
-                kv_rows: t,
                 heads,
                 dh,
                 causal,
             };
-            let mut qkv = randn(n * t * 3 * c, 1.0, 20);
-            let wy = randn(n * t * c, 1.0, 21);
-            let fwd = |qkv: &[f32]| {
-                let mut y = vec![0.0; n * t * c];
-                attention_forward(
-                    &mut y,
-                    qkv,
-                    3 * c,
-                    &qkv[c..],
-                    &qkv[2 * c..],
-                    3 * c,
-                    &mut [],
-                    d,
-                );
+            let mut qkv = randn(3 * c * nn, 1.0, 20);
+            let wy = randn(c * nn, 1.0, 21);
+            let f = |qkv: &[f32]| {
+                let mut y = vec![0.0; c * nn];
+                let (q, kv) = qkv.split_at(c * nn);
+                attention_forward(&mut y, nn, q, nn, kv, &kv[c * nn..], nn, &mut [], d);
                 project(&wy, &y)
             };
-            let mut y = vec![0.0; n * t * c];
-            let mut att = vec![0.0; n * heads * t * t];
-            attention_forward(
-                &mut y,
-                &qkv,
-                3 * c,
-                &qkv[c..],
-                &qkv[2 * c..],
-                3 * c,
-                &mut att,
-                d,
-            );
-            let mut dqkv = vec![f32::NAN; qkv.len()];
-            attention_backward(
-                AttnGrad::Fused(&mut dqkv),
-                &wy,
-                &qkv,
-                3 * c,
-                &qkv[c..],
-                &qkv[2 * c..],
-                3 * c,
-                &att,
-                d,
-            );
-            check_grad(
-                if causal {
-                    "causal self-attention"
-                } else {
-                    "self-attention"
-                },
-                &mut qkv,
-                &dqkv,
-                1e-2,
-                fwd,
-            );
+            let mut y = vec![0.0; c * nn];
+            let mut att = vec![0.0; heads * t * t * n];
+            {
+                let (q, kv) = qkv.split_at(c * nn);
+                attention_forward(&mut y, nn, q, nn, kv, &kv[c * nn..], nn, &mut att, d);
+            }
+            let mut g = vec![f32::NAN; qkv.len()];
+            {
+                let (dq, dkv) = g.split_at_mut(c * nn);
+                let (dk, dv) = dkv.split_at_mut(c * nn);
+                let (q, kv) = qkv.split_at(c * nn);
+                attention_backward(dq, dk, dv, &wy, nn, q, nn, kv, &kv[c * nn..], nn, &att, d);
+            }
+            let what = if causal {
+                "causal self-attention"
+            } else {
+                "self-attention"
+            };
+            check_grad(what, &mut qkv, &g, 1e-2, f);
         }
     }
 
-    /// Cross-attention with separate q and kv buffers and a padded key buffer (kv_rows > tk).
+    /// Cross-attention with separate q and kv buffers, and a key buffer with more tokens than
+    /// the call reads (as the KV cache).
     #[test]
     fn cross_attention_gradients() {
-        let (n, tq, tk, kv_rows, heads, dh) = (3, 2, 5, 6, 2, 4);
+        let (n, tq, tk, kv_tokens, heads, dh) = (32, 2, 5, 6, 2, 4);
         let c = heads * dh;
+        let (nq, nk) = (n * tq, n * kv_tokens);
         let d = AttnDims {
             n,
             tq,
             tk,
-            kv_rows,
             heads,
             dh,
             causal: false,
         };
-        let mut q = randn(n * tq * c, 1.0, 22);
-        let mut kv = randn(n * kv_rows * 2 * c, 1.0, 23);
-        let wy = randn(n * tq * c, 1.0, 24);
-        let fwd = |q: &[f32], kv: &[f32]| {
-            let mut y = vec![0.0; n * tq * c];
-            attention_forward(&mut y, q, c, kv, &kv[c..], 2 * c, &mut [], d);
+        let mut q = randn(c * nq, 1.0, 22);
+        let mut kv = randn(2 * c * nk, 1.0, 23);
+        let wy = randn(c * nq, 1.0, 24);
+        let f = |q: &[f32], kv: &[f32]| {
+            let mut y = vec![0.0; c * nq];
+            attention_forward(&mut y, nq, q, nq, kv, &kv[c * nk..], nk, &mut [], d);
             project(&wy, &y)
         };
-        let mut y = vec![0.0; n * tq * c];
-        let mut att = vec![0.0; n * heads * tq * tk];
-        attention_forward(&mut y, &q, c, &kv, &kv[c..], 2 * c, &mut att, d);
-        let (mut dq, mut dkv) = (vec![f32::NAN; q.len()], vec![f32::NAN; kv.len()]);
-        attention_backward(
-            AttnGrad::Split {
-                dq: &mut dq,
-                dkv: &mut dkv,
-            },
-            &wy,
-            &q,
-            c,
-            &kv,
-            &kv[c..],
-            2 * c,
-            &att,
-            d,
-        );
-        let (q0, kv0) = (q.clone(), kv.clone());
-
-        check_grad("cross-attention dq", &mut q, &dq, 1e-2, |q| fwd(q, &kv0));
-        // The padding rows (j = tk..kv_rows) are never read: their gradient must be exactly 0.
-        for b in 0..n {
-            for x in &dkv[(b * kv_rows + tk) * 2 * c..(b + 1) * kv_rows * 2 * c] {
-                assert_eq!(*x, 0.0);
-            }
+        let mut y = vec![0.0; c * nq];
+        let mut att = vec![0.0; heads * tq * tk * n];
+        attention_forward(&mut y, nq, &q, nq, &kv, &kv[c * nk..], nk, &mut att, d);
+        let (mut dq, mut dkv) = (vec![f32::NAN; q.len()], vec![0.0; kv.len()]);
+        {
+            let (dk, dv) = dkv.split_at_mut(c * nk);
+            attention_backward(
+                &mut dq,
+                dk,
+                dv,
+                &wy,
+                nq,
+                &q,
+                nq,
+                &kv,
+                &kv[c * nk..],
+                nk,
+                &att,
+                d,
+            );
         }
-        // Finite differences on the padding rows are 0 too, so the whole buffer can be checked.
-        check_grad("cross-attention dkv", &mut kv, &dkv, 1e-2, |kv| {
-            fwd(&q0, kv)
-        });
+        let (q0, kv0) = (q.clone(), kv.clone());
+        check_grad("cross-attention dq", &mut q, &dq, 1e-2, |q| f(q, &kv0));
+        // The key token beyond tk is never read: finite differences there are 0, and so is the
+        // (untouched, zero-initialised) gradient, so the whole buffer can be checked.
+        check_grad("cross-attention dkv", &mut kv, &dkv, 1e-2, |kv| f(&q0, kv));
     }
 
-    /// Probabilities sum to one and the causal ones vanish above the diagonal.
+    /// Probabilities sum to one per lane and the causal ones vanish above the diagonal.
     #[test]
     fn causal_probabilities() {
-        let (n, t, heads, dh) = (1, 5, 1, 4);
-        let c = heads * dh;
+        let (n, t, heads, dh) = (16, 5, 1, 4);
+        let (c, nn) = (heads * dh, n * t);
         let d = AttnDims {
             n,
             tq: t,
             tk: t,
-            kv_rows: t,
             heads,
             dh,
             causal: true,
         };
-        let qkv = randn(n * t * 3 * c, 1.0, 25);
-        let mut y = vec![0.0; n * t * c];
-        let mut att = vec![0.0; t * t];
-        attention_forward(
-            &mut y,
-            &qkv,
-            3 * c,
-            &qkv[c..],
-            &qkv[2 * c..],
-            3 * c,
-            &mut att,
-            d,
-        );
+        let qkv = randn(3 * c * nn, 1.0, 25);
+        let mut y = vec![0.0; c * nn];
+        let mut att = vec![0.0; t * t * n];
+        let (q, kv) = qkv.split_at(c * nn);
+        attention_forward(&mut y, nn, q, nn, kv, &kv[c * nn..], nn, &mut att, d);
         for i in 0..t {
-            let row = &att[i * t..(i + 1) * t];
-            assert!((row.iter().sum::<f32>() - 1.0).abs() < 1e-6);
-            assert!(row[i + 1..].iter().all(|&p| p == 0.0));
+            for b in 0..n {
+                let p: Vec<f32> = (0..t).map(|j| att[(i * t + j) * n + b]).collect();
+                assert!((p.iter().sum::<f32>() - 1.0).abs() < 1e-6);
+                assert!(p[i + 1..].iter().all(|&x| x == 0.0));
+            }
         }
     }
 }

@@ -390,6 +390,11 @@ pub fn load(path: &Path, expect: Option<&ModelConfig>) -> Result<Checkpoint> {
     decode(&bytes, expect).map_err(|e| e.at(path))
 }
 
+/// [`load`], keeping only the model (inference processes: actor, eval).
+pub fn load_model(path: &Path, expect: Option<&ModelConfig>) -> Result<ActorCritic> {
+    load(path, expect).map(|ck| ck.model)
+}
+
 /// [`load`] from bytes in memory (a checkpoint received over IPC).
 pub fn decode(bytes: &[u8], expect: Option<&ModelConfig>) -> Result<Checkpoint> {
     let st = SafeTensors::deserialize(bytes).map_err(|e| CheckpointErrorKind::Corrupt {

@@ -158,7 +158,7 @@ impl ModelConfig {
                 return Err(bad(field, v, "expected a positive integer"));
             }
         }
-        if self.d_model % self.n_heads != 0 {
+        if !self.d_model.is_multiple_of(self.n_heads) {
             return Err(bad(
                 "n_heads",
                 self.n_heads,
@@ -254,7 +254,9 @@ impl ModelConfig {
 
 /// FNV-1a, 64 bit: stable across builds and processes (std's hasher is not).
 fn fnv1a(bytes: &[u8]) -> u64 {
-    bytes.iter().fold(0xcbf2_9ce4_8422_2325, |h, &b| (h ^ b as u64).wrapping_mul(0x0000_0100_0000_01b3))
+    bytes.iter().fold(0xcbf2_9ce4_8422_2325, |h, &b| {
+        (h ^ b as u64).wrapping_mul(0x0000_0100_0000_01b3)
+    })
 }
 
 #[cfg(test)]

@@ -5,277 +5,291 @@
 //!
 //! The encoder runs once for all B·5 tokens (one matmul per linear layer). The decoder then
 //! takes k steps; step t feeds one token per sample (start, then the embedding of the action
-//! sampled at step t − 1), appends its keys/values to the per-layer cache and attends over the
-//! t + 1 cached positions, so the chunk costs k single-token passes instead of k growing
-//! re-computations (`1 + 2 + … + k` tokens). Cross-attention keys/values are computed once per
-//! layer from the encoder output. The residual stream is updated in place; nothing is cached
-//! for a backward.
+//! drawn at step t − 1), appends its keys/values to the per-layer cache and attends over the
+//! t + 1 cached positions, so a chunk costs k single-token passes instead of re-running
+//! `1 + 2 + … + k` tokens. Cross-attention keys/values are computed once per layer from the
+//! encoder output. Residual streams are updated in place; nothing is kept for a backward.
+//! Layout as in training: feature-major, token-major rows, samples padded to [`LANES`].
 
 use rand_distr::{Distribution, StandardNormal};
 use rayon::prelude::*;
 
-use super::attention::{attention_forward, AttnDims};
+use super::attention::{attention_forward, AttnDims, LANES};
 use super::config::ENC_TOKENS as E;
-use super::model::{sigmoid, ActMode, ActorCritic, Dims, NnError, HALF_LN_2PI};
-use super::ops::{add_bias, gelu_inplace};
+use super::model::{shard_size, sigmoid, ActMode, ActorCritic, Dims, NnError, HALF_LN_2PI};
+use super::ops::{add_bias, fm, gelu_inplace, sm};
+use super::simd::{exp_fast, simd_fn};
+use super::train::MICRO_BATCH;
 use crate::layout::{OBS_DIM, OBS_GROUPS};
 
-/// One shard's inference buffers, for up to `cap` samples.
+/// One shard's inference buffers, for up to `cap` samples (padded count `np`).
 struct InferShard {
     cap: usize,
-    xn: Vec<f32>,         // [n, OBS]
-    x: Vec<f32>,          // [n·E, C]  encoder residual stream (in place)
-    h: Vec<f32>,          // [n·E, C]  LN output
-    wide: Vec<f32>,       // [n·E, max(3C, F)]  QKV or feed-forward hidden
-    y: Vec<f32>,          // [n·E, C]  attention output
-    mean: Vec<f32>,       // [n·E]  LN statistics (unused, the kernel writes them)
-    rstd: Vec<f32>,       // [n·E]
-    enc_out: Vec<f32>,    // [n·E, C]
-    hid: Vec<f32>,        // [n, Hh]  V head hidden
-    ckv: Vec<Vec<f32>>,   // Ld × [n·E, 2C]  cross-attention keys | values
-    cache: Vec<Vec<f32>>, // Ld × [n·k, 2C]  self-attention keys | values of steps 0..t
-    xt: Vec<f32>,         // [n, C]  decoder residual stream of the current token
-    ht: Vec<f32>,         // [n, C]
-    qt: Vec<f32>,         // [n, C]  cross-attention query
-    yt: Vec<f32>,         // [n, C]
-    pi: Vec<f32>,         // [n, 2A]
-    // outputs
-    actions: Vec<f32>, // [n, k, A]
-    logp: Vec<f32>,    // [n]
-    value: Vec<f32>,   // [n]
+    xn: Vec<f32>,         // [np, OBS] sample-major
+    x: Vec<f32>,          // [C, ne]  encoder residual stream (in place)
+    h: Vec<f32>,          // [C, ne]  LN output
+    wide: Vec<f32>,       // [max(3C, F), ne]  QKV or feed-forward hidden
+    y: Vec<f32>,          // [C, ne]  attention output
+    mean: Vec<f32>,       // [ne]  LN statistics (not needed afterwards)
+    rstd: Vec<f32>,       // [ne]
+    enc_out: Vec<f32>,    // [C, ne]
+    hid: Vec<f32>,        // [Hh, np]  V head hidden
+    ckv: Vec<Vec<f32>>,   // Ld × [2C, ne]  cross-attention keys | values
+    cache: Vec<Vec<f32>>, // Ld × [2C, k·np]  self-attention keys | values of steps 0..t
+    xt: Vec<f32>,         // [C, np]  decoder residual stream of the current token
+    ht: Vec<f32>,         // [C, np]
+    qt: Vec<f32>,         // [C, np]  cross-attention query
+    yt: Vec<f32>,         // [C, np]
+    pi: Vec<f32>,         // [2A, np]
+    v_out: Vec<f32>,      // [1, np]
+    // outputs, sample-major, padded
+    actions: Vec<f32>, // [np, k, A]
+    logp: Vec<f32>,    // [np]
 }
 
 impl InferShard {
     fn new(d: &Dims, cap: usize) -> Self {
-        let (c, re) = (d.c, cap * E);
+        let (c, ne) = (d.c, cap * E);
         Self {
             cap,
             xn: vec![0.0; cap * OBS_DIM],
-            x: vec![0.0; re * c],
-            h: vec![0.0; re * c],
-            wide: vec![0.0; re * (3 * c).max(d.f)],
-            y: vec![0.0; re * c],
-            mean: vec![0.0; re],
-            rstd: vec![0.0; re],
-            enc_out: vec![0.0; re * c],
-            hid: vec![0.0; cap * d.hh],
-            ckv: (0..d.dec_layers).map(|_| vec![0.0; re * 2 * c]).collect(),
+            x: vec![0.0; c * ne],
+            h: vec![0.0; c * ne],
+            wide: vec![0.0; (3 * c).max(d.f) * ne],
+            y: vec![0.0; c * ne],
+            mean: vec![0.0; ne],
+            rstd: vec![0.0; ne],
+            enc_out: vec![0.0; c * ne],
+            hid: vec![0.0; d.hh * cap],
+            ckv: (0..d.dec_layers).map(|_| vec![0.0; 2 * c * ne]).collect(),
             cache: (0..d.dec_layers)
-                .map(|_| vec![0.0; cap * d.k * 2 * c])
+                .map(|_| vec![0.0; 2 * c * d.k * cap])
                 .collect(),
-            xt: vec![0.0; cap * c],
-            ht: vec![0.0; cap * c],
-            qt: vec![0.0; cap * c],
-            yt: vec![0.0; cap * c],
-            pi: vec![0.0; cap * 2 * d.a],
+            xt: vec![0.0; c * cap],
+            ht: vec![0.0; c * cap],
+            qt: vec![0.0; c * cap],
+            yt: vec![0.0; c * cap],
+            pi: vec![0.0; 2 * d.a * cap],
+            v_out: vec![0.0; cap],
             actions: vec![0.0; cap * d.k * d.a],
             logp: vec![0.0; cap],
-            value: vec![0.0; cap],
         }
     }
 
-    /// Encoder over `n` samples into `enc_out`, and V(s) into `value`.
-    fn encode(&mut self, m: &ActorCritic, obs: &[f32]) {
+    /// Encoder over the `n` samples of `obs` (padded to `np`) into `enc_out`, and V(s) into
+    /// `v_out`. Returns `np`.
+    fn encode(&mut self, m: &ActorCritic, obs: &[f32]) -> usize {
         let (p, net, d) = (m.params(), m.net(), m.dims());
         let n = obs.len() / OBS_DIM;
-        let (c, f, rows) = (d.c, d.f, n * E);
+        let np = n.next_multiple_of(LANES);
+        debug_assert!(np <= self.cap);
+        let (c, f, hh, ne) = (d.c, d.f, d.hh, E * np);
         m.obs_norm().normalize(obs, &mut self.xn[..n * OBS_DIM]);
+        self.xn[n * OBS_DIM..np * OBS_DIM].fill(0.0);
         for (g, grp) in OBS_GROUPS.iter().enumerate() {
-            net.embed[g].forward(
-                p,
-                &mut self.x[g * c..],
-                E * c,
-                &self.xn[grp.offset..],
-                OBS_DIM,
-                n,
-                false,
-            );
+            let x = sm(&self.xn[grp.offset..], np, grp.len, OBS_DIM);
+            net.embed[g].forward(p, &mut self.x[g * np..], ne, x, false);
             add_bias(
-                &mut self.x[g * c..],
-                E * c,
+                &mut self.x[g * np..],
+                ne,
                 &p[net.type_embed + g * c..][..c],
-                n,
+                np,
             );
         }
         let dims = AttnDims {
-            n,
+            n: np,
             tq: E,
             tk: E,
-            kv_rows: E,
             heads: d.h,
             dh: d.dh,
             causal: false,
         };
-        let x = &mut self.x[..rows * c];
+        let x = &mut self.x[..c * ne];
         for blk in &net.enc {
             blk.ln1
-                .forward(p, &mut self.h, x, &mut self.mean, &mut self.rstd, rows);
+                .forward(p, &mut self.h, x, &mut self.mean, &mut self.rstd, ne);
             blk.qkv
-                .forward(p, &mut self.wide, 3 * c, &self.h, c, rows, false);
-            let qkv = &self.wide;
-            attention_forward(
-                &mut self.y,
-                qkv,
-                3 * c,
-                &qkv[c..],
-                &qkv[2 * c..],
-                3 * c,
-                &mut [],
-                dims,
-            );
-            blk.out.forward(p, x, c, &self.y, c, rows, true);
+                .forward(p, &mut self.wide, ne, fm(&self.h, ne, c, ne), false);
+            let (q, kv) = self.wide[..3 * c * ne].split_at(c * ne);
+            let (k, v) = kv.split_at(c * ne);
+            attention_forward(&mut self.y, ne, q, ne, k, v, ne, &mut [], dims);
+            blk.out.forward(p, x, ne, fm(&self.y, ne, c, ne), true);
             blk.ln2
-                .forward(p, &mut self.h, x, &mut self.mean, &mut self.rstd, rows);
+                .forward(p, &mut self.h, x, &mut self.mean, &mut self.rstd, ne);
             blk.fc1
-                .forward(p, &mut self.wide, f, &self.h, c, rows, false);
-            gelu_inplace(&mut self.wide[..rows * f]);
-            blk.fc2.forward(p, x, c, &self.wide, f, rows, true);
+                .forward(p, &mut self.wide, ne, fm(&self.h, ne, c, ne), false);
+            gelu_inplace(&mut self.wide[..f * ne]);
+            blk.fc2.forward(p, x, ne, fm(&self.wide, ne, f, ne), true);
         }
-        net.enc_ln.forward(
-            p,
-            &mut self.enc_out,
-            x,
-            &mut self.mean,
-            &mut self.rstd,
-            rows,
-        );
-        let hh = d.hh;
+        net.enc_ln
+            .forward(p, &mut self.enc_out, x, &mut self.mean, &mut self.rstd, ne);
         net.v
             .fc1
-            .forward(p, &mut self.hid, hh, &self.enc_out, E * c, n, false);
-        gelu_inplace(&mut self.hid[..n * hh]);
+            .forward(p, &mut self.hid, np, fm(&self.enc_out, np, c, ne), false);
+        gelu_inplace(&mut self.hid[..hh * np]);
         net.v
             .fc2
-            .forward(p, &mut self.value, 1, &self.hid, hh, n, false);
+            .forward(p, &mut self.v_out, np, fm(&self.hid, np, hh, np), false);
+        np
     }
 
-    /// Decodes a chunk for the `n` encoded samples. `noise [n, k, A]` holds the standard
-    /// normal draws (empty: mean actions).
-    fn decode(&mut self, m: &ActorCritic, n: usize, noise: &[f32]) {
+    /// Decodes a chunk for the `n` encoded samples (padded to `np`). `noise [n, k, A]` holds
+    /// the standard normal draws (empty: mean actions).
+    fn decode(&mut self, m: &ActorCritic, n: usize, np: usize, noise: &[f32]) {
         let (p, net, d) = (m.params(), m.net(), m.dims());
-        let (c, f, k, a) = (d.c, d.f, d.k, d.a);
+        let (c, f, k, a, ne) = (d.c, d.f, d.k, d.a, E * np);
         for (blk, ckv) in net.dec.iter().zip(&mut self.ckv) {
             blk.ckv
-                .forward(p, ckv, 2 * c, &self.enc_out, c, n * E, false);
+                .forward(p, ckv, ne, fm(&self.enc_out, ne, c, ne), false);
         }
-        let (lo, span) = (d.log_std_min, d.log_std_max - d.log_std_min);
-        let start = &p[net.start..net.start + c];
-        for b in 0..n {
-            self.xt[b * c..(b + 1) * c].copy_from_slice(start);
+        for (fi, &s) in p[net.start..net.start + c].iter().enumerate() {
+            self.xt[fi * np..(fi + 1) * np].fill(s);
         }
-        self.logp[..n].fill(0.0);
+        self.logp[..np].fill(0.0);
+        self.actions[n * k * a..np * k * a].fill(0.0);
         let cross = AttnDims {
-            n,
+            n: np,
             tq: 1,
             tk: E,
-            kv_rows: E,
             heads: d.h,
             dh: d.dh,
             causal: false,
         };
+        let kn = k * np; // feature stride of the KV cache
         for t in 0..k {
-            let xt = &mut self.xt[..n * c];
+            let xt = &mut self.xt[..c * np];
             let selfd = AttnDims {
-                n,
+                n: np,
                 tq: 1,
                 tk: t + 1,
-                kv_rows: k,
                 heads: d.h,
                 dh: d.dh,
                 causal: false,
             };
             for ((blk, ckv), cache) in net.dec.iter().zip(&self.ckv).zip(&mut self.cache) {
-                // Causal self-attention over the cached steps 0..=t.
+                // Self-attention over the cached steps 0..=t.
                 blk.ln1
-                    .forward(p, &mut self.ht, xt, &mut self.mean, &mut self.rstd, n);
+                    .forward(p, &mut self.ht, xt, &mut self.mean, &mut self.rstd, np);
                 blk.qkv
-                    .forward(p, &mut self.wide, 3 * c, &self.ht, c, n, false);
-                for b in 0..n {
-                    cache[(b * k + t) * 2 * c..][..2 * c]
-                        .copy_from_slice(&self.wide[b * 3 * c + c..][..2 * c]);
+                    .forward(p, &mut self.wide, np, fm(&self.ht, np, c, np), false);
+                for e in 0..2 * c {
+                    let src = &self.wide[(c + e) * np..(c + e + 1) * np];
+                    cache[e * kn + t * np..e * kn + (t + 1) * np].copy_from_slice(src);
                 }
+                let (ck, cv) = cache.split_at(c * kn);
                 attention_forward(
                     &mut self.yt,
-                    &self.wide,
-                    3 * c,
-                    cache,
-                    &cache[c..],
-                    2 * c,
+                    np,
+                    &self.wide[..c * np],
+                    np,
+                    ck,
+                    cv,
+                    kn,
                     &mut [],
                     selfd,
                 );
-                blk.out.forward(p, xt, c, &self.yt, c, n, true);
+                blk.out.forward(p, xt, np, fm(&self.yt, np, c, np), true);
                 // Cross-attention to the encoder output.
                 blk.ln2
-                    .forward(p, &mut self.ht, xt, &mut self.mean, &mut self.rstd, n);
-                blk.cq.forward(p, &mut self.qt, c, &self.ht, c, n, false);
-                attention_forward(
-                    &mut self.yt,
-                    &self.qt,
-                    c,
-                    ckv,
-                    &ckv[c..],
-                    2 * c,
-                    &mut [],
-                    cross,
-                );
-                blk.cout.forward(p, xt, c, &self.yt, c, n, true);
+                    .forward(p, &mut self.ht, xt, &mut self.mean, &mut self.rstd, np);
+                blk.cq
+                    .forward(p, &mut self.qt, np, fm(&self.ht, np, c, np), false);
+                let (ek, ev) = ckv[..2 * c * ne].split_at(c * ne);
+                attention_forward(&mut self.yt, np, &self.qt, np, ek, ev, ne, &mut [], cross);
+                blk.cout.forward(p, xt, np, fm(&self.yt, np, c, np), true);
                 // Feed-forward.
                 blk.ln3
-                    .forward(p, &mut self.ht, xt, &mut self.mean, &mut self.rstd, n);
-                blk.fc1.forward(p, &mut self.wide, f, &self.ht, c, n, false);
-                gelu_inplace(&mut self.wide[..n * f]);
-                blk.fc2.forward(p, xt, c, &self.wide, f, n, true);
+                    .forward(p, &mut self.ht, xt, &mut self.mean, &mut self.rstd, np);
+                blk.fc1
+                    .forward(p, &mut self.wide, np, fm(&self.ht, np, c, np), false);
+                gelu_inplace(&mut self.wide[..f * np]);
+                blk.fc2.forward(p, xt, np, fm(&self.wide, np, f, np), true);
             }
             net.dec_ln
-                .forward(p, &mut self.ht, xt, &mut self.mean, &mut self.rstd, n);
+                .forward(p, &mut self.ht, xt, &mut self.mean, &mut self.rstd, np);
             net.pi
-                .forward(p, &mut self.pi, 2 * a, &self.ht, c, n, false);
-            // a_{t+1} = μ + σ·ε; log π accumulates −ε²/2 − log σ − ln(2π)/2 per dimension.
-            for b in 0..n {
-                let raw = &self.pi[b * 2 * a..(b + 1) * 2 * a];
-                let out = &mut self.actions[(b * k + t) * a..][..a];
-                let mut lp = 0.0;
-                for j in 0..a {
-                    let log_std = lo + span * sigmoid(raw[a + j]);
-                    let eps = if noise.is_empty() {
-                        0.0
-                    } else {
-                        noise[(b * k + t) * a + j]
-                    };
-                    out[j] = raw[j] + log_std.exp() * eps;
-                    lp -= 0.5 * eps * eps + log_std + HALF_LN_2PI;
-                }
-                self.logp[b] += lp;
-            }
+                .forward(p, &mut self.pi, np, fm(&self.ht, np, c, np), false);
+            let (lo, span) = (d.log_std_min, d.log_std_max - d.log_std_min);
+            sample_step(
+                &self.pi,
+                np,
+                n,
+                a,
+                k,
+                t,
+                lo,
+                span,
+                noise,
+                &mut self.actions,
+                &mut self.logp,
+            );
             if t + 1 < k {
-                // Next token: W_act·a_{t+1} + pos_embed[t] (rows of `actions` at stride k·A).
-                let acts = &self.actions[t * a..];
-                net.act_embed.forward(p, xt, c, acts, k * a, n, false);
-                add_bias(xt, c, &p[net.pos_embed + t * c..][..c], n);
+                // Next token: W_act·a_{t+1} + pos_embed[t].
+                let acts = sm(&self.actions[t * a..], np, a, k * a);
+                net.act_embed.forward(p, xt, np, acts, false);
+                add_bias(xt, np, &p[net.pos_embed + t * c..][..c], np);
             }
         }
     }
 }
 
-/// Inference buffers for batches up to a capacity, split over a number of shards (threads).
+simd_fn! {
+    /// The Gaussian head of decode step `t` for `n` samples: from the raw head output
+    /// `pi [2A, np]` (μ | r), `log σ = lo + span·sigmoid(r)`, `a = μ + σ·ε` into
+    /// `actions[b, t, :]`, and `log π += −ε²/2 − log σ − ln(2π)/2` per dimension.
+    fn sample_step(
+        pi: &[f32],
+        np: usize,
+        n: usize,
+        a: usize,
+        k: usize,
+        t: usize,
+        lo: f32,
+        span: f32,
+        noise: &[f32], // [n, k, A] or empty (ε = 0)
+        actions: &mut [f32], // [np, k, A]
+        logp: &mut [f32],    // [np]
+    ) {
+        for j in 0..a {
+            let (mu, raw) = (&pi[j * np..j * np + n], &pi[(a + j) * np..(a + j) * np + n]);
+            for b in 0..n {
+                let log_std = lo + span * sigmoid(raw[b]);
+                let at = (b * k + t) * a + j;
+                let eps = if noise.is_empty() { 0.0 } else { noise[at] };
+                actions[at] = mu[b] + exp_fast(log_std) * eps;
+                logp[b] -= 0.5 * eps * eps + log_std + HALF_LN_2PI;
+            }
+        }
+    }
+}
+
+/// Inference buffers for batches up to a capacity. As in training, a batch is cut into
+/// micro-shards of at most [`MICRO_BATCH`] samples with their own buffers, and each thread runs
+/// a contiguous run of them.
 pub struct InferWorkspace {
     fingerprint: u64,
+    threads: usize,
+    micro_cap: usize,
     shards: Vec<InferShard>,
     cap: usize,
     noise: Vec<f32>, // [B, k, A] standard normal draws of one call
 }
 
 impl InferWorkspace {
-    /// Buffers for batches of up to `batch` samples, split over `threads` shards that run on
-    /// the current rayon pool (with 1 thread everything runs on the caller's thread).
-    pub fn new(model: &ActorCritic, batch: usize, threads: usize) -> Self {
-        let d = model.dims();
+    /// Buffers for batches of up to `batch` samples, on the caller's thread.
+    pub fn new(model: &ActorCritic, batch: usize) -> Self {
+        Self::with_threads(model, batch, 1)
+    }
+
+    /// Buffers for batches of up to `batch` samples, split over `threads` threads that run on
+    /// the current rayon pool (use `ThreadPool::install` to bound it). The first call on each
+    /// pool thread also lets faer allocate its thread-local matmul packing buffer, once.
+    pub fn with_threads(model: &ActorCritic, batch: usize, threads: usize) -> Self {
         let mut ws = Self {
             fingerprint: model.fingerprint(),
-            shards: (0..threads.max(1))
-                .map(|_| InferShard::new(&d, 0))
-                .collect(),
+            threads: threads.max(1),
+            micro_cap: 0,
+            shards: Vec::new(),
             cap: 0,
             noise: Vec::new(),
         };
@@ -283,9 +297,9 @@ impl InferWorkspace {
         ws
     }
 
-    /// Shards (threads) a batch is split over.
+    /// Threads a batch is split over.
     pub fn threads(&self) -> usize {
-        self.shards.len()
+        self.threads
     }
 
     /// Largest batch served without allocating.
@@ -298,32 +312,46 @@ impl InferWorkspace {
             return;
         }
         let d = model.dims();
-        let per = batch.div_ceil(self.shards.len());
-        for s in &mut self.shards {
-            *s = InferShard::new(&d, per);
-        }
-        self.cap = per * self.shards.len();
-        self.noise = vec![0.0; self.cap * d.k * d.a];
+        self.micro_cap = shard_size(batch, self.threads).min(MICRO_BATCH);
+        let count = batch.div_ceil(self.micro_cap).max(self.threads);
+        self.shards = (0..count)
+            .map(|_| InferShard::new(&d, self.micro_cap))
+            .collect();
+        self.cap = batch;
+        self.noise = vec![0.0; batch * d.k * d.a];
     }
 
-    /// Runs `job(shard, first sample, samples)` over the shards that hold part of a batch of
-    /// `b`, in parallel when there is more than one.
-    fn for_shards(&mut self, b: usize, job: impl Fn(&mut InferShard, usize, usize) + Sync + Send) {
-        if b == 0 {
-            return;
-        }
-        let per = b.div_ceil(self.shards.len());
-        let used = b.div_ceil(per);
-        let run = |(i, s): (usize, &mut InferShard)| {
-            let lo = i * per;
-            debug_assert!(per <= s.cap);
-            job(s, lo, (b - lo).min(per));
+    /// Runs `job(shard, first sample, samples)` over the micro-shards of a batch of `b`, the
+    /// runs of different threads in parallel; returns the micro-shard size used.
+    fn for_shards(
+        &mut self,
+        b: usize,
+        job: impl Fn(&mut InferShard, usize, usize) + Sync + Send,
+    ) -> usize {
+        let micro = shard_size(b, self.threads).min(self.micro_cap);
+        let count = b.div_ceil(micro);
+        let per_thread = count.div_ceil(self.threads).max(1);
+        let run = |j: usize, s: &mut InferShard| {
+            let lo = j * micro;
+            job(s, lo, (b - lo).min(micro));
         };
-        if used == 1 {
-            run((0, &mut self.shards[0]));
+        if count <= per_thread {
+            self.shards[..count]
+                .iter_mut()
+                .enumerate()
+                .for_each(|(j, s)| run(j, s));
         } else {
-            self.shards[..used].par_iter_mut().enumerate().for_each(run);
+            self.shards[..count]
+                .par_chunks_mut(per_thread)
+                .enumerate()
+                .for_each(|(ti, chunk)| {
+                    chunk
+                        .iter_mut()
+                        .enumerate()
+                        .for_each(|(jj, s)| run(ti * per_thread + jj, s))
+                });
         }
+        micro
     }
 }
 
@@ -364,11 +392,12 @@ impl ActorCritic {
             ActMode::Mean => false,
         };
         let noise = std::mem::take(&mut ws.noise);
-        ws.for_shards(b, |s, lo, n| {
-            s.encode(self, &obs[lo * OBS_DIM..(lo + n) * OBS_DIM]);
+        let per = ws.for_shards(b, |s, lo, n| {
+            let np = s.encode(self, &obs[lo * OBS_DIM..(lo + n) * OBS_DIM]);
             s.decode(
                 self,
                 n,
+                np,
                 if sample {
                     &noise[lo * ka..(lo + n) * ka]
                 } else {
@@ -377,16 +406,11 @@ impl ActorCritic {
             );
         });
         ws.noise = noise;
-        let per = if b == 0 {
-            1
-        } else {
-            b.div_ceil(ws.shards.len())
-        };
         for (i, s) in ws.shards.iter().enumerate().take(b.div_ceil(per)) {
             let (lo, n) = (i * per, (b - i * per).min(per));
             actions[lo * ka..(lo + n) * ka].copy_from_slice(&s.actions[..n * ka]);
             logp[lo..lo + n].copy_from_slice(&s.logp[..n]);
-            value[lo..lo + n].copy_from_slice(&s.value[..n]);
+            value[lo..lo + n].copy_from_slice(&s.v_out[..n]);
         }
         Ok(())
     }
@@ -405,17 +429,12 @@ impl ActorCritic {
         let b = self.batch_of(obs)?;
         NnError::check_len("value", b, value.len())?;
         ws.reserve(self, b);
-        ws.for_shards(b, |s, lo, n| {
-            s.encode(self, &obs[lo * OBS_DIM..(lo + n) * OBS_DIM])
+        let per = ws.for_shards(b, |s, lo, n| {
+            s.encode(self, &obs[lo * OBS_DIM..(lo + n) * OBS_DIM]);
         });
-        let per = if b == 0 {
-            1
-        } else {
-            b.div_ceil(ws.shards.len())
-        };
         for (i, s) in ws.shards.iter().enumerate().take(b.div_ceil(per)) {
             let (lo, n) = (i * per, (b - i * per).min(per));
-            value[lo..lo + n].copy_from_slice(&s.value[..n]);
+            value[lo..lo + n].copy_from_slice(&s.v_out[..n]);
         }
         Ok(())
     }

@@ -24,7 +24,7 @@
 //! use rand::SeedableRng;
 //!
 //! let model = ActorCritic::new(ModelConfig::preset("small", 4)?, 7)?;
-//! let mut ws = InferWorkspace::new(&model, 2, 1);
+//! let mut ws = InferWorkspace::new(&model, 2);
 //! let obs = vec![0.1f32; 2 * 36];
 //! let (mut actions, mut logp, mut value) = (vec![0.0; 2 * 4 * 8], vec![0.0; 2], vec![0.0; 2]);
 //! let mut rng = rand_pcg::Pcg64::seed_from_u64(1);

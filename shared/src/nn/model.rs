@@ -15,7 +15,15 @@ pub(crate) const HALF_LN_2PI: f32 = 0.918_938_5;
 
 #[inline(always)]
 pub(crate) fn sigmoid(x: f32) -> f32 {
-    1.0 / (1.0 + (-x).exp())
+    1.0 / (1.0 + super::simd::exp_fast(-x))
+}
+
+/// Samples per shard when `b` samples are split over `shards`: a multiple of the attention
+/// kernels' lane count, so every shard is padded at most once.
+pub(crate) fn shard_size(b: usize, shards: usize) -> usize {
+    b.div_ceil(shards.max(1))
+        .next_multiple_of(super::attention::LANES)
+        .max(super::attention::LANES)
 }
 
 /// Sizes the passes use, copied out of the config.
@@ -240,13 +248,6 @@ impl ActorCritic {
     /// The model with every parameter 0 (the checkpoint loader fills them).
     pub(crate) fn zeroed(cfg: ModelConfig) -> Result<Self, ConfigError> {
         cfg.validate()?;
-        if cfg.d_model > super::ops::MAX_LN_DIM {
-            return Err(ConfigError::Invalid {
-                field: "d_model",
-                value: cfg.d_model.to_string(),
-                expected: format!("at most {}", super::ops::MAX_LN_DIM),
-            });
-        }
         let (layout, net) = ParamLayout::build(&cfg);
         let params = vec![0.0; layout.len()];
         let obs_norm = ObsNorm::new(OBS_DIM, cfg.obs_norm_eps, cfg.obs_clip);
@@ -421,12 +422,11 @@ impl ActorCritic {
                 n: 1,
                 tq,
                 tk,
-                kv_rows: tk,
                 heads: d.h,
                 dh: d.dh,
                 causal,
             }
-            .macs()
+            .macs_per_sample()
         };
         let obs_embed: usize = OBS_GROUPS.iter().map(|g| g.len * c).sum();
         let enc_block = e * (3 * c * c + c * c + 2 * c * f);

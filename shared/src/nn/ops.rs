@@ -1,63 +1,74 @@
 //! Dense ops as `*_forward` / `*_backward` pairs, and the parameter handles ([`Linear`],
 //! [`LayerNorm`]) that apply them to tensors of the parameter slab.
 //!
-//! Conventions (all ops):
-//! - Activations are row-major `[N, C]`: N rows (tokens), C contiguous features, row stride `ld`
-//!   (`ld ≥ C`; a stride larger than C views every E-th token of an `[N·E, C]` buffer). In faer's
-//!   column-major terms this is a `C × N` matrix with column stride `ld`, so a linear layer
-//!   `y = x·Wᵀ + b` is the product `Y(out×N) = W(out×in) · X(in×N)`.
-//! - Weights are PyTorch-shaped `[out, in]`, row-major.
-//! - Forwards cache nothing themselves; the caller keeps the buffers a backward reads (named in
-//!   each backward's doc).
-//! - Backwards accumulate (`+=`) into parameter gradients, and either replace or accumulate
-//!   into input gradients, as each doc says.
+//! Layout (all activations): **feature-major** `[C, N]` — feature `c` of row `r` at `c·ld + r`,
+//! rows (tokens × samples) contiguous within a feature. The model orders rows token-major,
+//! `r = t·B + b` (every sample's token 0, then token 1, …), so one token of all samples is a
+//! contiguous run of B rows and a per-token view is an offset with the same `ld`. This puts
+//! samples in SIMD lanes: LayerNorm, attention and GELU vectorise across samples with no
+//! horizontal reductions. In faer's terms a buffer is a column-major `N × C` matrix with column
+//! stride `ld` ([`fm`]); the raw inputs (observations, action chunks) are sample-major
+//! row-major and enter through [`sm`] views. A linear layer is `Y(N×out) = X(N×in) · Wᵀ`.
+//!
+//! Weights are PyTorch-shaped `[out, in]`, row-major. Forwards cache nothing themselves; the
+//! caller keeps what a backward reads (named in each backward's doc). Backwards accumulate
+//! (`+=`) into parameter gradients, and replace or accumulate into input gradients as each doc
+//! says.
 
 use std::ops::Range;
 
 use faer::linalg::matmul::matmul;
 use faer::{Accum, MatMut, MatRef, Par};
 
-use super::simd::{add_assign, simd_fn, sum};
+use super::simd::{add_assign, simd_fn};
 
-/// Row-major `[rows, cols]` with row stride `ld`, as faer's column-major `cols × rows`.
-fn view(s: &[f32], rows: usize, cols: usize, ld: usize) -> MatRef<'_, f32> {
-    if rows == 0 {
-        return MatRef::from_column_major_slice(&[], cols, 0);
+/// Feature-major view: `rows × cols` (rows contiguous), feature stride `ld`.
+pub fn fm(s: &[f32], rows: usize, cols: usize, ld: usize) -> MatRef<'_, f32> {
+    if rows == 0 || cols == 0 {
+        return MatRef::from_column_major_slice(&[], rows, cols);
     }
-    MatRef::from_column_major_slice_with_stride(s, cols, rows, ld)
+    MatRef::from_column_major_slice_with_stride(s, rows, cols, ld)
 }
 
-fn view_mut(s: &mut [f32], rows: usize, cols: usize, ld: usize) -> MatMut<'_, f32> {
-    if rows == 0 {
-        return MatMut::from_column_major_slice_mut(&mut [], cols, 0);
+fn fm_mut(s: &mut [f32], rows: usize, cols: usize, ld: usize) -> MatMut<'_, f32> {
+    if rows == 0 || cols == 0 {
+        return MatMut::from_column_major_slice_mut(&mut [], rows, cols);
     }
-    MatMut::from_column_major_slice_with_stride_mut(s, cols, rows, ld)
+    MatMut::from_column_major_slice_with_stride_mut(s, rows, cols, ld)
+}
+
+/// Sample-major view: `rows × cols` with each row contiguous, row stride `ld` (observations
+/// `[B, 36]`, a group of their columns, one action of `[B, k, 8]`).
+pub fn sm(s: &[f32], rows: usize, cols: usize, ld: usize) -> MatRef<'_, f32> {
+    if rows == 0 || cols == 0 {
+        return MatRef::from_row_major_slice(&[], rows, cols);
+    }
+    MatRef::from_row_major_slice_with_stride(s, rows, cols, ld)
 }
 
 // ---------------------------------------------------------------------------------------------
-// linear: y[N, out] = x[N, in] · w[out, in]ᵀ + b[out]
+// linear: Y[N, out] = X[N, in] · W[out, in]ᵀ + b[out]
 // ---------------------------------------------------------------------------------------------
 
-/// `y (=|+=) x · wᵀ + b`. `accum` adds into `y` (residual connections) instead of replacing it.
-/// One faer matmul over all N rows (`Par::Seq`: policy-sized products lose to rayon overhead).
+/// `y (=|+=) x · wᵀ + b` over `n` rows, `y` feature-major `[out, ldy]`. `accum` adds into `y`
+/// (residual connections). One faer matmul (`Par::Seq`: policy-sized products lose to rayon
+/// overhead).
 pub fn linear_forward(
-    y: &mut [f32], // [N, out], row stride ldy
+    y: &mut [f32], // [out, ldy] feature-major
     ldy: usize,
-    x: &[f32], // [N, in], row stride ldx
-    ldx: usize,
-    w: &[f32],         // [out, in]
-    b: Option<&[f32]>, // [out]
-    n: usize,
-    inp: usize,
+    x: MatRef<'_, f32>, // n × in
+    w: &[f32],          // [out, in]
+    b: Option<&[f32]>,  // [out]
     out: usize,
     accum: bool,
 ) {
+    let (n, inp) = (x.nrows(), x.ncols());
     let beta = if accum { Accum::Add } else { Accum::Replace };
     matmul(
-        view_mut(y, n, out, ldy),
+        fm_mut(y, n, out, ldy),
         beta,
-        MatRef::from_row_major_slice(w, out, inp),
-        view(x, n, inp, ldx),
+        x,
+        MatRef::from_row_major_slice(w, out, inp).transpose(),
         1.0f32,
         Par::Seq,
     );
@@ -67,57 +78,59 @@ pub fn linear_forward(
 }
 
 simd_fn! {
-    /// `y[r, :] += b` for each of the `n` rows (row stride `ld`).
+    /// `y[o, r] += b[o]` for rows `r < n` of the feature-major `y` (feature stride `ld`).
     pub fn add_bias(y: &mut [f32], ld: usize, b: &[f32], n: usize) {
-        for r in 0..n {
-            add_assign(&mut y[r * ld..r * ld + b.len()], b);
+        for (o, &bo) in b.iter().enumerate() {
+            for v in &mut y[o * ld..o * ld + n] {
+                *v += bo;
+            }
         }
     }
 }
 
 simd_fn! {
-    /// `db += Σ_rows dy[r, :]` over `n` rows of stride `ld`.
+    /// `db[o] += Σ_{r<n} dy[o, r]` over the feature-major `dy` (feature stride `ld`).
     pub fn bias_grad(db: &mut [f32], dy: &[f32], ld: usize, n: usize) {
-        for r in 0..n {
-            add_assign(db, &dy[r * ld..r * ld + db.len()]);
+        for (o, d) in db.iter_mut().enumerate() {
+            *d += super::simd::sum(&dy[o * ld..o * ld + n]);
         }
     }
 }
 
 /// Backward of [`linear_forward`], given `dy` and the forward's input `x`:
-/// `dw += dyᵀ·x`, `db += Σ_rows dy`, and, if asked, `dx (=|+=) dy·w` (`dx.2` = accumulate).
+/// `dw += dyᵀ·x`, `db += Σ_rows dy`, and, if asked, `dx (=|+=) dy·w` (feature-major, `dx.2` =
+/// accumulate).
+#[allow(clippy::too_many_arguments)]
 pub fn linear_backward(
-    dx: Option<(&mut [f32], usize, bool)>, // [N, in], row stride, accumulate?
+    dx: Option<(&mut [f32], usize, bool)>, // [in, ld] feature-major, accumulate?
     dw: &mut [f32],                        // [out, in]
     db: Option<&mut [f32]>,                // [out]
-    dy: &[f32],                            // [N, out], row stride ldy
+    dy: &[f32],                            // [out, ldy] feature-major
     ldy: usize,
-    x: &[f32], // [N, in], row stride ldx
-    ldx: usize,
-    w: &[f32], // [out, in]
-    n: usize,
-    inp: usize,
+    x: MatRef<'_, f32>, // n × in
+    w: &[f32],          // [out, in]
     out: usize,
 ) {
-    let dyv = view(dy, n, out, ldy);
+    let (n, inp) = (x.nrows(), x.ncols());
+    let dyv = fm(dy, n, out, ldy);
     if let Some((dx, lddx, accum)) = dx {
         let beta = if accum { Accum::Add } else { Accum::Replace };
-        // dX(in×N) = Wᵀ(in×out) · dY(out×N)
+        // dX(N×in) = dY(N×out) · W(out×in)
         matmul(
-            view_mut(dx, n, inp, lddx),
+            fm_mut(dx, n, inp, lddx),
             beta,
-            MatRef::from_row_major_slice(w, out, inp).transpose(),
             dyv,
+            MatRef::from_row_major_slice(w, out, inp),
             1.0f32,
             Par::Seq,
         );
     }
-    // dW(out×in) += dY(out×N) · Xᵀ(N×in)
+    // dW(out×in) += dYᵀ(out×N) · X(N×in)
     matmul(
         MatMut::from_row_major_slice_mut(dw, out, inp),
         Accum::Add,
-        dyv,
-        view(x, n, inp, ldx).transpose(),
+        dyv.transpose(),
+        x,
         1.0f32,
         Par::Seq,
     );
@@ -127,82 +140,118 @@ pub fn linear_backward(
 }
 
 // ---------------------------------------------------------------------------------------------
-// layernorm over the last dim C: y = (x − mean)·rstd·w + b
+// layernorm over the features of each row: y = (x − mean)·rstd·w + b
 // ---------------------------------------------------------------------------------------------
 
 simd_fn! {
-    /// LayerNorm of each row of `x [N, C]`. Caches `mean [N]` and `rstd [N]` (1/sqrt(var+eps),
-    /// biased variance, as PyTorch) for the backward.
+    /// LayerNorm of each of the `n` rows of the feature-major `x [C, n]`, across its C features.
+    /// Caches `mean [n]` and `rstd [n]` (1/sqrt(var + eps), biased variance, as PyTorch) for the
+    /// backward. Two passes for the variance; every loop runs over rows, i.e. across SIMD lanes.
     pub fn layernorm_forward(
-        y: &mut [f32],    // [N, C]
-        x: &[f32],        // [N, C]
+        y: &mut [f32],    // [C, n]
+        x: &[f32],        // [C, n]
         w: &[f32],        // [C]
         b: &[f32],        // [C]
-        mean: &mut [f32], // [N]
-        rstd: &mut [f32], // [N]
+        mean: &mut [f32], // [n]
+        rstd: &mut [f32], // [n]
         n: usize,
         c: usize,
         eps: f32,
     ) {
         let inv_c = 1.0 / c as f32;
-        for r in 0..n {
-            let xr = &x[r * c..(r + 1) * c];
-            let m = sum(xr) * inv_c;
-            let yr = &mut y[r * c..(r + 1) * c];
-            for i in 0..c {
-                yr[i] = xr[i] - m;
+        let (mean, rstd) = (&mut mean[..n], &mut rstd[..n]);
+        mean.fill(0.0);
+        for f in 0..c {
+            add_assign(mean, &x[f * n..(f + 1) * n]);
+        }
+        for m in mean.iter_mut() {
+            *m *= inv_c;
+        }
+        rstd.fill(0.0);
+        for f in 0..c {
+            for ((s, &v), &m) in rstd.iter_mut().zip(&x[f * n..(f + 1) * n]).zip(mean.iter()) {
+                let d = v - m;
+                *s += d * d;
             }
-            let var = super::simd::dot(yr, yr) * inv_c;
-            let s = 1.0 / (var + eps).sqrt();
-            for i in 0..c {
-                yr[i] = yr[i] * s * w[i] + b[i];
+        }
+        for s in rstd.iter_mut() {
+            *s = 1.0 / (*s * inv_c + eps).sqrt();
+        }
+        for f in 0..c {
+            let (wf, bf) = (w[f], b[f]);
+            let (yf, xf) = (&mut y[f * n..(f + 1) * n], &x[f * n..(f + 1) * n]);
+            for (((y, &v), &m), &s) in yf.iter_mut().zip(xf).zip(mean.iter()).zip(rstd.iter()) {
+                *y = (v - m) * s * wf + bf;
             }
-            mean[r] = m;
-            rstd[r] = s;
         }
     }
 }
 
 simd_fn! {
-    /// Backward of [`layernorm_forward`] from its input `x` and cached `mean`, `rstd`:
-    /// `dx += rstd·(dŷ − mean(dŷ) − x̂·mean(dŷ·x̂))` with `dŷ = dy·w`, `dw += Σ dy·x̂`, `db += Σ dy`.
+    /// Backward of [`layernorm_forward`] from its input `x` and cached `mean`, `rstd`: with
+    /// `x̂ = (x − mean)·rstd` and `dx̂ = dy·w`, `dx += rstd·(dx̂ − mean_c(dx̂) − x̂·mean_c(dx̂·x̂))`,
+    /// `dw += Σ_rows dy·x̂`, `db += Σ_rows dy`. `scratch` holds `2n` floats.
     pub fn layernorm_backward(
-        dx: &mut [f32], // [N, C], accumulated
+        dx: &mut [f32], // [C, n], accumulated
         dw: &mut [f32], // [C]
         db: &mut [f32], // [C]
-        dy: &[f32],     // [N, C]
-        x: &[f32],      // [N, C]
+        dy: &[f32],     // [C, n]
+        x: &[f32],      // [C, n]
         w: &[f32],      // [C]
-        mean: &[f32],   // [N]
-        rstd: &[f32],   // [N]
+        mean: &[f32],   // [n]
+        rstd: &[f32],   // [n]
+        scratch: &mut [f32], // [2n]
         n: usize,
         c: usize,
     ) {
         let inv_c = 1.0 / c as f32;
-        let mut xhat = [0.0f32; MAX_LN_DIM];
-        let mut dxhat = [0.0f32; MAX_LN_DIM];
-        let (xhat, dxhat) = (&mut xhat[..c], &mut dxhat[..c]);
-        for r in 0..n {
-            let (xr, dyr) = (&x[r * c..(r + 1) * c], &dy[r * c..(r + 1) * c]);
-            let (m, s) = (mean[r], rstd[r]);
-            for i in 0..c {
-                xhat[i] = (xr[i] - m) * s;
-                dxhat[i] = dyr[i] * w[i];
+        let (mean, rstd) = (&mean[..n], &rstd[..n]);
+        let (sum_d, sum_dx) = scratch[..2 * n].split_at_mut(n);
+        sum_d.fill(0.0);
+        sum_dx.fill(0.0);
+        // Rows in blocks of 16 lanes (then a tail) so the weight/bias sums vectorise too.
+        let full = n - n % 16;
+        for f in 0..c {
+            let wf = w[f];
+            let (xf, dyf) = (&x[f * n..(f + 1) * n], &dy[f * n..(f + 1) * n]);
+            let mut gw = [0.0f32; 16];
+            let mut gb = [0.0f32; 16];
+            for r0 in (0..full).step_by(16) {
+                let blk = r0..r0 + 16;
+                let (xs, ds, ms, rs) = (&xf[blk.clone()], &dyf[blk.clone()], &mean[blk.clone()], &rstd[blk.clone()]);
+                let (sd, sx) = (&mut sum_d[blk.clone()], &mut sum_dx[blk]);
+                for l in 0..16 {
+                    let xh = (xs[l] - ms[l]) * rs[l];
+                    let d = ds[l] * wf;
+                    sd[l] += d;
+                    sx[l] += d * xh;
+                    gw[l] += ds[l] * xh;
+                    gb[l] += ds[l];
+                }
             }
-            let mean_d = sum(dxhat) * inv_c;
-            let mean_dx = super::simd::dot(dxhat, xhat) * inv_c;
-            let dxr = &mut dx[r * c..(r + 1) * c];
-            for i in 0..c {
-                dxr[i] += (dxhat[i] - mean_d - xhat[i] * mean_dx) * s;
-                dw[i] += dyr[i] * xhat[i];
-                db[i] += dyr[i];
+            for r in full..n {
+                let xh = (xf[r] - mean[r]) * rstd[r];
+                let d = dyf[r] * wf;
+                sum_d[r] += d;
+                sum_dx[r] += d * xh;
+                gw[0] += dyf[r] * xh;
+                gb[0] += dyf[r];
+            }
+            dw[f] += super::simd::sum(&gw);
+            db[f] += super::simd::sum(&gb);
+        }
+        for f in 0..c {
+            let wf = w[f];
+            let (xf, dyf, dxf) = (&x[f * n..(f + 1) * n], &dy[f * n..(f + 1) * n], &mut dx[f * n..(f + 1) * n]);
+            for r in 0..n {
+                let xh = (xf[r] - mean[r]) * rstd[r];
+                dxf[r] += (dyf[r] * wf - sum_d[r] * inv_c - xh * sum_dx[r] * inv_c) * rstd[r];
             }
         }
     }
 }
 
-/// Widest LayerNorm the backward's stack scratch supports (the model config is checked
-/// against it).
+/// Widest LayerNorm a config may ask for.
 pub const MAX_LN_DIM: usize = 1024;
 
 // ---------------------------------------------------------------------------------------------
@@ -241,23 +290,21 @@ fn gelu(x: f32) -> f32 {
     0.5 * x * (1.0 + tanh_fast(SQRT_2_OVER_PI * (x + GELU_C * x * x * x)))
 }
 
-#[inline(always)]
-fn gelu_grad(x: f32) -> f32 {
-    let t = tanh_fast(SQRT_2_OVER_PI * (x + GELU_C * x * x * x));
-    0.5 * (1.0 + t) + 0.5 * x * (1.0 - t * t) * SQRT_2_OVER_PI * (1.0 + 3.0 * GELU_C * x * x)
-}
-
 simd_fn! {
-    /// `y = gelu(x)` elementwise.
-    pub fn gelu_forward(y: &mut [f32], x: &[f32]) {
-        for (y, &x) in y.iter_mut().zip(x) {
-            *y = gelu(x);
+    /// Training forward: `y = gelu(x)`, and `x` is overwritten with `gelu'(x)` — the only thing
+    /// the backward needs (one tanh per element in total, none in the backward).
+    pub fn gelu_forward(y: &mut [f32], x: &mut [f32]) {
+        for (y, x) in y.iter_mut().zip(x.iter_mut()) {
+            let v = *x;
+            let t = tanh_fast(SQRT_2_OVER_PI * (v + GELU_C * v * v * v));
+            *y = 0.5 * v * (1.0 + t);
+            *x = 0.5 * (1.0 + t) + 0.5 * v * (1.0 - t * t) * SQRT_2_OVER_PI * (1.0 + 3.0 * GELU_C * v * v);
         }
     }
 }
 
 simd_fn! {
-    /// `x = gelu(x)` in place (inference: the pre-activation is not needed afterwards).
+    /// `x = gelu(x)` in place (inference: nothing is kept for a backward).
     pub fn gelu_inplace(x: &mut [f32]) {
         for v in x.iter_mut() {
             *v = gelu(*v);
@@ -266,11 +313,11 @@ simd_fn! {
 }
 
 simd_fn! {
-    /// Backward of [`gelu_forward`] from its input `x`: `d = d · gelu'(x)`, in place (the
-    /// gradient with respect to the output becomes the gradient with respect to the input).
-    pub fn gelu_backward(d: &mut [f32], x: &[f32]) {
-        for (d, &x) in d.iter_mut().zip(x) {
-            *d *= gelu_grad(x);
+    /// Backward of [`gelu_forward`] from the derivative it left behind: `d *= gelu'(x)`, in
+    /// place (dL/d output becomes dL/d input).
+    pub fn gelu_backward(d: &mut [f32], grad: &[f32]) {
+        for (d, &g) in d.iter_mut().zip(grad) {
+            *d *= g;
         }
     }
 }
@@ -312,34 +359,13 @@ impl Linear {
     }
 
     /// [`linear_forward`] with this layer's tensors from `p`.
-    #[allow(clippy::too_many_arguments)]
-    pub fn forward(
-        &self,
-        p: &[f32],
-        y: &mut [f32],
-        ldy: usize,
-        x: &[f32],
-        ldx: usize,
-        n: usize,
-        accum: bool,
-    ) {
+    pub fn forward(&self, p: &[f32], y: &mut [f32], ldy: usize, x: MatRef<'_, f32>, accum: bool) {
+        debug_assert_eq!(x.ncols(), self.inp);
         let b = self.b_range().map(|r| &p[r]);
-        linear_forward(
-            y,
-            ldy,
-            x,
-            ldx,
-            &p[self.w_range()],
-            b,
-            n,
-            self.inp,
-            self.out,
-            accum,
-        );
+        linear_forward(y, ldy, x, &p[self.w_range()], b, self.out, accum);
     }
 
     /// [`linear_backward`], accumulating this layer's gradients into `g` (same layout as `p`).
-    #[allow(clippy::too_many_arguments)]
     pub fn backward(
         &self,
         p: &[f32],
@@ -347,29 +373,15 @@ impl Linear {
         dx: Option<(&mut [f32], usize, bool)>,
         dy: &[f32],
         ldy: usize,
-        x: &[f32],
-        ldx: usize,
-        n: usize,
+        x: MatRef<'_, f32>,
     ) {
         let w = &p[self.w_range()];
         match self.b_range() {
             Some(br) => {
                 let (dw, db) = two_mut(g, self.w_range(), br);
-                linear_backward(dx, dw, Some(db), dy, ldy, x, ldx, w, n, self.inp, self.out);
+                linear_backward(dx, dw, Some(db), dy, ldy, x, w, self.out);
             }
-            None => linear_backward(
-                dx,
-                &mut g[self.w_range()],
-                None,
-                dy,
-                ldy,
-                x,
-                ldx,
-                w,
-                n,
-                self.inp,
-                self.out,
-            ),
+            None => linear_backward(dx, &mut g[self.w_range()], None, dy, ldy, x, w, self.out),
         }
     }
 }
@@ -384,7 +396,7 @@ pub(crate) struct LayerNorm {
 }
 
 impl LayerNorm {
-    /// [`layernorm_forward`] over `n` contiguous rows.
+    /// [`layernorm_forward`] over the `n` rows of a feature-major `[dim, n]` buffer.
     pub fn forward(
         &self,
         p: &[f32],
@@ -419,11 +431,24 @@ impl LayerNorm {
         x: &[f32],
         mean: &[f32],
         rstd: &[f32],
+        scratch: &mut [f32],
         n: usize,
     ) {
         let c = self.dim;
         let (dw, db) = two_mut(g, self.w..self.w + c, self.b..self.b + c);
-        layernorm_backward(dx, dw, db, dy, x, &p[self.w..self.w + c], mean, rstd, n, c);
+        layernorm_backward(
+            dx,
+            dw,
+            db,
+            dy,
+            x,
+            &p[self.w..self.w + c],
+            mean,
+            rstd,
+            scratch,
+            n,
+            c,
+        );
     }
 }
 
@@ -447,103 +472,132 @@ mod tests {
 
     #[test]
     fn linear_gradients() {
-        // Strided rows on both sides: every 3rd row of x, every 2nd row of y.
-        let (n, inp, out, ldx, ldy) = (5, 4, 3, 3 * 4, 2 * 3);
-        let mut x = randn(n * ldx, 1.0, 1);
+        // Feature-major input with a padded feature stride, output with another.
+        let (n, inp, out, ldx, ldy) = (5, 4, 3, 7, 6);
+        let mut x = randn(inp * ldx, 1.0, 1);
         let mut w = randn(out * inp, 0.5, 2);
         let mut b = randn(out, 0.5, 3);
-        let wy = randn(n * ldy, 1.0, 4);
-        let fwd = |x: &[f32], w: &[f32], b: &[f32]| {
-            let mut y = vec![0.0; n * ldy];
-            linear_forward(&mut y, ldy, x, ldx, w, Some(b), n, inp, out, false);
-            // Only the rows the op writes carry weight.
-            (0..n)
-                .map(|r| project(&wy[r * ldy..r * ldy + out], &y[r * ldy..r * ldy + out]))
+        let wy = randn(out * ldy, 1.0, 4);
+        // Only the rows the op writes carry weight.
+        let f = |x: &[f32], w: &[f32], b: &[f32]| {
+            let mut y = vec![0.0; out * ldy];
+            linear_forward(&mut y, ldy, fm(x, n, inp, ldx), w, Some(b), out, false);
+            (0..out)
+                .map(|o| project(&wy[o * ldy..o * ldy + n], &y[o * ldy..o * ldy + n]))
                 .sum::<f64>()
         };
-        let mut dx = vec![0.0; n * ldx];
+        let mut dy = vec![0.0; out * ldy];
+        for o in 0..out {
+            dy[o * ldy..o * ldy + n].copy_from_slice(&wy[o * ldy..o * ldy + n]);
+        }
+        let mut dx = vec![0.0; inp * ldx];
         let (mut dw, mut db) = (vec![0.0; out * inp], vec![0.0; out]);
         linear_backward(
             Some((&mut dx, ldx, false)),
             &mut dw,
             Some(&mut db),
-            &wy,
+            &dy,
             ldy,
-            &x,
-            ldx,
+            fm(&x, n, inp, ldx),
             &w,
-            n,
-            inp,
             out,
         );
         let (w0, b0, x0) = (w.clone(), b.clone(), x.clone());
-        check_grad("linear dx", &mut x, &dx, 1e-2, |x| fwd(x, &w0, &b0));
-        check_grad("linear dw", &mut w, &dw, 1e-2, |w| fwd(&x0, w, &b0));
-        check_grad("linear db", &mut b, &db, 1e-2, |b| fwd(&x0, &w0, b));
+        check_grad("linear dx", &mut x, &dx, 1e-2, |x| f(x, &w0, &b0));
+        check_grad("linear dw", &mut w, &dw, 1e-2, |w| f(&x0, w, &b0));
+        check_grad("linear db", &mut b, &db, 1e-2, |b| f(&x0, &w0, b));
     }
 
+    /// A sample-major input (every 2nd group of 3 columns of a [n, 9] matrix) and
+    /// accumulation into the output.
     #[test]
-    fn linear_accumulates() {
-        let (n, inp, out) = (3, 2, 2);
-        let x = randn(n * inp, 1.0, 5);
+    fn linear_sample_major_input_and_accumulate() {
+        let (n, inp, out) = (4, 3, 2);
+        let x = randn(n * 9, 1.0, 5);
         let w = randn(out * inp, 1.0, 6);
-        let mut y1 = vec![0.0; n * out];
-        linear_forward(&mut y1, out, &x, inp, &w, None, n, inp, out, false);
-        let mut y2 = vec![1.0; n * out];
-        linear_forward(&mut y2, out, &x, inp, &w, None, n, inp, out, true);
-        for (a, b) in y1.iter().zip(&y2) {
-            assert!((a + 1.0 - b).abs() < 1e-6);
+        let mut y = vec![1.0; out * n];
+        linear_forward(&mut y, n, sm(&x[3..], n, inp, 9), &w, None, out, true);
+        for r in 0..n {
+            for o in 0..out {
+                let want: f32 = 1.0
+                    + (0..inp)
+                        .map(|i| w[o * inp + i] * x[r * 9 + 3 + i])
+                        .sum::<f32>();
+                assert!((y[o * n + r] - want).abs() < 1e-5);
+            }
         }
     }
 
     #[test]
     fn layernorm_gradients() {
-        let (n, c) = (4, 24);
-        let mut x = randn(n * c, 1.5, 7);
+        // n = 21 rows: one 16-lane block and a tail.
+        let (n, c) = (21, 12);
+        let mut x = randn(c * n, 1.5, 7);
         for (i, v) in x.iter_mut().enumerate() {
-            *v += (i / c) as f32; // different mean per row
+            *v += (i % n) as f32 * 0.1; // a different mean per row
         }
         let mut w = randn(c, 0.5, 8).iter().map(|v| v + 1.0).collect::<Vec<_>>();
         let mut b = randn(c, 0.5, 9);
-        let wy = randn(n * c, 1.0, 10);
-        let fwd = |x: &[f32], w: &[f32], b: &[f32]| {
-            let (mut y, mut m, mut s) = (vec![0.0; n * c], vec![0.0; n], vec![0.0; n]);
+        let wy = randn(c * n, 1.0, 10);
+        let f = |x: &[f32], w: &[f32], b: &[f32]| {
+            let (mut y, mut m, mut s) = (vec![0.0; c * n], vec![0.0; n], vec![0.0; n]);
             layernorm_forward(&mut y, x, w, b, &mut m, &mut s, n, c, 1e-5);
             project(&wy, &y)
         };
-        let (mut y, mut m, mut s) = (vec![0.0; n * c], vec![0.0; n], vec![0.0; n]);
+        let (mut y, mut m, mut s) = (vec![0.0; c * n], vec![0.0; n], vec![0.0; n]);
         layernorm_forward(&mut y, &x, &w, &b, &mut m, &mut s, n, c, 1e-5);
-        let (mut dx, mut dw, mut db) = (vec![0.0; n * c], vec![0.0; c], vec![0.0; c]);
-        layernorm_backward(&mut dx, &mut dw, &mut db, &wy, &x, &w, &m, &s, n, c);
+        // Row 3 against a direct computation.
+        let row: Vec<f64> = (0..c).map(|f| x[f * n + 3] as f64).collect();
+        let mu = row.iter().sum::<f64>() / c as f64;
+        let var = row.iter().map(|v| (v - mu) * (v - mu)).sum::<f64>() / c as f64;
+        let want = (row[5] - mu) / (var + 1e-5).sqrt() * w[5] as f64 + b[5] as f64;
+        assert!((y[5 * n + 3] as f64 - want).abs() < 1e-5);
+        let (mut dx, mut dw, mut db) = (vec![0.0; c * n], vec![0.0; c], vec![0.0; c]);
+        let mut scratch = vec![0.0; 2 * n];
+        layernorm_backward(
+            &mut dx,
+            &mut dw,
+            &mut db,
+            &wy,
+            &x,
+            &w,
+            &m,
+            &s,
+            &mut scratch,
+            n,
+            c,
+        );
         let (w0, b0, x0) = (w.clone(), b.clone(), x.clone());
-        check_grad("layernorm dx", &mut x, &dx, 1e-2, |x| fwd(x, &w0, &b0));
-        check_grad("layernorm dw", &mut w, &dw, 1e-2, |w| fwd(&x0, w, &b0));
-        check_grad("layernorm db", &mut b, &db, 1e-2, |b| fwd(&x0, &w0, b));
+        check_grad("layernorm dx", &mut x, &dx, 1e-2, |x| f(x, &w0, &b0));
+        check_grad("layernorm dw", &mut w, &dw, 1e-2, |w| f(&x0, w, &b0));
+        check_grad("layernorm db", &mut b, &db, 1e-2, |b| f(&x0, &w0, b));
     }
 
     #[test]
     fn gelu_gradient_and_reference_values() {
         let mut x = randn(64, 2.0, 11);
         let wy = randn(64, 1.0, 12);
-        let fwd = |x: &[f32]| {
-            let mut y = vec![0.0; x.len()];
-            gelu_forward(&mut y, x);
+        let f = |x: &[f32]| {
+            let mut y = x.to_vec();
+            gelu_inplace(&mut y);
             project(&wy, &y)
         };
+        let (mut y, mut grad) = (vec![0.0; 64], x.clone());
+        gelu_forward(&mut y, &mut grad);
         let mut d = wy.clone();
-        gelu_backward(&mut d, &x);
-        check_grad("gelu", &mut x, &d, 1e-2, fwd);
+        gelu_backward(&mut d, &grad);
+        check_grad("gelu", &mut x, &d, 1e-2, f);
         // torch.nn.functional.gelu(torch.tensor([-3., -1., 0.5, 2.]), approximate="tanh")
-        let mut y = [0.0f32; 4];
-        gelu_forward(&mut y, &[-3.0, -1.0, 0.5, 2.0]);
+        let mut z = [-3.0f32, -1.0, 0.5, 2.0];
+        let (mut y, mut g) = ([0.0f32; 4], z);
+        gelu_forward(&mut y, &mut g);
         for (a, b) in y
             .iter()
-            .zip([-0.003_637_392_6f32, -0.158_808, 0.345_714, 1.954_598])
+            .zip([-0.003_637_392_f32, -0.158_808_01, 0.345_714, 1.954_597_7])
         {
             assert!((a - b).abs() < 1e-5, "{a} vs {b}");
         }
-        let mut z = [-3.0f32, -1.0, 0.5, 2.0];
         gelu_inplace(&mut z);
-        assert_eq!(z, y);
+        assert_eq!(z, y, "training and inference GELU agree bit for bit");
     }
 }

@@ -123,12 +123,27 @@ fn reduce(mut acc: [f32; LANES]) -> f32 {
     acc[0]
 }
 
-/// `y[i] += alpha · x[i]`.
+/// `e^x` for f32, Cephes' `expf` scheme: `x = n·ln 2 + r` with |r| ≤ ln2/2 (Cody–Waite split of
+/// ln 2), a degree-7 polynomial for `e^r`, and `2^n` built from the exponent bits. Inputs are
+/// clamped to [−87, 88] (results stay normal; `e^−∞` gives 1.6e−38, callers that need exact
+/// zeros mask). Max relative error ~2e−7 (see the test). Unlike libm's `expf` it inlines and
+/// vectorises.
 #[inline(always)]
-pub(crate) fn axpy(y: &mut [f32], alpha: f32, x: &[f32]) {
-    for (y, &x) in y.iter_mut().zip(x) {
-        *y += alpha * x;
-    }
+pub(crate) fn exp_fast(x: f32) -> f32 {
+    const LOG2E: f32 = std::f32::consts::LOG2_E;
+    const LN2_HI: f32 = 0.693_359_4;
+    const LN2_LO: f32 = -2.121_944_4e-4;
+    const ROUND: f32 = 12_582_912.0; // 1.5 · 2²³: adding it rounds to an integer
+    let x = x.clamp(-87.0, 88.0);
+    let n = (x * LOG2E + ROUND) - ROUND;
+    let r = x - n * LN2_HI - n * LN2_LO;
+    let p = ((((1.987_569_1e-4f32 * r + 1.398_199_9e-3) * r + 8.333_452e-3) * r + 4.166_579_6e-2)
+        * r
+        + 1.666_666_5e-1)
+        * r
+        + 0.5;
+    let e = r * r * p + r + 1.0;
+    e * f32::from_bits(((n as i32 + 127) as u32) << 23)
 }
 
 /// `y[i] += x[i]`.
@@ -145,6 +160,20 @@ mod tests {
 
     simd_fn! {
         fn dispatched_dot(a: &[f32], b: &[f32]) -> f32 { dot(a, b) }
+    }
+
+    #[test]
+    fn exp_fast_matches_f64() {
+        let mut worst = 0.0f64;
+        for i in -870_000..=880_000 {
+            let x = i as f32 * 1e-4;
+            let e = exp_fast(x) as f64;
+            let r = (x as f64).exp();
+            worst = worst.max((e - r).abs() / r);
+        }
+        assert!(worst < 3e-7, "max relative error {worst:e}");
+        assert_eq!(exp_fast(0.0), 1.0);
+        assert!(exp_fast(f32::NEG_INFINITY) < 1e-37);
     }
 
     #[test]

@@ -119,7 +119,7 @@ fn whole_model_gradient_matches_finite_differences() {
         let w_ls = randn(b * k * 8, 1.0, 4);
         let w_v = randn(b, 1.0, 5);
         let w_q = if with_q { randn(b, 1.0, 6) } else { Vec::new() };
-        let mut ws = TrainWorkspace::new(&model, b, 1);
+        let mut ws = TrainWorkspace::new(&model, b);
         let objective = |m: &ActorCritic, ws: &mut TrainWorkspace| {
             let h = m.forward_train(ws, &obs, &actions, with_q).unwrap();
             let q = if with_q { project(&w_q, h.q) } else { 0.0 };
@@ -161,7 +161,7 @@ fn backward_accumulates_and_skips_absent_heads() {
     let (b, k) = (2, 2);
     let (model, obs) = model_with_norm(tiny(k), 7, b);
     let actions = randn(b * k * 8, 1.0, 8);
-    let mut ws = TrainWorkspace::new(&model, b, 1);
+    let mut ws = TrainWorkspace::new(&model, b);
     let dv = randn(b, 1.0, 9);
     model.forward_train(&mut ws, &obs, &actions, false).unwrap();
     let mut g1 = vec![0.0; model.num_params()];
@@ -219,7 +219,7 @@ fn causal_mask_hides_future_actions() {
     let (b, k) = (4, 4);
     let (model, obs) = model_with_norm(ModelConfig::preset("small", k).unwrap(), 11, b);
     let actions = randn(b * k * 8, 1.0, 12);
-    let mut ws = TrainWorkspace::new(&model, b, 1);
+    let mut ws = TrainWorkspace::new(&model, b);
     let (mu1, ls1, v1, q1) =
         heads_owned(&model.forward_train(&mut ws, &obs, &actions, true).unwrap());
     let mut changed = actions.clone();
@@ -254,8 +254,8 @@ fn sampling_agrees_with_teacher_forcing() {
     for k in [1, 4, 8] {
         let b = 5;
         let (model, obs) = model_with_norm(ModelConfig::preset("small", k).unwrap(), 13, b);
-        let mut iws = InferWorkspace::new(&model, b, 1);
-        let mut tws = TrainWorkspace::new(&model, b, 1);
+        let mut iws = InferWorkspace::new(&model, b);
+        let mut tws = TrainWorkspace::new(&model, b);
         let (mut act, mut logp, mut v) = (vec![0.0; b * k * 8], vec![0.0; b], vec![0.0; b]);
         let mut rng = rand_pcg::Pcg64::seed_from_u64(14);
         model
@@ -293,18 +293,45 @@ fn sampling_agrees_with_teacher_forcing() {
     }
 }
 
-/// Splitting the batch over shards gives the same numbers (up to matmul rounding) and, for
-/// sampling, the same noise.
+/// A batch larger than one micro-shard, on 1 and 3 threads, gives the same numbers (up to
+/// matmul rounding) as smaller batches: outputs per sample, gradients as sums over samples,
+/// and, for sampling, the same noise.
 #[test]
-fn sharded_passes_agree_with_one_shard() {
-    let (b, k) = (7, 4);
+fn micro_shards_and_threads_agree_with_small_batches() {
+    let (b, k) = (300, 4);
     let (model, obs) = model_with_norm(ModelConfig::preset("small", k).unwrap(), 15, b);
     let pool = rayon::ThreadPoolBuilder::new()
         .num_threads(3)
         .build()
         .unwrap();
-    let run_act = |threads: usize| {
-        let mut ws = InferWorkspace::new(&model, b, threads);
+    let close = |a: &[f32], b: &[f32], what: &str| {
+        assert_eq!(a.len(), b.len());
+        for (i, (x, y)) in a.iter().zip(b).enumerate() {
+            assert!(
+                (x - y).abs() <= 1e-4 * x.abs().max(1.0),
+                "{what}[{i}]: {x} vs {y}"
+            );
+        }
+    };
+    let act = |threads: usize, obs: &[f32]| {
+        let n = obs.len() / 36;
+        let mut ws = InferWorkspace::with_threads(&model, n, threads);
+        let (mut a, mut l, mut v) = (vec![0.0; n * k * 8], vec![0.0; n], vec![0.0; n]);
+        pool.install(|| model.act(&mut ws, obs, ActMode::Mean, &mut a, &mut l, &mut v))
+            .unwrap();
+        (a, l, v)
+    };
+    let (a1, l1, v1) = act(1, &obs);
+    let (a3, l3, v3) = act(3, &obs);
+    close(&a1, &a3, "actions");
+    close(&l1, &l3, "logp");
+    close(&v1, &v3, "value");
+    let (a_tail, _, v_tail) = act(1, &obs[290 * 36..]);
+    close(&a1[290 * k * 8..], &a_tail, "actions of the last 10 alone");
+    close(&v1[290..], &v_tail, "values of the last 10 alone");
+    // Sampling draws the same noise whatever the split.
+    let sample = |threads: usize| {
+        let mut ws = InferWorkspace::with_threads(&model, b, threads);
         let (mut a, mut l, mut v) = (vec![0.0; b * k * 8], vec![0.0; b], vec![0.0; b]);
         let mut rng = rand_pcg::Pcg64::seed_from_u64(16);
         pool.install(|| {
@@ -318,44 +345,50 @@ fn sharded_passes_agree_with_one_shard() {
             )
         })
         .unwrap();
-        (a, l, v)
+        a
     };
+    close(&sample(1), &sample(3), "sampled actions");
+
     let actions = randn(b * k * 8, 1.0, 17);
     let dmu = randn(b * k * 8, 1.0, 18);
     let dv = randn(b, 1.0, 19);
-    let run_train = |threads: usize| {
-        let mut ws = TrainWorkspace::new(&model, b, threads);
+    let grad = |threads: usize, lo: usize, hi: usize| {
+        let mut ws = TrainWorkspace::with_threads(&model, hi - lo, threads);
         let mut g = vec![0.0; model.num_params()];
+        let d = HeadGrads {
+            mu: &dmu[lo * k * 8..hi * k * 8],
+            value: &dv[lo..hi],
+            ..Default::default()
+        };
         pool.install(|| {
-            model.forward_train(&mut ws, &obs, &actions, false).unwrap();
-            model
-                .backward(
+            let h = model
+                .forward_train(
                     &mut ws,
-                    &HeadGrads {
-                        mu: &dmu,
-                        value: &dv,
-                        ..Default::default()
-                    },
-                    &mut g,
+                    &obs[lo * 36..hi * 36],
+                    &actions[lo * k * 8..hi * k * 8],
+                    false,
                 )
                 .unwrap();
-        });
-        g
+            let mu = h.mu.to_vec();
+            model.backward(&mut ws, &d, &mut g).unwrap();
+            (g, mu)
+        })
     };
-    let close = |a: &[f32], b: &[f32], what: &str| {
-        for (x, y) in a.iter().zip(b) {
-            assert!(
-                (x - y).abs() <= 1e-4 * x.abs().max(1.0),
-                "{what}: {x} vs {y}"
-            );
-        }
-    };
-    let (a1, l1, v1) = run_act(1);
-    let (a3, l3, v3) = run_act(3);
-    close(&a1, &a3, "actions");
-    close(&l1, &l3, "logp");
-    close(&v1, &v3, "value");
-    close(&run_train(1), &run_train(3), "gradients");
+    let (g1, mu1) = grad(1, 0, b);
+    let (g3, mu3) = grad(3, 0, b);
+    close(&mu1, &mu3, "μ");
+    close(&g1, &g3, "gradients, 1 vs 3 threads");
+    let (mut halves, _) = grad(1, 0, 150);
+    let (second, mu_second) = grad(1, 150, b);
+    close(
+        &mu1[150 * k * 8..],
+        &mu_second,
+        "μ of the second half alone",
+    );
+    for (h, s) in halves.iter_mut().zip(&second) {
+        *h += s;
+    }
+    close(&g1, &halves, "gradient = sum of the halves' gradients");
 }
 
 // ---------------------------------------------------------------------------------------------
@@ -395,7 +428,7 @@ fn tiny_model_fits_a_synthetic_target() {
             ..Default::default()
         },
     );
-    let mut ws = TrainWorkspace::new(&model, b, 1);
+    let mut ws = TrainWorkspace::new(&model, b);
     let mut d = HeadGradBuf::new(model.config(), b);
     let mut grads = vec![0.0; model.num_params()];
     let (mut first, mut last) = ((0.0, 0.0), (0.0, 0.0));
@@ -428,8 +461,8 @@ fn tiny_model_fits_a_synthetic_target() {
 fn freeze_keeps_the_actor_bit_identical() {
     let (b, k) = (16, 4);
     let (mut model, obs) = model_with_norm(ModelConfig::preset("small", k).unwrap(), 23, b);
-    let mut iws = InferWorkspace::new(&model, b, 1);
-    let mut tws = TrainWorkspace::new(&model, b, 1);
+    let mut iws = InferWorkspace::new(&model, b);
+    let mut tws = TrainWorkspace::new(&model, b);
     let (mut act, mut logp_old, mut v0) = (vec![0.0; b * k * 8], vec![0.0; b], vec![0.0; b]);
     let snapshot =
         |m: &ActorCritic, iws: &mut InferWorkspace, tws: &mut TrainWorkspace, act: &[f32]| {
@@ -530,7 +563,7 @@ fn trained_fixture() -> (ActorCritic, TrainState, Vec<f32>) {
     let mut opt = AdamW::new(model.layout(), AdamWConfig::default());
     opt.set_lr(ParamGroup::Value, 2e-3);
     opt.freeze_all_except(&[ParamGroup::Value, ParamGroup::Q]);
-    let mut ws = TrainWorkspace::new(&model, b, 1);
+    let mut ws = TrainWorkspace::new(&model, b);
     let actions = randn(b * 32, 1.0, 32);
     let dq = randn(b, 1.0, 33);
     for _ in 0..3 {
@@ -562,10 +595,20 @@ fn trained_fixture() -> (ActorCritic, TrainState, Vec<f32>) {
     (model, train, obs)
 }
 
-fn outputs(m: &ActorCritic, obs: &[f32]) -> (Vec<f32>, Vec<f32>, Vec<f32>, Vec<f32>, Vec<f32>) {
+/// Everything a model computes for `obs`: sampled actions, log π, V, μ and Q of those actions.
+#[derive(Debug, PartialEq)]
+struct Outputs {
+    actions: Vec<f32>,
+    logp: Vec<f32>,
+    value: Vec<f32>,
+    mu: Vec<f32>,
+    q: Vec<f32>,
+}
+
+fn outputs(m: &ActorCritic, obs: &[f32]) -> Outputs {
     let b = obs.len() / 36;
     let k = m.config().chunk_len;
-    let mut iws = InferWorkspace::new(m, b, 1);
+    let mut iws = InferWorkspace::new(m, b);
     let (mut a, mut l, mut v) = (vec![0.0; b * k * 8], vec![0.0; b], vec![0.0; b]);
     m.act(
         &mut iws,
@@ -576,9 +619,15 @@ fn outputs(m: &ActorCritic, obs: &[f32]) -> (Vec<f32>, Vec<f32>, Vec<f32>, Vec<f
         &mut v,
     )
     .unwrap();
-    let mut tws = TrainWorkspace::new(m, b, 1);
+    let mut tws = TrainWorkspace::new(m, b);
     let h = m.forward_train(&mut tws, obs, &a, true).unwrap();
-    (a, l, v, h.mu.to_vec(), h.q.to_vec())
+    Outputs {
+        actions: a,
+        logp: l,
+        value: v,
+        mu: h.mu.to_vec(),
+        q: h.q.to_vec(),
+    }
 }
 
 /// save → load gives bit-identical outputs and the same training state.
@@ -780,7 +829,6 @@ fn flat_weights_hot_swap() {
     assert_eq!(actor.params(), &before[..]);
     let allocs = count_allocations(|| actor.load_flat(source.fingerprint(), &flat).unwrap());
     assert_eq!(allocs, 0, "load_flat allocates");
-    assert_eq!(outputs(&actor, &obs).0, outputs(&source, &obs).0);
     assert_eq!(outputs(&actor, &obs), outputs(&source, &obs));
 }
 
@@ -797,7 +845,7 @@ fn no_allocation_after_warm_up() {
     let (mut a, mut l, mut v) = (vec![0.0; b * k * 8], vec![0.0; b], vec![0.0; b]);
     let mut rng = rand_pcg::Pcg64::seed_from_u64(42);
     // 1 thread.
-    let mut ws = InferWorkspace::new(&model, b, 1);
+    let mut ws = InferWorkspace::new(&model, b);
     model
         .act(
             &mut ws,
@@ -840,7 +888,7 @@ fn no_allocation_after_warm_up() {
         .start_handler(|_| ARMED.with(|a| a.set(true)))
         .build()
         .unwrap();
-    let mut ws2 = InferWorkspace::new(&model, b, 2);
+    let mut ws2 = InferWorkspace::with_threads(&model, b, 2);
     pool.install(|| {
         model.act(
             &mut ws2,
@@ -855,7 +903,7 @@ fn no_allocation_after_warm_up() {
     // faer's matmul allocates a thread-local packing buffer on a thread's first product; which
     // worker runs which shard is up to rayon, so warm every worker explicitly.
     pool.broadcast(|_| {
-        let mut ws = InferWorkspace::new(&model, 1, 1);
+        let mut ws = InferWorkspace::new(&model, 1);
         let (mut a, mut l, mut v) = (vec![0.0; k * 8], [0.0], [0.0]);
         model
             .act(&mut ws, &obs[..36], ActMode::Mean, &mut a, &mut l, &mut v)
@@ -882,7 +930,7 @@ fn no_allocation_after_warm_up() {
 
     // A PPO step: forward, losses, backward, AdamW.
     let mut model = model;
-    let mut tws = TrainWorkspace::new(&model, b, 1);
+    let mut tws = TrainWorkspace::new(&model, b);
     let mut opt = AdamW::new(model.layout(), AdamWConfig::default());
     let mut d = HeadGradBuf::new(model.config(), b);
     let (mut logp, mut d_logp) = (vec![0.0; b], vec![0.0; b]);

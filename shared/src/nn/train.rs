@@ -1,21 +1,24 @@
 //! The teacher-forced training pass: [`ActorCritic::forward_train`] caches every activation the
 //! backward needs, [`ActorCritic::backward`] walks the same layers in reverse.
 //!
-//! Shapes (per shard of `n` samples): E = 5 encoder tokens (rows `b·E + e`), T decoder tokens
-//! (rows `b·T + t`: start, a₁ … a_{T−1}), C = d_model, F = d_ff, H heads, A = act_dim,
-//! k = chunk_len, Hh = head_hidden. T = k when Q is not wanted (the token of a_k only feeds Q),
-//! T = k + 1 with Q.
+//! Shapes, per shard of `n` samples padded to `np` (a multiple of [`LANES`]; padding samples
+//! have zero inputs and zero head gradients, so they contribute nothing): E = 5 encoder tokens,
+//! T decoder tokens (start, a₁ … a_{T−1}), C = d_model, F = d_ff, H heads, A = act_dim,
+//! k = chunk_len, Hh = head_hidden. Encoder buffers are feature-major `[·, ne]` with
+//! `ne = E·np` rows, decoder buffers `[·, nt]` with `nt = T·np` rows, rows token-major (row
+//! `t·np + b`). T = k when Q is not wanted (the token of a_k only feeds Q), T = k + 1 with Q.
 //!
-//! Threads: the batch is cut into one contiguous shard per workspace thread; each shard runs
-//! the whole pass sequentially on its own buffers (rayon over shards), shard 0 accumulates into
-//! the caller's gradient slab and the others into private slabs that are summed at the end.
+//! Micro-shards and threads: the batch is cut into contiguous micro-shards of at most
+//! [`MICRO_BATCH`] samples, each running the whole pass on its own buffers; each thread runs a
+//! contiguous run of them (rayon over runs). Thread 0 accumulates into the caller's gradient
+//! slab, the others into private slabs summed at the end.
 
 use rayon::prelude::*;
 
-use super::attention::{attention_backward, attention_forward, AttnDims, AttnGrad};
+use super::attention::{attention_backward, attention_forward, AttnDims, LANES};
 use super::config::ENC_TOKENS as E;
-use super::model::{sigmoid, ActorCritic, Dims, HeadGrads, Heads, NnError};
-use super::ops::{add_bias, bias_grad, gelu_backward, gelu_forward};
+use super::model::{shard_size, sigmoid, ActorCritic, Dims, HeadGrads, Heads, NnError};
+use super::ops::{add_bias, bias_grad, fm, gelu_backward, gelu_forward, sm, LayerNorm, Linear};
 use super::simd::add_assign;
 use crate::layout::{OBS_DIM, OBS_GROUPS};
 
@@ -34,80 +37,82 @@ impl LnStats {
     }
 }
 
-/// Activations of one self-attention + feed-forward block (encoder, or the self part of a
-/// decoder block), `rows` = n·tokens.
-struct SelfBlockActs {
-    ln1: LnStats,
-    h1: Vec<f32>,    // [rows, C]  ln1 output
-    qkv: Vec<f32>,   // [rows, 3C]
-    att: Vec<f32>,   // [n, H, T, T] probabilities
-    y: Vec<f32>,     // [rows, C]  attention output (before the out projection)
-    x_mid: Vec<f32>, // [rows, C]  residual after attention
-}
-
-/// Activations of a GELU feed-forward sub-block.
-struct FfActs {
+/// Activations of a pre-LN self-attention sub-block (encoder, or the first part of a decoder
+/// block) over `rows` = np·tokens rows.
+struct SelfActs {
     ln: LnStats,
-    h: Vec<f32>,      // [rows, C]  LN output
-    ff_pre: Vec<f32>, // [rows, F]
-    ff_act: Vec<f32>, // [rows, F]
+    h: Vec<f32>,     // [C, rows]   LN output
+    qkv: Vec<f32>,   // [3C, rows]  queries | keys | values
+    att: Vec<f32>,   // [H, T, T, np] probabilities
+    y: Vec<f32>,     // [C, rows]   attention output, before the out projection
+    x_mid: Vec<f32>, // [C, rows]   residual stream after the sub-block
 }
 
-/// Activations of a decoder block's cross-attention sub-block.
+/// Activations of a decoder block's pre-LN cross-attention sub-block.
 struct CrossActs {
     ln: LnStats,
-    h: Vec<f32>,     // [n·T, C]  ln2 output
-    q: Vec<f32>,     // [n·T, C]
-    kv: Vec<f32>,    // [n·E, 2C] keys | values from the encoder output
-    att: Vec<f32>,   // [n, H, T, E]
-    y: Vec<f32>,     // [n·T, C]
-    x_mid: Vec<f32>, // [n·T, C]  residual after cross-attention
+    h: Vec<f32>,     // [C, nt]
+    q: Vec<f32>,     // [C, nt]
+    kv: Vec<f32>,    // [2C, ne]  keys | values of the encoder output
+    att: Vec<f32>,   // [H, T, E, np]
+    y: Vec<f32>,     // [C, nt]
+    x_mid: Vec<f32>, // [C, nt]
+}
+
+/// Activations of a pre-LN GELU feed-forward sub-block.
+struct FfActs {
+    ln: LnStats,
+    h: Vec<f32>,       // [C, rows]
+    ff_grad: Vec<f32>, // [F, rows]  gelu'(pre-activation), left by gelu_forward
+    ff_act: Vec<f32>,  // [F, rows]
 }
 
 /// One shard's cached activations, outputs and backward scratch, for up to `cap` samples.
 pub(crate) struct TrainShard {
     cap: usize,
     n: usize,
+    np: usize,
     t: usize,
     with_q: bool,
     // encoder
-    xn: Vec<f32>,         // [n, OBS]  normalised observations
-    enc_x: Vec<Vec<f32>>, // (Le+1) × [n·E, C]  residual stream entering block l
-    enc_sa: Vec<SelfBlockActs>,
+    xn: Vec<f32>,         // [np, OBS] sample-major, normalised observations
+    enc_x: Vec<Vec<f32>>, // (Le+1) × [C, ne]  residual stream entering block l
+    enc_sa: Vec<SelfActs>,
     enc_ff: Vec<FfActs>,
     enc_lnf: LnStats,
-    enc_out: Vec<f32>, // [n·E, C]
-    v_pre: Vec<f32>,   // [n, Hh]
-    v_act: Vec<f32>,   // [n, Hh]
+    enc_out: Vec<f32>, // [C, ne]
+    v_grad: Vec<f32>,  // [Hh, np]  gelu'(pre-activation)
+    v_act: Vec<f32>,   // [Hh, np]
+    v_out: Vec<f32>,   // [1, np]
     // decoder
-    actions: Vec<f32>,    // [n, k, A]  the teacher-forced actions
-    act_emb: Vec<f32>,    // [n·k, C]  embeddings of all k actions
-    dec_x: Vec<Vec<f32>>, // (Ld+1) × [n·T, C]
-    dec_sa: Vec<SelfBlockActs>,
+    actions: Vec<f32>,    // [np, k, A] sample-major, the teacher-forced actions
+    dec_x: Vec<Vec<f32>>, // (Ld+1) × [C, nt]
+    dec_sa: Vec<SelfActs>,
     dec_ca: Vec<CrossActs>,
     dec_ff: Vec<FfActs>,
     dec_lnf: LnStats,
-    dec_out: Vec<f32>, // [n·T, C]
-    pi: Vec<f32>,      // [n·T, 2A]  raw μ | log σ head output
-    q_pre: Vec<f32>,   // [n, Hh]
-    q_act: Vec<f32>,   // [n, Hh]
-    // outputs
+    dec_out: Vec<f32>, // [C, nt]
+    pi: Vec<f32>,      // [2A, nt]  raw μ | log σ head output
+    q_grad: Vec<f32>,  // [Hh, np]  gelu'(pre-activation)
+    q_act: Vec<f32>,   // [Hh, np]
+    q_out: Vec<f32>,   // [1, np]
+    // outputs (real samples only)
     mu: Vec<f32>,      // [n, k, A]
     log_std: Vec<f32>, // [n, k, A]
     value: Vec<f32>,   // [n]
     q: Vec<f32>,       // [n]
     // backward scratch
-    d_x: Vec<f32>,       // [n·max(E,T), C]  residual-stream gradient
-    d_h: Vec<f32>,       // [n·max(E,T), C]
-    d_wide: Vec<f32>,    // [n·max(E,T), max(3C, F)]
-    d_y: Vec<f32>,       // [n·max(E,T), C]
-    d_enc_out: Vec<f32>, // [n·E, C]
-    d_cq: Vec<f32>,      // [n·T, C]
-    d_ckv: Vec<f32>,     // [n·E, 2C]
-    d_pi: Vec<f32>,      // [n·T, 2A]
-    d_hid: Vec<f32>,     // [n, Hh]
-    d_emb: Vec<f32>,     // [n·k, C]
-    grads: Vec<f32>,     // private gradient slab (shards ≥ 1), allocated on first use
+    d_x: Vec<f32>,        // [C, max(ne, nt)]  residual-stream gradient
+    d_h: Vec<f32>,        // [C, max(ne, nt)]
+    d_wide: Vec<f32>,     // [max(3C, F), max(ne, nt)]
+    d_y: Vec<f32>,        // [C, max(ne, nt)]
+    d_enc_out: Vec<f32>,  // [C, ne]
+    d_cq: Vec<f32>,       // [C, nt]
+    d_ckv: Vec<f32>,      // [2C, ne]
+    d_pi: Vec<f32>,       // [2A, nt]
+    d_hid: Vec<f32>,      // [Hh, np]
+    d_scalar: Vec<f32>,   // [1, np]  dV or dQ, padded
+    ln_scratch: Vec<f32>, // [2·max(ne, nt)]
 }
 
 impl TrainShard {
@@ -115,69 +120,71 @@ impl TrainShard {
         let (c, f) = (d.c, d.f);
         let tmax = d.k + 1;
         let (re, rt, rmax) = (cap * E, cap * tmax, cap * E.max(tmax));
-        let sa = |rows: usize, t: usize| SelfBlockActs {
-            ln1: LnStats::new(rows),
-            h1: vec![0.0; rows * c],
-            qkv: vec![0.0; rows * 3 * c],
-            att: vec![0.0; cap * d.h * t * t],
-            y: vec![0.0; rows * c],
-            x_mid: vec![0.0; rows * c],
+        let sa = |rows: usize, t: usize| SelfActs {
+            ln: LnStats::new(rows),
+            h: vec![0.0; c * rows],
+            qkv: vec![0.0; 3 * c * rows],
+            att: vec![0.0; d.h * t * t * cap],
+            y: vec![0.0; c * rows],
+            x_mid: vec![0.0; c * rows],
         };
         let ff = |rows: usize| FfActs {
             ln: LnStats::new(rows),
-            h: vec![0.0; rows * c],
-            ff_pre: vec![0.0; rows * f],
-            ff_act: vec![0.0; rows * f],
+            h: vec![0.0; c * rows],
+            ff_grad: vec![0.0; f * rows],
+            ff_act: vec![0.0; f * rows],
         };
         Self {
             cap,
             n: 0,
+            np: 0,
             t: 0,
             with_q: false,
             xn: vec![0.0; cap * OBS_DIM],
-            enc_x: (0..=d.enc_layers).map(|_| vec![0.0; re * c]).collect(),
+            enc_x: (0..=d.enc_layers).map(|_| vec![0.0; c * re]).collect(),
             enc_sa: (0..d.enc_layers).map(|_| sa(re, E)).collect(),
             enc_ff: (0..d.enc_layers).map(|_| ff(re)).collect(),
             enc_lnf: LnStats::new(re),
-            enc_out: vec![0.0; re * c],
-            v_pre: vec![0.0; cap * d.hh],
-            v_act: vec![0.0; cap * d.hh],
+            enc_out: vec![0.0; c * re],
+            v_grad: vec![0.0; d.hh * cap],
+            v_act: vec![0.0; d.hh * cap],
+            v_out: vec![0.0; cap],
             actions: vec![0.0; cap * d.k * d.a],
-            act_emb: vec![0.0; cap * d.k * c],
-            dec_x: (0..=d.dec_layers).map(|_| vec![0.0; rt * c]).collect(),
+            dec_x: (0..=d.dec_layers).map(|_| vec![0.0; c * rt]).collect(),
             dec_sa: (0..d.dec_layers).map(|_| sa(rt, tmax)).collect(),
             dec_ca: (0..d.dec_layers)
                 .map(|_| CrossActs {
                     ln: LnStats::new(rt),
-                    h: vec![0.0; rt * c],
-                    q: vec![0.0; rt * c],
-                    kv: vec![0.0; re * 2 * c],
-                    att: vec![0.0; cap * d.h * tmax * E],
-                    y: vec![0.0; rt * c],
-                    x_mid: vec![0.0; rt * c],
+                    h: vec![0.0; c * rt],
+                    q: vec![0.0; c * rt],
+                    kv: vec![0.0; 2 * c * re],
+                    att: vec![0.0; d.h * tmax * E * cap],
+                    y: vec![0.0; c * rt],
+                    x_mid: vec![0.0; c * rt],
                 })
                 .collect(),
             dec_ff: (0..d.dec_layers).map(|_| ff(rt)).collect(),
             dec_lnf: LnStats::new(rt),
-            dec_out: vec![0.0; rt * c],
-            pi: vec![0.0; rt * 2 * d.a],
-            q_pre: vec![0.0; cap * d.hh],
-            q_act: vec![0.0; cap * d.hh],
+            dec_out: vec![0.0; c * rt],
+            pi: vec![0.0; 2 * d.a * rt],
+            q_grad: vec![0.0; d.hh * cap],
+            q_act: vec![0.0; d.hh * cap],
+            q_out: vec![0.0; cap],
             mu: vec![0.0; cap * d.k * d.a],
             log_std: vec![0.0; cap * d.k * d.a],
             value: vec![0.0; cap],
             q: vec![0.0; cap],
-            d_x: vec![0.0; rmax * c],
-            d_h: vec![0.0; rmax * c],
-            d_wide: vec![0.0; rmax * (3 * c).max(f)],
-            d_y: vec![0.0; rmax * c],
-            d_enc_out: vec![0.0; re * c],
-            d_cq: vec![0.0; rt * c],
-            d_ckv: vec![0.0; re * 2 * c],
-            d_pi: vec![0.0; rt * 2 * d.a],
-            d_hid: vec![0.0; cap * d.hh],
-            d_emb: vec![0.0; cap * d.k * c],
-            grads: Vec::new(),
+            d_x: vec![0.0; c * rmax],
+            d_h: vec![0.0; c * rmax],
+            d_wide: vec![0.0; (3 * c).max(f) * rmax],
+            d_y: vec![0.0; c * rmax],
+            d_enc_out: vec![0.0; c * re],
+            d_cq: vec![0.0; c * rt],
+            d_ckv: vec![0.0; 2 * c * re],
+            d_pi: vec![0.0; 2 * d.a * rt],
+            d_hid: vec![0.0; d.hh * cap],
+            d_scalar: vec![0.0; cap],
+            ln_scratch: vec![0.0; 2 * rmax],
         }
     }
 
@@ -187,205 +194,197 @@ impl TrainShard {
         let n = obs.len() / OBS_DIM;
         debug_assert!(n <= self.cap);
         self.n = n;
+        self.np = n.next_multiple_of(LANES);
         self.with_q = with_q;
         self.t = if with_q { d.k + 1 } else { d.k };
         if n == 0 {
             return;
         }
-        self.encoder_forward(m, obs);
-        self.decoder_forward(m, actions);
+        let (np, ka) = (self.np, d.k * d.a);
+        m.obs_norm().normalize(obs, &mut self.xn[..n * OBS_DIM]);
+        self.xn[n * OBS_DIM..np * OBS_DIM].fill(0.0);
+        self.actions[..n * ka].copy_from_slice(actions);
+        self.actions[n * ka..np * ka].fill(0.0);
+        self.encoder_forward(m);
+        self.decoder_forward(m);
     }
 
-    fn encoder_forward(&mut self, m: &ActorCritic, obs: &[f32]) {
+    fn encoder_forward(&mut self, m: &ActorCritic) {
         let (p, net, d) = (m.params(), m.net(), m.dims());
-        let (n, c, f) = (self.n, d.c, d.f);
-        let rows = n * E;
-        m.obs_norm().normalize(obs, &mut self.xn[..n * OBS_DIM]);
-        // Token g of sample b: W_g · x̂[b, group g] + type_embed[g].
+        let (n, np, c, f, hh) = (self.n, self.np, d.c, d.f, d.hh);
+        let ne = E * np;
+        // Token g of every sample: W_g · x̂[b, group g] + type_embed[g].
         let x0 = &mut self.enc_x[0];
         for (g, grp) in OBS_GROUPS.iter().enumerate() {
-            net.embed[g].forward(
-                p,
-                &mut x0[g * c..],
-                E * c,
-                &self.xn[grp.offset..],
-                OBS_DIM,
-                n,
-                false,
-            );
-            add_bias(
-                &mut x0[g * c..],
-                E * c,
-                &p[net.type_embed + g * c..][..c],
-                n,
-            );
+            let x = sm(&self.xn[grp.offset..], np, grp.len, OBS_DIM);
+            net.embed[g].forward(p, &mut x0[g * np..], ne, x, false);
+            add_bias(&mut x0[g * np..], ne, &p[net.type_embed + g * c..][..c], np);
         }
         let dims = AttnDims {
-            n,
+            n: np,
             tq: E,
             tk: E,
-            kv_rows: E,
             heads: d.h,
             dh: d.dh,
             causal: false,
         };
         for (l, blk) in net.enc.iter().enumerate() {
             let (xs, rest) = self.enc_x.split_at_mut(l + 1);
-            let (xin, xout) = (&xs[l][..rows * c], &mut rest[0][..rows * c]);
+            let (xin, xout) = (&xs[l][..c * ne], &mut rest[0][..c * ne]);
             let (sa, ff) = (&mut self.enc_sa[l], &mut self.enc_ff[l]);
-            self_block_forward(p, sa, &blk.ln1, &blk.qkv, &blk.out, xin, rows, c, dims);
+            self_forward(p, sa, &blk.ln1, &blk.qkv, &blk.out, xin, ne, c, dims);
             ff_forward(
                 p,
                 ff,
                 &blk.ln2,
                 &blk.fc1,
                 &blk.fc2,
-                &sa.x_mid[..rows * c],
+                &sa.x_mid[..c * ne],
                 xout,
-                rows,
+                ne,
                 c,
                 f,
             );
         }
+        let x_last = &self.enc_x[d.enc_layers][..c * ne];
         net.enc_ln.forward(
             p,
             &mut self.enc_out,
-            &self.enc_x[d.enc_layers][..rows * c],
+            x_last,
             &mut self.enc_lnf.mean,
             &mut self.enc_lnf.rstd,
-            rows,
+            ne,
         );
-        // V(s) from encoder token 0 (rows b·E, stride E·C).
-        let hh = d.hh;
+        // V(s) from encoder token 0 (the first np rows).
         net.v
             .fc1
-            .forward(p, &mut self.v_pre, hh, &self.enc_out, E * c, n, false);
-        gelu_forward(&mut self.v_act[..n * hh], &self.v_pre[..n * hh]);
+            .forward(p, &mut self.v_grad, np, fm(&self.enc_out, np, c, ne), false);
+        gelu_forward(&mut self.v_act[..hh * np], &mut self.v_grad[..hh * np]);
         net.v
             .fc2
-            .forward(p, &mut self.value, 1, &self.v_act, hh, n, false);
+            .forward(p, &mut self.v_out, np, fm(&self.v_act, np, hh, np), false);
+        self.value[..n].copy_from_slice(&self.v_out[..n]);
     }
 
-    fn decoder_forward(&mut self, m: &ActorCritic, actions: &[f32]) {
+    fn decoder_forward(&mut self, m: &ActorCritic) {
         let (p, net, d) = (m.params(), m.net(), m.dims());
-        let (n, t, c, f, k, a) = (self.n, self.t, d.c, d.f, d.k, d.a);
-        let rows = n * t;
-        // Tokens: row b·T = start; row b·T + i = W_act·a_i + pos_embed[i−1].
-        self.actions[..n * k * a].copy_from_slice(actions);
-        net.act_embed
-            .forward(p, &mut self.act_emb, c, &self.actions, a, n * k, false);
-        let (start, pos) = (
-            &p[net.start..net.start + c],
-            &p[net.pos_embed..net.pos_embed + k * c],
-        );
+        let (n, np, t, c, f, k, a, hh) = (self.n, self.np, self.t, d.c, d.f, d.k, d.a, d.hh);
+        let (ne, nt) = (E * np, t * np);
+        // Tokens: start; then W_act·a_i + pos_embed[i−1].
         let x0 = &mut self.dec_x[0];
-        for b in 0..n {
-            x0[b * t * c..][..c].copy_from_slice(start);
-            for i in 1..t {
-                let row = &mut x0[(b * t + i) * c..][..c];
-                let emb = &self.act_emb[(b * k + i - 1) * c..][..c];
-                for j in 0..c {
-                    row[j] = emb[j] + pos[(i - 1) * c + j];
-                }
-            }
+        for (fi, &s) in p[net.start..net.start + c].iter().enumerate() {
+            x0[fi * nt..fi * nt + np].fill(s);
+        }
+        for i in 1..t {
+            let acts = sm(&self.actions[(i - 1) * a..], np, a, k * a);
+            net.act_embed.forward(p, &mut x0[i * np..], nt, acts, false);
+            add_bias(
+                &mut x0[i * np..],
+                nt,
+                &p[net.pos_embed + (i - 1) * c..][..c],
+                np,
+            );
         }
         let self_dims = AttnDims {
-            n,
+            n: np,
             tq: t,
             tk: t,
-            kv_rows: t,
             heads: d.h,
             dh: d.dh,
             causal: true,
         };
         let cross_dims = AttnDims {
-            n,
+            n: np,
             tq: t,
             tk: E,
-            kv_rows: E,
             heads: d.h,
             dh: d.dh,
             causal: false,
         };
         for (l, blk) in net.dec.iter().enumerate() {
             let (xs, rest) = self.dec_x.split_at_mut(l + 1);
-            let (xin, xout) = (&xs[l][..rows * c], &mut rest[0][..rows * c]);
+            let (xin, xout) = (&xs[l][..c * nt], &mut rest[0][..c * nt]);
             let (sa, ca, ff) = (
                 &mut self.dec_sa[l],
                 &mut self.dec_ca[l],
                 &mut self.dec_ff[l],
             );
-            self_block_forward(p, sa, &blk.ln1, &blk.qkv, &blk.out, xin, rows, c, self_dims);
+            self_forward(p, sa, &blk.ln1, &blk.qkv, &blk.out, xin, nt, c, self_dims);
             // Cross-attention: queries from the decoder, keys/values from the encoder output.
-            let x_mid1 = &sa.x_mid[..rows * c];
+            let x_mid1 = &sa.x_mid[..c * nt];
             blk.ln2
-                .forward(p, &mut ca.h, x_mid1, &mut ca.ln.mean, &mut ca.ln.rstd, rows);
-            blk.cq.forward(p, &mut ca.q, c, &ca.h, c, rows, false);
+                .forward(p, &mut ca.h, x_mid1, &mut ca.ln.mean, &mut ca.ln.rstd, nt);
+            blk.cq
+                .forward(p, &mut ca.q, nt, fm(&ca.h, nt, c, nt), false);
             blk.ckv
-                .forward(p, &mut ca.kv, 2 * c, &self.enc_out, c, n * E, false);
+                .forward(p, &mut ca.kv, ne, fm(&self.enc_out, ne, c, ne), false);
+            let (ck, cv) = ca.kv[..2 * c * ne].split_at(c * ne);
             attention_forward(
                 &mut ca.y,
+                nt,
                 &ca.q,
-                c,
-                &ca.kv,
-                &ca.kv[c..],
-                2 * c,
+                nt,
+                ck,
+                cv,
+                ne,
                 &mut ca.att,
                 cross_dims,
             );
-            ca.x_mid[..rows * c].copy_from_slice(x_mid1);
-            blk.cout.forward(p, &mut ca.x_mid, c, &ca.y, c, rows, true);
+            ca.x_mid[..c * nt].copy_from_slice(x_mid1);
+            blk.cout
+                .forward(p, &mut ca.x_mid, nt, fm(&ca.y, nt, c, nt), true);
             ff_forward(
                 p,
                 ff,
                 &blk.ln3,
                 &blk.fc1,
                 &blk.fc2,
-                &ca.x_mid[..rows * c],
+                &ca.x_mid[..c * nt],
                 xout,
-                rows,
+                nt,
                 c,
                 f,
             );
         }
+        let x_last = &self.dec_x[d.dec_layers][..c * nt];
         net.dec_ln.forward(
             p,
             &mut self.dec_out,
-            &self.dec_x[d.dec_layers][..rows * c],
+            x_last,
             &mut self.dec_lnf.mean,
             &mut self.dec_lnf.rstd,
-            rows,
+            nt,
         );
         // Policy head on every token (the one after a_k, if present, is ignored).
         net.pi
-            .forward(p, &mut self.pi, 2 * a, &self.dec_out, c, rows, false);
+            .forward(p, &mut self.pi, nt, fm(&self.dec_out, nt, c, nt), false);
         let (lo, span) = (d.log_std_min, d.log_std_max - d.log_std_min);
-        for b in 0..n {
-            for i in 0..k {
-                let raw = &self.pi[(b * t + i) * 2 * a..][..2 * a];
-                let o = (b * k + i) * a;
-                self.mu[o..o + a].copy_from_slice(&raw[..a]);
-                for j in 0..a {
-                    self.log_std[o + j] = lo + span * sigmoid(raw[a + j]);
+        for i in 0..k {
+            for j in 0..a {
+                let (mu_row, ls_row) = (
+                    &self.pi[j * nt + i * np..][..n],
+                    &self.pi[(a + j) * nt + i * np..][..n],
+                );
+                for b in 0..n {
+                    self.mu[(b * k + i) * a + j] = mu_row[b];
+                    self.log_std[(b * k + i) * a + j] = lo + span * sigmoid(ls_row[b]);
                 }
             }
         }
         if self.with_q {
-            // Q(s, a₁..a_k) from the token after a_k (rows b·T + k, stride T·C).
-            let hh = d.hh;
+            // Q(s, a₁..a_k) from the token after a_k (rows k·np ..).
             net.q.fc1.forward(
                 p,
-                &mut self.q_pre,
-                hh,
-                &self.dec_out[k * c..],
-                t * c,
-                n,
+                &mut self.q_grad,
+                np,
+                fm(&self.dec_out[k * np..], np, c, nt),
                 false,
             );
-            gelu_forward(&mut self.q_act[..n * hh], &self.q_pre[..n * hh]);
+            gelu_forward(&mut self.q_act[..hh * np], &mut self.q_grad[..hh * np]);
             net.q
                 .fc2
-                .forward(p, &mut self.q, 1, &self.q_act, hh, n, false);
+                .forward(p, &mut self.q_out, np, fm(&self.q_act, np, hh, np), false);
+            self.q[..n].copy_from_slice(&self.q_out[..n]);
         }
     }
 
@@ -396,97 +395,95 @@ impl TrainShard {
             return;
         }
         let (p, net, d) = (m.params(), m.net(), m.dims());
-        let (t, c, f, k, a, hh) = (self.t, d.c, d.f, d.k, d.a, d.hh);
-        let (re, rt) = (n * E, n * t);
+        let (np, t, c, f, k, a, hh) = (self.np, self.t, d.c, d.f, d.k, d.a, d.hh);
+        let (ne, nt) = (E * np, t * np);
         let policy = !dh.mu.is_empty() || !dh.log_std.is_empty();
         let q = self.with_q && !dh.q.is_empty();
-        self.d_enc_out[..re * c].fill(0.0);
+        self.d_enc_out[..c * ne].fill(0.0);
 
         if policy || q {
-            // ---- heads on the decoder output → d_h = dL/d dec_out  [n·T, C]
-            let d_out = &mut self.d_h[..rt * c];
-            d_out.fill(0.0);
+            // ---- heads on the decoder output → d_h = dL/d dec_out  [C, nt]
+            self.d_h[..c * nt].fill(0.0);
             if policy {
-                let d_pi = &mut self.d_pi[..rt * 2 * a];
+                let d_pi = &mut self.d_pi[..2 * a * nt];
                 d_pi.fill(0.0);
                 let span = d.log_std_max - d.log_std_min;
-                for b in 0..n {
-                    for i in 0..k {
-                        let (o, r) = ((b * k + i) * a, (b * t + i) * 2 * a);
-                        if !dh.mu.is_empty() {
-                            d_pi[r..r + a].copy_from_slice(&dh.mu[o..o + a]);
-                        }
-                        if !dh.log_std.is_empty() {
-                            for j in 0..a {
-                                let s = sigmoid(self.pi[r + a + j]);
-                                d_pi[r + a + j] = dh.log_std[o + j] * span * s * (1.0 - s);
+                for i in 0..k {
+                    for j in 0..a {
+                        for b in 0..n {
+                            let o = (b * k + i) * a + j;
+                            if !dh.mu.is_empty() {
+                                d_pi[j * nt + i * np + b] = dh.mu[o];
+                            }
+                            if !dh.log_std.is_empty() {
+                                let r = (a + j) * nt + i * np + b;
+                                let s = sigmoid(self.pi[r]);
+                                d_pi[r] = dh.log_std[o] * span * s * (1.0 - s);
                             }
                         }
                     }
                 }
+                let x = fm(&self.dec_out, nt, c, nt);
                 net.pi.backward(
                     p,
                     g,
-                    Some((&mut *d_out, c, true)),
-                    d_pi,
-                    2 * a,
-                    &self.dec_out,
-                    c,
-                    rt,
+                    Some((&mut self.d_h[..], nt, true)),
+                    &self.d_pi[..2 * a * nt],
+                    nt,
+                    x,
                 );
             }
             if q {
-                let d_hid = &mut self.d_hid[..n * hh];
+                self.d_scalar[..n].copy_from_slice(dh.q);
+                self.d_scalar[n..np].fill(0.0);
+                let d_hid = &mut self.d_hid[..hh * np];
                 net.q.fc2.backward(
                     p,
                     g,
-                    Some((&mut *d_hid, hh, false)),
-                    dh.q,
-                    1,
-                    &self.q_act,
-                    hh,
-                    n,
+                    Some((&mut *d_hid, np, false)),
+                    &self.d_scalar,
+                    np,
+                    fm(&self.q_act, np, hh, np),
                 );
-                gelu_backward(d_hid, &self.q_pre[..n * hh]);
+                gelu_backward(d_hid, &self.q_grad[..hh * np]);
+                let x = fm(&self.dec_out[k * np..], np, c, nt);
                 net.q.fc1.backward(
                     p,
                     g,
-                    Some((&mut d_out[k * c..], t * c, true)),
+                    Some((&mut self.d_h[k * np..], nt, true)),
                     d_hid,
-                    hh,
-                    &self.dec_out[k * c..],
-                    t * c,
-                    n,
+                    np,
+                    x,
                 );
             }
-            // ---- decoder, in reverse
-            let d_x = &mut self.d_x[..rt * c];
+            // ---- decoder, in reverse; d_x = dL/d residual stream
+            let d_x = &mut self.d_x[..c * nt];
             d_x.fill(0.0);
-            let l_last = d.dec_layers;
+            let x_last = &self.dec_x[d.dec_layers][..c * nt];
+            let lnf = &self.dec_lnf;
             net.dec_ln.backward(
                 p,
                 g,
                 d_x,
-                &self.d_h[..rt * c],
-                &self.dec_x[l_last][..rt * c],
-                &self.dec_lnf.mean,
-                &self.dec_lnf.rstd,
-                rt,
+                &self.d_h[..c * nt],
+                x_last,
+                &lnf.mean,
+                &lnf.rstd,
+                &mut self.ln_scratch,
+                nt,
             );
             let self_dims = AttnDims {
-                n,
+                n: np,
                 tq: t,
                 tk: t,
-                kv_rows: t,
                 heads: d.h,
                 dh: d.dh,
                 causal: true,
             };
             let cross_dims = AttnDims {
-                n,
+                n: np,
                 tq: t,
                 tk: E,
-                kv_rows: E,
                 heads: d.h,
                 dh: d.dh,
                 causal: false,
@@ -494,139 +491,129 @@ impl TrainShard {
             for (l, blk) in net.dec.iter().enumerate().rev() {
                 let (sa, ca, ff) = (&self.dec_sa[l], &self.dec_ca[l], &self.dec_ff[l]);
                 let (d_h, d_wide, d_y) = (
-                    &mut self.d_h[..rt * c],
+                    &mut self.d_h[..c * nt],
                     &mut self.d_wide[..],
-                    &mut self.d_y[..rt * c],
+                    &mut self.d_y[..c * nt],
                 );
+                let scratch = &mut self.ln_scratch;
                 ff_backward(
-                    p, g, ff, &blk.ln3, &blk.fc1, &blk.fc2, &ca.x_mid, d_x, d_h, d_wide, rt, c, f,
+                    p, g, ff, &blk.ln3, &blk.fc1, &blk.fc2, &ca.x_mid, d_x, d_h, d_wide, scratch,
+                    nt, c, f,
                 );
                 // Cross-attention.
-                blk.cout
-                    .backward(p, g, Some((&mut *d_y, c, false)), d_x, c, &ca.y, c, rt);
-                let (d_cq, d_ckv) = (&mut self.d_cq[..rt * c], &mut self.d_ckv[..re * 2 * c]);
+                blk.cout.backward(
+                    p,
+                    g,
+                    Some((&mut *d_y, nt, false)),
+                    d_x,
+                    nt,
+                    fm(&ca.y, nt, c, nt),
+                );
+                let (dk, dv) = self.d_ckv[..2 * c * ne].split_at_mut(c * ne);
+                let (ck, cv) = ca.kv[..2 * c * ne].split_at(c * ne);
                 attention_backward(
-                    AttnGrad::Split {
-                        dq: d_cq,
-                        dkv: d_ckv,
-                    },
+                    &mut self.d_cq,
+                    dk,
+                    dv,
                     d_y,
+                    nt,
                     &ca.q,
-                    c,
-                    &ca.kv,
-                    &ca.kv[c..],
-                    2 * c,
+                    nt,
+                    ck,
+                    cv,
+                    ne,
                     &ca.att,
                     cross_dims,
                 );
                 blk.cq.backward(
                     p,
                     g,
-                    Some((&mut *d_h, c, false)),
-                    &self.d_cq[..rt * c],
-                    c,
-                    &ca.h,
-                    c,
-                    rt,
+                    Some((&mut *d_h, nt, false)),
+                    &self.d_cq,
+                    nt,
+                    fm(&ca.h, nt, c, nt),
                 );
+                let x = fm(&self.enc_out, ne, c, ne);
                 blk.ckv.backward(
                     p,
                     g,
-                    Some((&mut self.d_enc_out[..re * c], c, true)),
-                    &self.d_ckv[..re * 2 * c],
-                    2 * c,
-                    &self.enc_out,
-                    c,
-                    re,
+                    Some((&mut self.d_enc_out[..], ne, true)),
+                    &self.d_ckv,
+                    ne,
+                    x,
                 );
                 blk.ln2.backward(
                     p,
                     g,
                     d_x,
                     d_h,
-                    &sa.x_mid[..rt * c],
+                    &sa.x_mid[..c * nt],
                     &ca.ln.mean,
                     &ca.ln.rstd,
-                    rt,
+                    scratch,
+                    nt,
                 );
-                self_block_backward(
-                    p,
-                    g,
-                    sa,
-                    &blk.ln1,
-                    &blk.qkv,
-                    &blk.out,
-                    &self.dec_x[l][..rt * c],
-                    d_x,
-                    d_h,
-                    d_wide,
-                    d_y,
-                    rt,
-                    c,
-                    self_dims,
+                let xin = &self.dec_x[l][..c * nt];
+                self_backward(
+                    p, g, sa, &blk.ln1, &blk.qkv, &blk.out, xin, d_x, d_h, d_wide, d_y, scratch,
+                    nt, c, self_dims,
                 );
             }
-            // ---- decoder embeddings
-            let (start, pos) = (net.start, net.pos_embed);
-            let d_emb = &mut self.d_emb[..n * k * c];
-            d_emb.fill(0.0);
-            for b in 0..n {
-                add_assign(&mut g[start..start + c], &d_x[b * t * c..][..c]);
-                for i in 1..t {
-                    let dr = &d_x[(b * t + i) * c..][..c];
-                    add_assign(&mut g[pos + (i - 1) * c..][..c], dr);
-                    d_emb[(b * k + i - 1) * c..][..c].copy_from_slice(dr);
-                }
+            // ---- decoder embeddings: start, positions, action embedding
+            bias_grad(&mut g[net.start..net.start + c], d_x, nt, np);
+            for i in 1..t {
+                let pos = net.pos_embed + (i - 1) * c;
+                bias_grad(&mut g[pos..pos + c], &d_x[i * np..], nt, np);
+                let acts = sm(&self.actions[(i - 1) * a..], np, a, k * a);
+                net.act_embed.backward(p, g, None, &d_x[i * np..], nt, acts);
             }
-            net.act_embed
-                .backward(p, g, None, d_emb, c, &self.actions, a, n * k);
         }
 
         // ---- V head on encoder token 0
         if !dh.value.is_empty() {
-            let d_hid = &mut self.d_hid[..n * hh];
+            self.d_scalar[..n].copy_from_slice(dh.value);
+            self.d_scalar[n..np].fill(0.0);
+            let d_hid = &mut self.d_hid[..hh * np];
             net.v.fc2.backward(
                 p,
                 g,
-                Some((&mut *d_hid, hh, false)),
-                dh.value,
-                1,
-                &self.v_act,
-                hh,
-                n,
+                Some((&mut *d_hid, np, false)),
+                &self.d_scalar,
+                np,
+                fm(&self.v_act, np, hh, np),
             );
-            gelu_backward(d_hid, &self.v_pre[..n * hh]);
+            gelu_backward(d_hid, &self.v_grad[..hh * np]);
+            let x = fm(&self.enc_out, np, c, ne);
             net.v.fc1.backward(
                 p,
                 g,
-                Some((&mut self.d_enc_out[..], E * c, true)),
+                Some((&mut self.d_enc_out[..], ne, true)),
                 d_hid,
-                hh,
-                &self.enc_out,
-                E * c,
-                n,
+                np,
+                x,
             );
         }
 
         // ---- encoder, in reverse
-        let d_x = &mut self.d_x[..re * c];
+        let d_x = &mut self.d_x[..c * ne];
         d_x.fill(0.0);
-        let l_last = d.enc_layers;
+        let x_last = &self.enc_x[d.enc_layers][..c * ne];
+        let lnf = &self.enc_lnf;
         net.enc_ln.backward(
             p,
             g,
             d_x,
-            &self.d_enc_out[..re * c],
-            &self.enc_x[l_last][..re * c],
-            &self.enc_lnf.mean,
-            &self.enc_lnf.rstd,
-            re,
+            &self.d_enc_out[..c * ne],
+            x_last,
+            &lnf.mean,
+            &lnf.rstd,
+            &mut self.ln_scratch,
+            ne,
         );
         let dims = AttnDims {
-            n,
+            n: np,
             tq: E,
             tk: E,
-            kv_rows: E,
             heads: d.h,
             dh: d.dh,
             causal: false,
@@ -634,147 +621,127 @@ impl TrainShard {
         for (l, blk) in net.enc.iter().enumerate().rev() {
             let (sa, ff) = (&self.enc_sa[l], &self.enc_ff[l]);
             let (d_h, d_wide, d_y) = (
-                &mut self.d_h[..re * c],
+                &mut self.d_h[..c * ne],
                 &mut self.d_wide[..],
-                &mut self.d_y[..re * c],
+                &mut self.d_y[..c * ne],
             );
+            let scratch = &mut self.ln_scratch;
             ff_backward(
-                p, g, ff, &blk.ln2, &blk.fc1, &blk.fc2, &sa.x_mid, d_x, d_h, d_wide, re, c, f,
+                p, g, ff, &blk.ln2, &blk.fc1, &blk.fc2, &sa.x_mid, d_x, d_h, d_wide, scratch, ne,
+                c, f,
             );
-            self_block_backward(
-                p,
-                g,
-                sa,
-                &blk.ln1,
-                &blk.qkv,
-                &blk.out,
-                &self.enc_x[l][..re * c],
-                d_x,
-                d_h,
-                d_wide,
-                d_y,
-                re,
-                c,
+            let xin = &self.enc_x[l][..c * ne];
+            self_backward(
+                p, g, sa, &blk.ln1, &blk.qkv, &blk.out, xin, d_x, d_h, d_wide, d_y, scratch, ne, c,
                 dims,
             );
         }
         // ---- observation embeddings and type embedding
         for (gi, grp) in OBS_GROUPS.iter().enumerate() {
             let te = net.type_embed + gi * c;
-            bias_grad(&mut g[te..te + c], &d_x[gi * c..], E * c, n);
-            net.embed[gi].backward(
-                p,
-                g,
-                None,
-                &d_x[gi * c..],
-                E * c,
-                &self.xn[grp.offset..],
-                OBS_DIM,
-                n,
-            );
+            bias_grad(&mut g[te..te + c], &d_x[gi * np..], ne, np);
+            let x = sm(&self.xn[grp.offset..], np, grp.len, OBS_DIM);
+            net.embed[gi].backward(p, g, None, &d_x[gi * np..], ne, x);
         }
     }
 }
 
-/// `x_mid = x_in + out(attention(qkv(ln1(x_in))))`, caching into `sa`.
+/// `x_mid = x_in + out(attention(qkv(ln(x_in))))` over `rows` rows, caching into `sa`.
 #[allow(clippy::too_many_arguments)]
-fn self_block_forward(
+fn self_forward(
     p: &[f32],
-    sa: &mut SelfBlockActs,
-    ln1: &super::ops::LayerNorm,
-    qkv: &super::ops::Linear,
-    out: &super::ops::Linear,
-    x_in: &[f32], // [rows, C]
+    sa: &mut SelfActs,
+    ln: &LayerNorm,
+    qkv: &Linear,
+    out: &Linear,
+    x_in: &[f32], // [C, rows]
     rows: usize,
     c: usize,
     dims: AttnDims,
 ) {
-    ln1.forward(
-        p,
-        &mut sa.h1,
-        x_in,
-        &mut sa.ln1.mean,
-        &mut sa.ln1.rstd,
-        rows,
-    );
-    qkv.forward(p, &mut sa.qkv, 3 * c, &sa.h1, c, rows, false);
-    attention_forward(
-        &mut sa.y,
-        &sa.qkv,
-        3 * c,
-        &sa.qkv[c..],
-        &sa.qkv[2 * c..],
-        3 * c,
-        &mut sa.att,
-        dims,
-    );
-    sa.x_mid[..rows * c].copy_from_slice(x_in);
-    out.forward(p, &mut sa.x_mid, c, &sa.y, c, rows, true);
+    ln.forward(p, &mut sa.h, x_in, &mut sa.ln.mean, &mut sa.ln.rstd, rows);
+    qkv.forward(p, &mut sa.qkv, rows, fm(&sa.h, rows, c, rows), false);
+    let (q, kv) = sa.qkv[..3 * c * rows].split_at(c * rows);
+    let (k, v) = kv.split_at(c * rows);
+    attention_forward(&mut sa.y, rows, q, rows, k, v, rows, &mut sa.att, dims);
+    sa.x_mid[..c * rows].copy_from_slice(x_in);
+    out.forward(p, &mut sa.x_mid, rows, fm(&sa.y, rows, c, rows), true);
 }
 
-/// Backward of [`self_block_forward`]: `d_x` holds dL/dx_mid on entry and dL/dx_in on exit.
+/// Backward of [`self_forward`]: `d_x` holds dL/dx_mid on entry and dL/dx_in on exit.
 #[allow(clippy::too_many_arguments)]
-fn self_block_backward(
+fn self_backward(
     p: &[f32],
     g: &mut [f32],
-    sa: &SelfBlockActs,
-    ln1: &super::ops::LayerNorm,
-    qkv: &super::ops::Linear,
-    out: &super::ops::Linear,
+    sa: &SelfActs,
+    ln: &LayerNorm,
+    qkv: &Linear,
+    out: &Linear,
     x_in: &[f32],
-    d_x: &mut [f32],    // [rows, C]
-    d_h: &mut [f32],    // [rows, C] scratch
-    d_wide: &mut [f32], // [rows, 3C] scratch
-    d_y: &mut [f32],    // [rows, C] scratch
+    d_x: &mut [f32],     // [C, rows]
+    d_h: &mut [f32],     // [C, rows] scratch
+    d_wide: &mut [f32],  // [3C, rows] scratch
+    d_y: &mut [f32],     // [C, rows] scratch
+    scratch: &mut [f32], // [2·rows]
     rows: usize,
     c: usize,
     dims: AttnDims,
 ) {
-    out.backward(p, g, Some((&mut *d_y, c, false)), d_x, c, &sa.y, c, rows);
-    let d_qkv = &mut d_wide[..rows * 3 * c];
-    attention_backward(
-        AttnGrad::Fused(d_qkv),
-        d_y,
-        &sa.qkv,
-        3 * c,
-        &sa.qkv[c..],
-        &sa.qkv[2 * c..],
-        3 * c,
-        &sa.att,
-        dims,
+    out.backward(
+        p,
+        g,
+        Some((&mut *d_y, rows, false)),
+        d_x,
+        rows,
+        fm(&sa.y, rows, c, rows),
     );
+    {
+        let (dq, dkv) = d_wide[..3 * c * rows].split_at_mut(c * rows);
+        let (dk, dv) = dkv.split_at_mut(c * rows);
+        let (q, kv) = sa.qkv[..3 * c * rows].split_at(c * rows);
+        let (k, v) = kv.split_at(c * rows);
+        attention_backward(dq, dk, dv, d_y, rows, q, rows, k, v, rows, &sa.att, dims);
+    }
     qkv.backward(
         p,
         g,
-        Some((&mut *d_h, c, false)),
-        &d_wide[..rows * 3 * c],
-        3 * c,
-        &sa.h1,
-        c,
+        Some((&mut *d_h, rows, false)),
+        &d_wide[..3 * c * rows],
+        rows,
+        fm(&sa.h, rows, c, rows),
+    );
+    ln.backward(
+        p,
+        g,
+        d_x,
+        d_h,
+        x_in,
+        &sa.ln.mean,
+        &sa.ln.rstd,
+        scratch,
         rows,
     );
-    ln1.backward(p, g, d_x, d_h, x_in, &sa.ln1.mean, &sa.ln1.rstd, rows);
 }
 
-/// `x_out = x_mid + fc2(gelu(fc1(ln(x_mid))))`, caching into `ff`.
+/// `x_out = x_mid + fc2(gelu(fc1(ln(x_mid))))` over `rows` rows, caching into `ff`.
 #[allow(clippy::too_many_arguments)]
 fn ff_forward(
     p: &[f32],
     ff: &mut FfActs,
-    ln: &super::ops::LayerNorm,
-    fc1: &super::ops::Linear,
-    fc2: &super::ops::Linear,
-    x_mid: &[f32],     // [rows, C]
-    x_out: &mut [f32], // [rows, C]
+    ln: &LayerNorm,
+    fc1: &Linear,
+    fc2: &Linear,
+    x_mid: &[f32],     // [C, rows]
+    x_out: &mut [f32], // [C, rows]
     rows: usize,
     c: usize,
     f: usize,
 ) {
     ln.forward(p, &mut ff.h, x_mid, &mut ff.ln.mean, &mut ff.ln.rstd, rows);
-    fc1.forward(p, &mut ff.ff_pre, f, &ff.h, c, rows, false);
-    gelu_forward(&mut ff.ff_act[..rows * f], &ff.ff_pre[..rows * f]);
+    fc1.forward(p, &mut ff.ff_grad, rows, fm(&ff.h, rows, c, rows), false);
+    gelu_forward(&mut ff.ff_act[..f * rows], &mut ff.ff_grad[..f * rows]);
     x_out.copy_from_slice(x_mid);
-    fc2.forward(p, x_out, c, &ff.ff_act, f, rows, true);
+    fc2.forward(p, x_out, rows, fm(&ff.ff_act, rows, f, rows), true);
 }
 
 /// Backward of [`ff_forward`]: `d_x` holds dL/dx_out on entry and dL/dx_mid on exit.
@@ -783,51 +750,66 @@ fn ff_backward(
     p: &[f32],
     g: &mut [f32],
     ff: &FfActs,
-    ln: &super::ops::LayerNorm,
-    fc1: &super::ops::Linear,
-    fc2: &super::ops::Linear,
+    ln: &LayerNorm,
+    fc1: &Linear,
+    fc2: &Linear,
     x_mid: &[f32],
-    d_x: &mut [f32],    // [rows, C]
-    d_h: &mut [f32],    // [rows, C] scratch
-    d_wide: &mut [f32], // [rows, F] scratch
+    d_x: &mut [f32],     // [C, rows]
+    d_h: &mut [f32],     // [C, rows] scratch
+    d_wide: &mut [f32],  // [F, rows] scratch
+    scratch: &mut [f32], // [2·rows]
     rows: usize,
     c: usize,
     f: usize,
 ) {
-    let d_ff = &mut d_wide[..rows * f];
+    let d_ff = &mut d_wide[..f * rows];
     fc2.backward(
         p,
         g,
-        Some((&mut *d_ff, f, false)),
+        Some((&mut *d_ff, rows, false)),
         d_x,
-        c,
-        &ff.ff_act,
-        f,
         rows,
+        fm(&ff.ff_act, rows, f, rows),
     );
-    gelu_backward(d_ff, &ff.ff_pre[..rows * f]);
-    fc1.backward(p, g, Some((&mut *d_h, c, false)), d_ff, f, &ff.h, c, rows);
+    gelu_backward(d_ff, &ff.ff_grad[..f * rows]);
+    fc1.backward(
+        p,
+        g,
+        Some((&mut *d_h, rows, false)),
+        d_ff,
+        rows,
+        fm(&ff.h, rows, c, rows),
+    );
     ln.backward(
         p,
         g,
         d_x,
         d_h,
-        &x_mid[..rows * c],
+        &x_mid[..c * rows],
         &ff.ln.mean,
         &ff.ln.rstd,
+        scratch,
         rows,
     );
 }
 
-/// Buffers of the training pass for batches up to a capacity, one shard per thread; reused
-/// across calls (no allocation once warmed up at the largest batch).
+/// Buffers of the training pass for batches up to a capacity; reused across calls (no
+/// allocation once warmed up at the largest batch).
+///
+/// The batch is cut into micro-shards of at most [`MICRO_BATCH`] samples, each with its own
+/// buffers; a thread runs a contiguous run of micro-shards one after the other. Small
+/// micro-shards keep each layer's working set in L2 and its matmuls in the size range where
+/// faer runs fastest (a few hundred rows).
 pub struct TrainWorkspace {
     fingerprint: u64,
+    threads: usize,
+    micro_cap: usize,
     shards: Vec<TrainShard>,
+    grads: Vec<Vec<f32>>, // private gradient slabs of threads 1.., allocated on first use
     cap: usize,
     // last forward
     batch: usize,
-    per: usize,
+    micro: usize,
     with_q: bool,
     ready: bool,
     // gathered outputs
@@ -837,17 +819,35 @@ pub struct TrainWorkspace {
     q: Vec<f32>,       // [B]
 }
 
+/// Largest micro-shard (samples) of the training pass; see [`TrainWorkspace`].
+pub const MICRO_BATCH: usize = 128;
+
+/// How a batch of `b` is cut: micro-shard size, count, and micro-shards per thread.
+fn plan(b: usize, threads: usize, micro_cap: usize) -> (usize, usize, usize) {
+    let micro = shard_size(b, threads).min(micro_cap);
+    let count = b.div_ceil(micro);
+    (micro, count, count.div_ceil(threads).max(1))
+}
+
 impl TrainWorkspace {
-    /// Buffers for batches of up to `batch` samples, split over `threads` shards (run on the
+    /// Buffers for batches of up to `batch` samples, on the caller's thread.
+    pub fn new(model: &ActorCritic, batch: usize) -> Self {
+        Self::with_threads(model, batch, 1)
+    }
+
+    /// Buffers for batches of up to `batch` samples, split over `threads` threads (run on the
     /// current rayon pool; use `ThreadPool::install` to bound it).
-    pub fn new(model: &ActorCritic, batch: usize, threads: usize) -> Self {
+    pub fn with_threads(model: &ActorCritic, batch: usize, threads: usize) -> Self {
         let threads = threads.max(1);
         let mut ws = Self {
             fingerprint: model.fingerprint(),
+            threads,
+            micro_cap: 0,
             shards: Vec::new(),
+            grads: vec![Vec::new(); threads - 1],
             cap: 0,
             batch: 0,
-            per: 0,
+            micro: 0,
             with_q: false,
             ready: false,
             mu: Vec::new(),
@@ -855,16 +855,13 @@ impl TrainWorkspace {
             value: Vec::new(),
             q: Vec::new(),
         };
-        ws.shards = (0..threads)
-            .map(|_| TrainShard::new(&model.dims(), 0))
-            .collect();
         ws.reserve(model, batch);
         ws
     }
 
-    /// Shards (threads) the batch is split over.
+    /// Threads the batch is split over.
     pub fn threads(&self) -> usize {
-        self.shards.len()
+        self.threads
     }
 
     /// Largest batch served without allocating.
@@ -877,16 +874,17 @@ impl TrainWorkspace {
             return;
         }
         let d = model.dims();
-        let per = batch.div_ceil(self.shards.len());
-        for s in &mut self.shards {
-            *s = TrainShard::new(&d, per);
-        }
-        self.cap = per * self.shards.len();
-        let kab = self.cap * d.k * d.a;
+        self.micro_cap = shard_size(batch, self.threads).min(MICRO_BATCH);
+        let count = batch.div_ceil(self.micro_cap).max(self.threads);
+        self.shards = (0..count)
+            .map(|_| TrainShard::new(&d, self.micro_cap))
+            .collect();
+        self.cap = batch;
+        let kab = batch * d.k * d.a;
         self.mu = vec![0.0; kab];
         self.log_std = vec![0.0; kab];
-        self.value = vec![0.0; self.cap];
-        self.q = vec![0.0; self.cap];
+        self.value = vec![0.0; batch];
+        self.q = vec![0.0; batch];
     }
 }
 
@@ -912,11 +910,10 @@ impl ActorCritic {
         NnError::check_len("actions", b * d.k * d.a, actions.len())?;
         ws.reserve(self, b);
         ws.ready = false;
-        let per = b.div_ceil(ws.shards.len()).max(1);
+        let (micro, count, per_thread) = plan(b, ws.threads, ws.micro_cap);
         let (ka, o) = (d.k * d.a, OBS_DIM);
-        let used = b.div_ceil(per);
-        let job = |(i, s): (usize, &mut TrainShard)| {
-            let (lo, hi) = (i * per, ((i + 1) * per).min(b));
+        let run = |j: usize, s: &mut TrainShard| {
+            let (lo, hi) = (j * micro, ((j + 1) * micro).min(b));
             s.forward(
                 self,
                 &obs[lo * o..hi * o],
@@ -924,16 +921,24 @@ impl ActorCritic {
                 with_q,
             );
         };
-        for s in &mut ws.shards[used..] {
-            s.n = 0;
-        }
-        if used <= 1 {
-            ws.shards.iter_mut().take(used).enumerate().for_each(job);
+        if count <= per_thread {
+            ws.shards[..count]
+                .iter_mut()
+                .enumerate()
+                .for_each(|(j, s)| run(j, s));
         } else {
-            ws.shards[..used].par_iter_mut().enumerate().for_each(job);
+            ws.shards[..count]
+                .par_chunks_mut(per_thread)
+                .enumerate()
+                .for_each(|(ti, chunk)| {
+                    chunk
+                        .iter_mut()
+                        .enumerate()
+                        .for_each(|(jj, s)| run(ti * per_thread + jj, s))
+                });
         }
-        for (i, s) in ws.shards[..used].iter().enumerate() {
-            let (lo, n) = (i * per, s.n);
+        for (j, s) in ws.shards[..count].iter().enumerate() {
+            let (lo, n) = (j * micro, s.n);
             ws.mu[lo * ka..(lo + n) * ka].copy_from_slice(&s.mu[..n * ka]);
             ws.log_std[lo * ka..(lo + n) * ka].copy_from_slice(&s.log_std[..n * ka]);
             ws.value[lo..lo + n].copy_from_slice(&s.value[..n]);
@@ -941,7 +946,7 @@ impl ActorCritic {
                 ws.q[lo..lo + n].copy_from_slice(&s.q[..n]);
             }
         }
-        (ws.batch, ws.per, ws.with_q, ws.ready) = (b, per, with_q, true);
+        (ws.batch, ws.micro, ws.with_q, ws.ready) = (b, micro, with_q, true);
         Ok(Heads {
             mu: &ws.mu[..b * ka],
             log_std: &ws.log_std[..b * ka],
@@ -967,7 +972,7 @@ impl ActorCritic {
             return Err(NnError::NoForward);
         }
         let dims = self.dims();
-        let (b, per, ka) = (ws.batch, ws.per, dims.k * dims.a);
+        let (b, micro, ka) = (ws.batch, ws.micro, dims.k * dims.a);
         NnError::check_len("grads", self.num_params(), grads.len())?;
         for (what, s, len) in [
             ("d_mu", d.mu, b * ka),
@@ -982,42 +987,54 @@ impl ActorCritic {
         if !d.q.is_empty() && !ws.with_q {
             return Err(NnError::NoQ);
         }
-        let used = if b == 0 { 0 } else { b.div_ceil(per) };
-        let part = |s: &'_ [f32], i: usize, unit: usize| -> std::ops::Range<usize> {
+        let count = b.div_ceil(micro.max(1));
+        let per_thread = count.div_ceil(ws.threads).max(1);
+        let part = |s: &[f32], j: usize, unit: usize| -> std::ops::Range<usize> {
             if s.is_empty() {
                 0..0
             } else {
-                i * per * unit..((i + 1) * per).min(b) * unit
+                j * micro * unit..((j + 1) * micro).min(b) * unit
             }
         };
-        let shard_grads = |i: usize| HeadGrads {
-            mu: &d.mu[part(d.mu, i, ka)],
-            log_std: &d.log_std[part(d.log_std, i, ka)],
-            value: &d.value[part(d.value, i, 1)],
-            q: &d.q[part(d.q, i, 1)],
+        let shard_grads = |j: usize| HeadGrads {
+            mu: &d.mu[part(d.mu, j, ka)],
+            log_std: &d.log_std[part(d.log_std, j, ka)],
+            value: &d.value[part(d.value, j, 1)],
+            q: &d.q[part(d.q, j, 1)],
         };
-        if used <= 1 {
-            if let Some(s) = ws.shards.first_mut() {
-                s.backward(self, &shard_grads(0), grads);
+        if count <= per_thread {
+            for (j, s) in ws.shards[..count].iter_mut().enumerate() {
+                s.backward(self, &shard_grads(j), grads);
             }
             return Ok(());
         }
+        // Thread 0 accumulates into `grads`, threads 1.. into their private slabs.
         let np = self.num_params();
-        let (first, rest) = ws.shards[..used].split_at_mut(1);
+        let (first, rest) = ws.shards[..count].split_at_mut(per_thread);
+        let used = rest.len().div_ceil(per_thread);
+        let private = &mut ws.grads[..used];
         rayon::join(
-            || first[0].backward(self, &shard_grads(0), grads),
             || {
-                rest.par_iter_mut().enumerate().for_each(|(i, s)| {
-                    let mut g = std::mem::take(&mut s.grads);
-                    g.resize(np, 0.0);
-                    g.fill(0.0);
-                    s.backward(self, &shard_grads(i + 1), &mut g);
-                    s.grads = g;
-                })
+                first
+                    .iter_mut()
+                    .enumerate()
+                    .for_each(|(j, s)| s.backward(self, &shard_grads(j), grads))
+            },
+            || {
+                rest.par_chunks_mut(per_thread)
+                    .zip(private.par_iter_mut())
+                    .enumerate()
+                    .for_each(|(ti, (chunk, g))| {
+                        g.resize(np, 0.0);
+                        g.fill(0.0);
+                        for (jj, s) in chunk.iter_mut().enumerate() {
+                            s.backward(self, &shard_grads((ti + 1) * per_thread + jj), g);
+                        }
+                    })
             },
         );
-        for s in rest.iter() {
-            add_assign(grads, &s.grads);
+        for g in ws.grads[..used].iter() {
+            add_assign(grads, g);
         }
         Ok(())
     }
