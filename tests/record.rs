@@ -18,7 +18,7 @@ use shared::layout::{ACT_DIM, OBS_DIM, OBS_GROUPS};
 use shared::nn::{checkpoint, ActorCritic, ModelConfig};
 use simworker::batch::BatchEnv;
 use simworker::expert::Expert;
-use simworker::snapshot::{ObjectSnapshot, SceneSnapshot};
+use simworker::snapshot::{ObjectSnapshot, SceneSnapshot, ShapeKind};
 
 const STEP_NS: u64 = 20_000_000;
 
@@ -224,6 +224,55 @@ fn objects(s: &SceneSnapshot) -> impl Iterator<Item = &ObjectSnapshot> {
     s.links.iter().chain([&s.cube, &s.table, &s.goal])
 }
 
+fn xyz(v: &Value) -> [f32; 3] {
+    [f32_of(&v["x"]), f32_of(&v["y"]), f32_of(&v["z"])]
+}
+
+/// Every shape of every object appears in its entity: a box as a cube, a sphere as a sphere, a
+/// cylinder as a cylinder, a capsule as a cylinder plus two spheres capping its ends.
+fn check_primitives(snap: &SceneSnapshot, scene: &Value) {
+    let entities: HashMap<&str, &Value> = scene["entities"].as_array().unwrap().iter().map(|e| (e["id"].as_str().unwrap(), e)).collect();
+    for o in objects(snap).filter(|o| !o.shapes.is_empty()) {
+        let e = entities[o.name.as_str()];
+        let (mut cubes, mut spheres, mut cylinders) = (0, 0, 0);
+        for shape in &o.shapes {
+            let at = |list: &str, i: usize| &e[list][i];
+            match shape.kind {
+                ShapeKind::Box { half_extents } => {
+                    assert_eq!(xyz(&at("cubes", cubes)["size"]), half_extents.map(|h| 2.0 * h), "{}", o.name);
+                    assert_eq!(xyz(&at("cubes", cubes)["pose"]["position"]), shape.local_pose.pos, "{}", o.name);
+                    cubes += 1;
+                }
+                ShapeKind::Sphere { radius } => {
+                    assert_eq!(xyz(&at("spheres", spheres)["size"]), [2.0 * radius; 3], "{}", o.name);
+                    spheres += 1;
+                }
+                ShapeKind::Cylinder { radius, half_length } => {
+                    assert_eq!(xyz(&at("cylinders", cylinders)["size"]), [2.0 * radius, 2.0 * radius, 2.0 * half_length]);
+                    cylinders += 1;
+                }
+                ShapeKind::Capsule { radius, half_length } => {
+                    let cyl = at("cylinders", cylinders);
+                    assert_eq!(xyz(&cyl["size"]), [2.0 * radius, 2.0 * radius, 2.0 * half_length], "{}", o.name);
+                    let centre = xyz(&cyl["pose"]["position"]);
+                    assert_eq!(centre, shape.local_pose.pos, "{}", o.name);
+                    let (a, b) = (xyz(&at("spheres", spheres)["pose"]["position"]), xyz(&at("spheres", spheres + 1)["pose"]["position"]));
+                    let gap = (0..3).map(|i| (a[i] - b[i]).powi(2)).sum::<f32>().sqrt();
+                    assert!((gap - 2.0 * half_length).abs() < 1e-5, "{}: end spheres {gap} m apart", o.name);
+                    assert!((0..3).all(|i| ((a[i] + b[i]) / 2.0 - centre[i]).abs() < 1e-5), "{}: caps not centred", o.name);
+                    assert_eq!(xyz(&at("spheres", spheres)["size"]), [2.0 * radius; 3]);
+                    cylinders += 1;
+                    spheres += 2;
+                }
+            }
+        }
+        let counts = ["cubes", "spheres", "cylinders"].map(|k| e[k].as_array().unwrap().len());
+        assert_eq!(counts, [cubes, spheres, cylinders], "{}: primitive counts", o.name);
+    }
+    let goal = &entities["goal"]["spheres"][0]["size"];
+    assert_eq!(xyz(goal), [2.0 * EnvConfig::default().success_threshold; 3], "the goal sphere shows the success radius");
+}
+
 #[test]
 fn poses_and_observations_equal_the_simulator_for_the_same_seed() {
     let dir = temp_dir();
@@ -253,10 +302,10 @@ fn poses_and_observations_equal_the_simulator_for_the_same_seed() {
         for g in OBS_GROUPS {
             assert_eq!(floats(&step.json["observation"][g.name]), &obs[g.offset..g.offset + g.len], "step {t}: {}", g.name);
         }
-        // The cube box is the snapshot's cube, in the cube's frame.
-        let cube = scene.json["entities"].as_array().unwrap().iter().find(|e| e["id"] == "cube").unwrap();
-        let size = &cube["cubes"][0]["size"];
-        assert_eq!(f32_of(&size["x"]), cfg.scene.cube_size);
+        // The shapes are the snapshot's collision primitives, posed in their object's frame.
+        if t == 0 {
+            check_primitives(&snap, &scene.json);
+        }
 
         expert.act(&envs.buffers().obs, &mut actions);
         assert_eq!(floats(&step.json["action"]), actions, "step {t}: action");

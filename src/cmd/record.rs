@@ -2,7 +2,8 @@
 
 use std::path::PathBuf;
 
-use crate::viz::{self, mcap_out, ActionChoice, PolicySpec};
+use crate::viz::mcap_out::McapRecording;
+use crate::viz::{self, ActionChoice, Player, PolicySpec};
 
 /// What `liftrl record --help` explains after the options.
 const HELP: &str = "\
@@ -47,23 +48,26 @@ pub struct Args {
 
 /// Runs the command.
 pub fn run(args: Args) -> anyhow::Result<()> {
-    viz::check_output(&args.out)?;
+    viz::output::check(&args.out)?;
     let cfg = viz::env_config(args.config.as_deref())?;
     let choice = ActionChoice::from_flag(&args.policy, args.mean_action)?;
-    let episodes = viz::play(&args.policy, choice, &cfg, args.seed, args.episodes as usize)?;
-    let bytes = mcap_out::encode(&episodes, &cfg, &viz::recording_info(&args.policy, choice, args.seed))?;
-    viz::write_output(&args.out, &bytes)?;
-    let steps: usize = episodes.iter().map(|e| e.frames.len()).sum();
-    println!("wrote {} ({} episodes, {steps} steps, {} KiB)", args.out.display(), episodes.len(), bytes.len() / 1024);
-    for (i, e) in episodes.iter().enumerate() {
-        let end = &e.end;
+    let mut player = Player::new(&cfg, &args.policy, choice, args.seed)?;
+    let mut recording = McapRecording::create(&args.out, &cfg, viz::recording_info(&args.policy, choice, args.seed))?;
+    let mut ends = Vec::new();
+    let mut steps = 0;
+    for episode in 0..args.episodes as usize {
+        let end = player.play_episode(|f| {
+            steps += 1;
+            recording.write_frame(episode, f)
+        })?;
+        ends.push(end);
+    }
+    let bytes = recording.finish()?;
+    println!("wrote {} ({} episodes, {steps} steps, {} KiB)", args.out.display(), ends.len(), bytes / 1024);
+    for (i, end) in ends.iter().enumerate() {
         println!(
             "  episode {i}: {} steps, return {:.2}, lifted {}, success {}, dropped {}",
-            e.frames.len(),
-            end.ep_return,
-            end.lifted,
-            end.success,
-            end.terminated
+            end.ep_length, end.ep_return, end.lifted, end.success, end.terminated
         );
     }
     Ok(())

@@ -2,7 +2,7 @@
 
 use std::path::PathBuf;
 
-use crate::viz::{self, filmstrip, ActionChoice, PolicySpec};
+use crate::viz::{self, filmstrip, ActionChoice, Player, PolicySpec};
 
 /// What `liftrl render --help` explains after the options.
 const HELP: &str = "\
@@ -40,14 +40,13 @@ pub struct Args {
 
 /// Runs the command.
 pub fn run(args: Args) -> anyhow::Result<()> {
-    viz::check_output(&args.out)?;
+    viz::output::check(&args.out)?;
     let cfg = viz::env_config(args.config.as_deref())?;
     let choice = ActionChoice::from_flag(&args.policy, args.mean_action)?;
-    let episodes = viz::play(&args.policy, choice, &cfg, args.seed, 1)?;
-    let title = viz::filmstrip_title(&args.policy, choice, args.seed);
-    let bytes = filmstrip::render(&episodes[0], &cfg, &title)?;
-    viz::write_output(&args.out, &bytes)?;
-    let (w, h) = filmstrip::size(episodes[0].frames.len());
-    println!("wrote {} ({w}×{h} px, episode of {} steps, return {:.2})", args.out.display(), episodes[0].frames.len(), episodes[0].end.ep_return);
+    let episode = Player::new(&cfg, &args.policy, choice, args.seed)?.record_episode()?;
+    let bytes = filmstrip::render(&episode, &cfg, &viz::title(&args.policy, choice, args.seed))?;
+    viz::output::write(&args.out, &bytes)?;
+    let (w, h) = filmstrip::size(episode.frames.len());
+    println!("wrote {} ({w}×{h} px; episode of {} steps, return {:.2})", args.out.display(), episode.frames.len(), episode.end.ep_return);
     Ok(())
 }

@@ -8,12 +8,16 @@
 //! the last action is never seen: an episode of `T` steps gives `T` frames, states
 //! `s_0 … s_{T−1}`.
 //!
-//! Episodes run in one [`LiftEnv`], env index 0 of a batch seeded with the recording's seed, so a
-//! recording shows exactly what `BatchEnv::new(cfg, n, seed)` env 0 plays with the same actions.
-//! Rewards use the curriculum's initial weights (common step counter 0).
+//! A [`Player`] runs one [`LiftEnv`], env index 0 of a batch seeded with the recording's seed, so
+//! a recording shows exactly what `BatchEnv::new(cfg, n, seed)` env 0 plays with the same
+//! actions; episodes follow each other in that env. [`Player::play_episode`] hands each frame to
+//! a sink as it is played (an MCAP file streams them to disk); [`Player::record_episode`] keeps
+//! them all (the filmstrip). Rewards use the curriculum's initial weights (common step
+//! counter 0).
 
 use std::sync::Arc;
 
+use anyhow::Context;
 use shared::env_config::EnvConfig;
 use shared::layout::{ACT_DIM, OBS_DIM};
 use simworker::env::{EpisodeEnd, LiftEnv};
@@ -21,7 +25,7 @@ use simworker::reward::{RewardTerms, RewardWeights};
 use simworker::robot::RobotModel;
 use simworker::snapshot::SceneSnapshot;
 
-use super::policy::Policy;
+use super::policy::{ActionChoice, Policy, PolicySpec};
 
 /// One control step. See the module docs.
 #[derive(Clone, Debug)]
@@ -46,7 +50,7 @@ pub struct Frame {
     pub end: Option<EpisodeEnd>,
 }
 
-/// One played episode.
+/// One played episode, kept whole (the filmstrip needs all of it).
 #[derive(Clone, Debug)]
 pub struct Episode {
     /// Its frames, one per control step.
@@ -55,15 +59,30 @@ pub struct Episode {
     pub end: EpisodeEnd,
 }
 
-/// Plays `count` consecutive episodes of env 0 of a batch seeded with `seed`, acting with
-/// `policy`.
-pub fn play(cfg: &EnvConfig, robot: Arc<RobotModel>, policy: &mut Policy, seed: u64, count: usize) -> anyhow::Result<Vec<Episode>> {
-    let mut env = LiftEnv::new(Arc::new(cfg.clone()), robot, seed, 0)?;
-    let weights = RewardWeights::at_step(&cfg.reward, 0);
-    let mut episodes = Vec::with_capacity(count);
-    let mut obs = [0.0; OBS_DIM];
-    for _ in 0..count {
-        let mut frames = Vec::with_capacity(cfg.max_episode_steps() as usize);
+/// A policy playing one env, episode after episode. See the module docs.
+pub struct Player {
+    env: LiftEnv,
+    policy: Policy,
+    weights: RewardWeights,
+}
+
+impl Player {
+    /// Env 0 of a batch seeded with `seed` under `cfg`, and `spec` loaded for it. Everything
+    /// that can be wrong with the inputs (config, robot, checkpoint) fails here, before any
+    /// step.
+    pub fn new(cfg: &EnvConfig, spec: &PolicySpec, choice: ActionChoice, seed: u64) -> anyhow::Result<Self> {
+        cfg.validate().context("invalid env config")?;
+        let robot = Arc::new(RobotModel::embedded().context("loading the robot")?);
+        let policy = Policy::load(spec, cfg, &robot, seed, choice)?;
+        let env = LiftEnv::new(Arc::new(cfg.clone()), robot, seed, 0)?;
+        Ok(Self { env, policy, weights: RewardWeights::at_step(&cfg.reward, 0) })
+    }
+
+    /// Plays the next episode, handing each frame to `sink` as it is played, and returns how
+    /// the episode ended.
+    pub fn play_episode(&mut self, mut sink: impl FnMut(&Frame) -> anyhow::Result<()>) -> anyhow::Result<EpisodeEnd> {
+        let env = &mut self.env;
+        let mut obs = [0.0; OBS_DIM];
         let mut episode_return = 0.0;
         loop {
             env.observe(&mut obs);
@@ -71,16 +90,24 @@ pub fn play(cfg: &EnvConfig, robot: Arc<RobotModel>, policy: &mut Policy, seed: 
             let tcp = env.tcp_position().to_array();
             let step = env.step_in_episode();
             let mut action = [0.0; ACT_DIM];
-            policy.act(&obs, &mut action)?;
-            let r = env.step(&action, &weights);
+            self.policy.act(&obs, &mut action)?;
+            let r = env.step(&action, &self.weights);
             episode_return += r.reward;
-            frames.push(Frame { step, scene, obs, tcp, action, reward: r.reward, terms: r.terms, episode_return, end: r.end });
+            sink(&Frame { step, scene, obs, tcp, action, reward: r.reward, terms: r.terms, episode_return, end: r.end })?;
             if let Some(end) = r.end {
-                policy.episode_ended();
-                episodes.push(Episode { frames, end });
-                break;
+                self.policy.episode_ended();
+                return Ok(end);
             }
         }
     }
-    Ok(episodes)
+
+    /// Plays the next episode and keeps all its frames.
+    pub fn record_episode(&mut self) -> anyhow::Result<Episode> {
+        let mut frames = Vec::new();
+        let end = self.play_episode(|f| {
+            frames.push(f.clone());
+            Ok(())
+        })?;
+        Ok(Episode { frames, end })
+    }
 }

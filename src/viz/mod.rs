@@ -3,99 +3,95 @@
 //! Brief overview, in the order the data flows:
 //!
 //! - [`policy`]: [`PolicySpec`] (`random`, `expert` or a checkpoint path) and the loaded
-//!   [`Policy`] that acts one control step at a time.
-//! - [`episode`]: [`episode::play`] runs episodes in one env and keeps a [`episode::Frame`] per
+//!   [`policy::Policy`] that acts one control step at a time.
+//! - [`episode`]: a [`Player`] runs episodes in one env and hands out an [`episode::Frame`] per
 //!   control step — scene snapshot, observation, TCP, action, reward and terms, how it ended.
 //! - [`foxglove`]: the JSON messages (`foxglove.SceneUpdate`, `foxglove.FrameTransforms`,
 //!   `liftrl.Step`) and their embedded schemas (`schemas/`); [`mcap_out`] puts them in an MCAP
 //!   file, one message per topic per step, log time = simulated time.
 //! - [`filmstrip`]: one episode as a row of side and top views, as PNG.
-//! - [`geom`]: quaternion helpers on snapshot poses.
+//! - [`geom`]: quaternion helpers on snapshot poses; [`output`]: files written atomically.
 //!
 //! `liftrl record` and `liftrl render` are thin wrappers; [`record_checkpoint`] is what
-//! `liftrl train --record-every N` calls. Every output is built in memory and written atomically
-//! (temp file + rename) only once everything succeeded: on any error nothing is written.
+//! `liftrl train --record-every N` calls. Inputs (config, checkpoint, output folders) are checked
+//! before the first step, and every output is written to a temp file that is renamed into place
+//! only once it is complete: on any error nothing is written.
 
 pub mod episode;
 pub mod filmstrip;
 pub mod foxglove;
 pub mod geom;
 pub mod mcap_out;
+pub mod output;
 pub mod policy;
 
 use std::path::Path;
-use std::sync::Arc;
 
-use anyhow::{bail, Context};
+use anyhow::Context;
 use shared::config::RunConfig;
 use shared::env_config::EnvConfig;
-use simworker::robot::RobotModel;
 
-pub use policy::{ActionChoice, Policy, PolicySpec};
+pub use episode::Player;
+pub use policy::{ActionChoice, PolicySpec};
 
-use episode::Episode;
-use mcap_out::RecordingInfo;
-
-/// Plays `count` episodes of `spec` in env 0 of a batch seeded with `seed`.
-///
-/// The checkpoint (if any) is loaded and validated before the first step.
-pub fn play(spec: &PolicySpec, choice: ActionChoice, cfg: &EnvConfig, seed: u64, count: usize) -> anyhow::Result<Vec<Episode>> {
-    if count == 0 {
-        bail!("nothing to record: the episode count must be at least 1");
-    }
-    cfg.validate().context("invalid env config")?;
-    let robot = Arc::new(RobotModel::embedded().context("loading the robot")?);
-    let mut policy = Policy::load(spec, cfg, &robot, seed, choice)?;
-    episode::play(cfg, robot, &mut policy, seed, count)
-}
-
-/// The recording's metadata for `spec`.
-pub fn recording_info(spec: &PolicySpec, choice: ActionChoice, seed: u64) -> RecordingInfo {
-    let action_choice = match (spec, choice) {
-        (PolicySpec::Checkpoint(_), ActionChoice::Sample) => "sample",
-        (PolicySpec::Checkpoint(_), ActionChoice::Mean) => "mean",
-        _ => "",
-    };
-    RecordingInfo { policy: spec.to_string(), action_choice: action_choice.into(), seed }
-}
-
-/// The filmstrip's title line.
-pub fn filmstrip_title(spec: &PolicySpec, choice: ActionChoice, seed: u64) -> String {
-    let info = recording_info(spec, choice, seed);
-    let name = match spec {
-        PolicySpec::Checkpoint(p) => p.file_name().map_or_else(|| info.policy.clone(), |n| n.to_string_lossy().into_owned()),
-        _ => info.policy.clone(),
-    };
-    match info.action_choice.as_str() {
-        "" => format!("policy {name}, seed {seed}"),
-        choice => format!("policy {name} ({choice} action), seed {seed}"),
-    }
-}
+use mcap_out::{McapRecording, RecordingInfo};
 
 /// Records one evaluation episode of a checkpoint with the mean action into `mcap_out` (MCAP
 /// for Foxglove) and `png_out` (filmstrip): what `liftrl train --record-every N` does every N
 /// iterations.
 ///
 /// The episode is env 0 of a batch seeded with `seed` under `env_cfg`; rewards use the
-/// curriculum's initial weights. Both files are written atomically, and only once both are
-/// encoded; if writing the second fails the first is removed, so on any error neither file is
-/// left behind (a file that existed before may have been replaced). Errors name the checkpoint
-/// or the output path.
+/// curriculum's initial weights. Both files are written atomically; if anything fails neither
+/// is left behind (a file that already existed at a path may have been replaced when the
+/// failure comes after its rename). Errors name the checkpoint or the output path.
 // `train --record-every` is its caller; until that is wired only the tests call it.
 #[cfg_attr(not(test), allow(dead_code))]
 pub fn record_checkpoint(checkpoint: &Path, env_cfg: &EnvConfig, seed: u64, mcap_out: &Path, png_out: &Path) -> anyhow::Result<()> {
-    check_output(mcap_out)?;
-    check_output(png_out)?;
+    output::check(mcap_out)?;
+    output::check(png_out)?;
     let spec = PolicySpec::Checkpoint(checkpoint.to_path_buf());
-    let episodes = play(&spec, ActionChoice::Mean, env_cfg, seed, 1)?;
-    let mcap = mcap_out::encode(&episodes, env_cfg, &recording_info(&spec, ActionChoice::Mean, seed))?;
-    let png = filmstrip::render(&episodes[0], env_cfg, &filmstrip_title(&spec, ActionChoice::Mean, seed))?;
-    write_output(mcap_out, &mcap)?;
-    if let Err(e) = write_output(png_out, &png) {
+    let choice = ActionChoice::Mean;
+    let mut player = Player::new(env_cfg, &spec, choice, seed)?;
+    let mut mcap = McapRecording::create(mcap_out, env_cfg, recording_info(&spec, choice, seed))?;
+    let mut frames = Vec::new();
+    let end = player.play_episode(|f| {
+        mcap.write_frame(0, f)?;
+        frames.push(f.clone());
+        Ok(())
+    })?;
+    let png = filmstrip::render(&episode::Episode { frames, end }, env_cfg, &title(&spec, choice, seed))?;
+    mcap.finish()?;
+    if let Err(e) = output::write(png_out, &png) {
         let _ = std::fs::remove_file(mcap_out);
         return Err(e);
     }
     Ok(())
+}
+
+/// The metadata of a recording of `spec`.
+pub fn recording_info(spec: &PolicySpec, choice: ActionChoice, seed: u64) -> RecordingInfo {
+    RecordingInfo { policy: spec.to_string(), action_choice: choice_name(spec, choice).into(), seed }
+}
+
+/// The filmstrip's title: the policy (a checkpoint by its file name), how it acts, the seed.
+pub fn title(spec: &PolicySpec, choice: ActionChoice, seed: u64) -> String {
+    let name = match spec {
+        PolicySpec::Checkpoint(p) => p.file_name().unwrap_or(p.as_os_str()).to_string_lossy().into_owned(),
+        _ => spec.to_string(),
+    };
+    match choice_name(spec, choice) {
+        "" => format!("policy {name}, seed {seed}"),
+        how => format!("policy {name} ({how} action), seed {seed}"),
+    }
+}
+
+/// `sample` or `mean` for a checkpoint, empty for the others.
+fn choice_name(spec: &PolicySpec, choice: ActionChoice) -> &'static str {
+    match (spec, choice) {
+        (PolicySpec::Checkpoint(_), ActionChoice::Sample) => "sample",
+        (PolicySpec::Checkpoint(_), ActionChoice::Mean) => "mean",
+        _ => "",
+    }
 }
 
 /// The task config: the built-in default, or the `[env]` table of a run config file (a run's
@@ -105,24 +101,6 @@ pub fn env_config(run_config: Option<&Path>) -> anyhow::Result<EnvConfig> {
         None => Ok(EnvConfig::default()),
         Some(p) => Ok(RunConfig::load(p).with_context(|| format!("cannot read the run config `{}`", p.display()))?.env),
     }
-}
-
-/// Fails unless `path` can be created: its folder exists and it is not itself a folder. Run it
-/// before any work, so a typo in the path fails at once.
-pub fn check_output(path: &Path) -> anyhow::Result<()> {
-    let dir = path.parent().filter(|d| !d.as_os_str().is_empty()).unwrap_or(Path::new("."));
-    if !dir.is_dir() {
-        bail!("cannot write `{}`: the folder `{}` does not exist", path.display(), dir.display());
-    }
-    if path.is_dir() {
-        bail!("cannot write `{}`: it is a folder; give a file name", path.display());
-    }
-    Ok(())
-}
-
-/// Writes `bytes` to `path` atomically (temp file in the same folder, then rename).
-pub fn write_output(path: &Path, bytes: &[u8]) -> anyhow::Result<()> {
-    shared::fsutil::write_atomic(path, bytes).with_context(|| format!("cannot write `{}`", path.display()))
 }
 
 #[cfg(test)]
