@@ -120,13 +120,11 @@ pub fn run(opts: ActorOptions, stop: &AtomicBool) -> Result<ActorSummary, ActorE
     };
 
     // The model: from a checkpoint (serve) or fresh, to be overwritten by the learner's weights.
-    let seed = cfg.run.seed ^ 0xac70_u64.wrapping_mul(u64::from(opts.incarnation) + 1);
     let mut model = match &opts.checkpoint {
         Some(path) => shared::nn::checkpoint::load_model(path, Some(&cfg.model)).map_err(|e| ActorError::Checkpoint(e.to_string()))?,
         None => ActorCritic::new(cfg.model.clone(), cfg.run.seed).map_err(|e| ActorError::Checkpoint(e.to_string()))?,
     };
     let mut ws = InferWorkspace::new(&model, envs);
-    let mut rng = rand_pcg::Pcg64Mcg::seed_from_u64(seed);
     let mut status = ActorStatus { actor_incarnation: opts.incarnation, ..Default::default() };
 
     // Wait for the learner's first weights (a restarted actor gets the latest from the
@@ -210,6 +208,9 @@ pub fn run(opts: ActorOptions, stop: &AtomicBool) -> Result<ActorSummary, ActorE
             let t0 = Instant::now();
             {
                 let a = action_layout.view_mut(out.payload_mut());
+                // The sampling noise of a batch depends only on (seed, worker, incarnation,
+                // seq), not on the order batches arrive in: a run is reproducible.
+                let mut rng = batch_rng(cfg.run.seed, &h);
                 let mode = if opts.mean_action { ActMode::Mean } else { ActMode::Sample(&mut rng) };
                 model.act(&mut ws, view.obs, mode, a.actions, a.logp, a.value).map_err(ActorError::Model)?;
             }
@@ -283,6 +284,13 @@ fn swap_in(
     publish_status(status_pub, status)?;
     launcher_bell.ring(event::STATUS)?;
     Ok(())
+}
+
+/// The generator of one batch's sampling noise.
+fn batch_rng(seed: u64, h: &StepHeader) -> rand_pcg::Pcg64Mcg {
+    let key = [seed, u64::from(h.worker), u64::from(h.incarnation), h.seq];
+    let bytes: Vec<u8> = key.iter().flat_map(|k| k.to_le_bytes()).collect();
+    rand_pcg::Pcg64Mcg::seed_from_u64(shared::ipc::fnv1a(&bytes))
 }
 
 fn publish_status(p: &Publisher<Ipc, [u8], ActorStatus>, status: &ActorStatus) -> Result<(), IpcError> {

@@ -20,6 +20,7 @@ pub const COLUMNS: &[&str] = &[
     "data/payload_copied_bytes",
     "train/episodes",
     "train/mean_return",
+    "train/step_reward",
     "train/success_rate",
     "train/lift_rate",
     "lag/min",
@@ -70,6 +71,7 @@ pub struct Row {
     pub stages: StageSums,
     pub episodes: u64,
     pub mean_return: f64,
+    pub step_reward: f64,
     pub success_rate: f64,
     pub lift_rate: f64,
     pub lag_min: f64,
@@ -90,7 +92,7 @@ pub struct Row {
 }
 
 impl Row {
-    fn values(&self) -> [String; 30] {
+    fn values(&self) -> [String; 31] {
         let f = |x: f64| if x.is_finite() { format!("{x:.6}") } else { String::new() };
         [
             self.iteration.to_string(),
@@ -106,6 +108,7 @@ impl Row {
             self.stages.payload_copied_bytes.to_string(),
             self.episodes.to_string(),
             f(self.mean_return),
+            f(self.step_reward),
             f(self.success_rate),
             f(self.lift_rate),
             f(self.lag_min),

@@ -299,6 +299,7 @@ pub fn run(opts: LearnerOptions, stop: &AtomicBool) -> Result<LearnerSummary, Le
     let step_layout = StepLayout::new(cfg.pipeline.envs_per_worker);
     let mut stopping = false;
     let mut last_iter_end_s = 0.0f64;
+    let mut ep = EpisodeTally::new();
 
     while ppo.iteration() < cfg.run.iterations && !stopping {
         let iteration = ppo.iteration();
@@ -366,7 +367,7 @@ pub fn run(opts: LearnerOptions, stop: &AtomicBool) -> Result<LearnerSummary, Le
         }
 
         // Episode statistics, env steps and stage times of this data.
-        let mut ep = EpisodeTally::default();
+        ep.next_iteration();
         let mut stages = StageSums::default();
         for seg in &segments {
             for s in &seg.steps[1..] {
@@ -433,8 +434,9 @@ pub fn run(opts: LearnerOptions, stop: &AtomicBool) -> Result<LearnerSummary, Le
             stages,
             episodes: ep.episodes,
             mean_return: ep.mean_return(),
-            success_rate: ep.rate(ep.success),
-            lift_rate: ep.rate(ep.lifted),
+            step_reward: ep.step_reward(),
+            success_rate: ep.success_rate(),
+            lift_rate: ep.lift_rate(),
             lag_min: lag_min as f64,
             lag_mean,
             lag_max: lag_max as f64,
@@ -483,42 +485,73 @@ pub fn run(opts: LearnerOptions, stop: &AtomicBool) -> Result<LearnerSummary, Le
     Ok(summary)
 }
 
-/// Finished episodes in an iteration's data.
-#[derive(Default)]
+/// Episode statistics over the last [`EPISODE_WINDOW`] finished episodes (rsl_rl's rolling
+/// buffer: episodes end in bursts, so per-iteration means would be mostly empty), plus this
+/// iteration's env steps and mean reward per control step.
 struct EpisodeTally {
+    window: std::collections::VecDeque<(f32, bool, bool)>,
+    /// Episodes finished in this iteration's data.
     episodes: u64,
-    ret: f64,
-    success: u64,
-    lifted: u64,
     env_steps: u64,
+    reward: f64,
 }
 
+/// Finished episodes the success rate, return and lift rate are averaged over.
+const EPISODE_WINDOW: usize = 100;
+
 impl EpisodeTally {
+    fn new() -> Self {
+        Self { window: std::collections::VecDeque::with_capacity(EPISODE_WINDOW), episodes: 0, env_steps: 0, reward: 0.0 }
+    }
+
+    /// Starts a new iteration (the window carries over).
+    fn next_iteration(&mut self) {
+        self.episodes = 0;
+        self.env_steps = 0;
+        self.reward = 0.0;
+    }
+
     fn add(&mut self, v: &shared::ipc::payload::StepView<'_>) {
         for e in 0..v.reward.len() {
             self.env_steps += v.steps[e] as u64;
+            self.reward += f64::from(v.reward[e]);
             if v.terminated[e] > 0.5 || v.truncated[e] > 0.5 {
                 self.episodes += 1;
-                self.ret += f64::from(v.ep_return[e]);
-                self.success += u64::from(v.ep_success[e] > 0.5);
-                self.lifted += u64::from(v.ep_lifted[e] > 0.5);
+                if self.window.len() == EPISODE_WINDOW {
+                    self.window.pop_front();
+                }
+                self.window.push_back((v.ep_return[e], v.ep_success[e] > 0.5, v.ep_lifted[e] > 0.5));
             }
         }
     }
 
-    fn mean_return(&self) -> f64 {
-        if self.episodes > 0 {
-            self.ret / self.episodes as f64
-        } else {
+    fn mean(&self, f: impl Fn(&(f32, bool, bool)) -> f64) -> f64 {
+        if self.window.is_empty() {
             f64::NAN
+        } else {
+            self.window.iter().map(f).sum::<f64>() / self.window.len() as f64
         }
     }
 
-    fn rate(&self, x: u64) -> f64 {
-        if self.episodes > 0 {
-            x as f64 / self.episodes as f64
-        } else {
+    fn mean_return(&self) -> f64 {
+        self.mean(|e| f64::from(e.0))
+    }
+
+    fn success_rate(&self) -> f64 {
+        self.mean(|e| f64::from(u8::from(e.1)))
+    }
+
+    fn lift_rate(&self) -> f64 {
+        self.mean(|e| f64::from(u8::from(e.2)))
+    }
+
+    /// Mean reward per control step of this iteration's data (the chunk rewards are
+    /// discounted sums; with γ close to 1 this is close to the undiscounted mean).
+    fn step_reward(&self) -> f64 {
+        if self.env_steps == 0 {
             f64::NAN
+        } else {
+            self.reward / self.env_steps as f64
         }
     }
 }
