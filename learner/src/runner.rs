@@ -12,7 +12,8 @@
 //! 3. **update** — PPO on the segments, in place in shared memory; between minibatches the
 //!    learner keeps receiving, so the workers collecting the next segment never wait on it.
 //! 4. **publish** — the new weights (version `i + 1`) to the actor; metrics to the launcher
-//!    and the CSV; a checkpoint every `run.checkpoint_every` iterations.
+//!    and the CSV; a checkpoint every `run.checkpoint_every` (and `run.record_every`)
+//!    iterations.
 
 use std::path::PathBuf;
 use std::sync::atomic::{AtomicBool, Ordering};
@@ -454,6 +455,12 @@ pub fn run(opts: LearnerOptions, stop: &AtomicBool) -> Result<LearnerSummary, Le
             policy_version: version,
         };
         csv.write(&row).map_err(|source| LearnerError::Metrics { path: csv.path().to_path_buf(), source })?;
+        // The checkpoint comes before the metrics: a launcher that records an evaluation
+        // episode when it sees iteration `version` finds its checkpoint on disk.
+        let every = |n: u64| n > 0 && version % n == 0;
+        if opts.mode == LearnerMode::Train && (every(cfg.run.checkpoint_every) || every(cfg.run.record_every)) {
+            ppo.save(&opts.run.checkpoint(version))?;
+        }
         ports.publish_metrics(IterationMetrics {
             iteration: version,
             env_steps: env_steps_total,
@@ -468,9 +475,6 @@ pub fn run(opts: LearnerOptions, stop: &AtomicBool) -> Result<LearnerSummary, Le
             dropped_segments: acc.dropped_segments,
             policy_version: version,
         })?;
-        if opts.mode == LearnerMode::Train && cfg.run.checkpoint_every > 0 && version % cfg.run.checkpoint_every == 0 {
-            ppo.save(&opts.run.checkpoint(version))?;
-        }
     }
 
     summary.iteration = ppo.iteration();

@@ -57,6 +57,11 @@ pub struct Args {
     /// Bound on the policy lag in versions (overrides `pipeline.max_policy_lag`).
     #[arg(long)]
     pub max_policy_lag: Option<u64>,
+    /// Every N iterations record one evaluation episode of the current policy (mean action)
+    /// into `<run>/recordings/` as MCAP (for Foxglove) and a PNG filmstrip (overrides
+    /// `run.record_every`; 0 = never).
+    #[arg(long, value_name = "N")]
+    pub record_every: Option<u64>,
     /// No live progress line (the metrics CSV is still written).
     #[arg(long)]
     pub quiet: bool,
@@ -80,8 +85,13 @@ pub fn run(args: Args) -> anyhow::Result<()> {
         cfg.run.iterations
     );
     let mut progress = Progress::new(cfg.run.iterations, args.quiet);
-    let outcome = launched.watch(&stop, || false, |m| progress.update(m));
+    let mut recorder = Recorder::new(&run, &cfg);
+    let outcome = launched.watch(&stop, || false, |m| {
+        progress.update(m);
+        recorder.on_iteration(m.iteration);
+    });
     progress.finish();
+    recorder.finish();
     let stopped_by_user = stop.load(Ordering::Relaxed);
     launched.shutdown();
     outcome?;
@@ -106,6 +116,7 @@ fn prepare(args: &Args) -> anyhow::Result<(RunDir, RunConfig, bool)> {
     flag("pipeline.envs_per_worker", args.envs.map(|v| v.to_string()));
     flag("run.seed", args.seed.map(|v| v.to_string()));
     flag("pipeline.max_policy_lag", args.max_policy_lag.map(|v| v.to_string()));
+    flag("run.record_every", args.record_every.map(|v| v.to_string()));
     if args.sync {
         overrides.push("pipeline.sync=true".into());
     }
@@ -152,3 +163,42 @@ fn timestamp_name() -> String {
     format!("{year:04}-{month:02}-{day:02}_{:02}-{:02}-{:02}", s / 3600, s % 3600 / 60, s % 60)
 }
 
+
+/// Records an evaluation episode every `run.record_every` iterations, in a background thread
+/// of the launcher (one at a time: if the previous recording is still running, that iteration
+/// is skipped), from the checkpoint the learner wrote for that iteration.
+struct Recorder {
+    run: RunDir,
+    env: shared::env_config::EnvConfig,
+    every: u64,
+    seed: u64,
+    busy: Option<std::thread::JoinHandle<()>>,
+}
+
+impl Recorder {
+    fn new(run: &RunDir, cfg: &RunConfig) -> Self {
+        Self { run: run.clone(), env: cfg.env.clone(), every: cfg.run.record_every, seed: cfg.run.seed, busy: None }
+    }
+
+    fn on_iteration(&mut self, iteration: u64) {
+        if self.every == 0 || iteration % self.every != 0 || self.busy.as_ref().is_some_and(|h| !h.is_finished()) {
+            return;
+        }
+        let ckpt = self.run.checkpoint(iteration);
+        let mcap = self.run.recordings().join(format!("iter_{iteration:06}.mcap"));
+        let png = self.run.recordings().join(format!("iter_{iteration:06}.png"));
+        let (env, seed) = (self.env.clone(), self.seed);
+        self.busy = Some(std::thread::spawn(move || {
+            if let Err(e) = crate::viz::record_checkpoint(&ckpt, &env, seed, &mcap, &png) {
+                eprintln!("liftrl: recording iteration {iteration} failed: {e:#}");
+            }
+        }));
+    }
+
+    /// Waits for a recording in progress.
+    fn finish(&mut self) {
+        if let Some(h) = self.busy.take() {
+            let _ = h.join();
+        }
+    }
+}

@@ -44,8 +44,6 @@ use mcap_out::{McapRecording, RecordingInfo};
 /// curriculum's initial weights. Both files are written atomically; if anything fails neither
 /// is left behind (a file that already existed at a path may have been replaced when the
 /// failure comes after its rename). Errors name the checkpoint or the output path.
-// `train --record-every` is its caller; until that is wired only the tests call it.
-#[cfg_attr(not(test), allow(dead_code))]
 pub fn record_checkpoint(checkpoint: &Path, env_cfg: &EnvConfig, seed: u64, mcap_out: &Path, png_out: &Path) -> anyhow::Result<()> {
     output::check(mcap_out)?;
     output::check(png_out)?;
