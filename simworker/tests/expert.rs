@@ -49,3 +49,42 @@ fn noisy_expert_still_mostly_succeeds() {
     eprintln!("noisy expert (std 0.02): {total} episodes, success {success:.3}");
     assert!(success >= 0.9, "success rate {success}");
 }
+
+/// The expert's arm actions are smooth: between two control steps no arm action changes by
+/// more than 0.25 (a 0.125 rad target change in 20 ms), and on average by far less — what BC
+/// needs to imitate it. (The gripper value flips between ±1 by design.)
+#[test]
+fn expert_arm_actions_are_smooth() {
+    let cfg = EnvConfig::default();
+    let n = 16;
+    let mut batch = BatchEnv::new(&cfg, n, 31).unwrap();
+    let mut expert = Expert::new(&cfg, batch.model(), n, 31, 0.0);
+    let mut actions = vec![0.0; n * ACT_DIM];
+    let mut prev = vec![f32::NAN; n * ACT_DIM];
+    let (mut worst, mut sum, mut count) = (0.0f32, 0.0f64, 0u64);
+    for _ in 0..250 {
+        expert.act(&batch.buffers().obs, &mut actions);
+        for i in 0..n {
+            for k in 0..7 {
+                let d = (actions[i * ACT_DIM + k] - prev[i * ACT_DIM + k]).abs();
+                if d.is_finite() {
+                    worst = worst.max(d);
+                    sum += d as f64;
+                    count += 1;
+                }
+            }
+        }
+        prev.copy_from_slice(&actions);
+        batch.step(&actions);
+        for i in 0..n {
+            if batch.buffers().done(i) {
+                expert.episode_ended(i);
+                prev[i * ACT_DIM..(i + 1) * ACT_DIM].fill(f32::NAN);
+            }
+        }
+    }
+    let mean = sum / count as f64;
+    eprintln!("expert arm action change per step: max {worst:.4}, mean {mean:.5}");
+    assert!(worst < 0.25, "largest step-to-step arm action change {worst}");
+    assert!(mean < 0.02, "mean step-to-step arm action change {mean}");
+}
