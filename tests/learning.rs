@@ -45,3 +45,33 @@ fn a_sync_run_is_reproducible_from_its_seed() {
         assert_eq!(x, y, "column {col} differs between two runs with the same seed");
     }
 }
+
+#[test]
+fn during_the_freeze_the_actor_is_bit_identical_while_the_value_head_learns() {
+    use shared::nn::{ActMode, InferWorkspace};
+    let dir = TempDir::new("freeze");
+    train(dir.path(), "init", &["--iterations", "2", "--workers", "1", "--envs", "8", "--set", "ppo.steps_per_env=8"]);
+    let init = dir.path().join("init/checkpoints/final.safetensors");
+    let rows = train(
+        dir.path(),
+        "frozen",
+        &["--init", init.to_str().unwrap(), "--freeze-actor-iters", "4", "--iterations", "4", "--workers", "1", "--envs", "8", "--set", "ppo.steps_per_env=8"],
+    );
+    assert_eq!(rows.len(), 4);
+    let lr: Vec<f64> = column(&rows, "lr/actor");
+    assert!(lr.iter().all(|&l| l == 0.0), "actor learning rate during the freeze: {lr:?}");
+    let a = shared::nn::checkpoint::load_model(&init, None).unwrap();
+    let b = shared::nn::checkpoint::load_model(&dir.path().join("frozen/checkpoints/final.safetensors"), None).unwrap();
+    // Same observations through both: identical action chunks (bit for bit), different values.
+    let n = 16;
+    let obs: Vec<f32> = (0..n * shared::layout::OBS_DIM).map(|i| ((i * 7919) % 200) as f32 / 100.0 - 1.0).collect();
+    let run_model = |m: &shared::nn::ActorCritic| {
+        let mut ws = InferWorkspace::new(m, n);
+        let (mut act, mut lp, mut v) = (vec![0.0; n * 4 * 8], vec![0.0; n], vec![0.0; n]);
+        m.act(&mut ws, &obs, ActMode::Mean, &mut act, &mut lp, &mut v).unwrap();
+        (act, v)
+    };
+    let ((act_a, v_a), (act_b, v_b)) = (run_model(&a), run_model(&b));
+    assert!(act_a.iter().zip(&act_b).all(|(x, y)| x.to_bits() == y.to_bits()), "the frozen actor's outputs changed");
+    assert!(v_a.iter().zip(&v_b).any(|(x, y)| x != y), "the value head did not learn");
+}

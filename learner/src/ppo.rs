@@ -16,8 +16,8 @@
 //!    normalisation.
 //!
 //! Offline → online (seed 1): for the first `freeze_actor_iters` iterations only the V head
-//! learns (the actor is bit-for-bit unchanged), then the actor's rate ramps linearly from 0 to
-//! its target over `lr_ramp_iters` iterations.
+//! learns (the actor — policy path and observation normaliser — is bit-for-bit unchanged),
+//! then the actor's rate ramps linearly from 0 to its target over `lr_ramp_iters` iterations.
 //!
 //! The KL estimate is `mean((r − 1) − log r)` on the chunk ratio r (the rollout stores log π of
 //! the behaviour policy, not its μ and σ, so rsl_rl's closed-form Gaussian KL is not available).
@@ -444,8 +444,9 @@ impl Ppo {
         }
         st.actor_lr = self.opt.lr(ParamGroup::Policy) as f64;
         st.critic_lr = self.opt.lr(ParamGroup::Value) as f64;
-        // The normaliser learns from this iteration's observations, after the update.
-        for seg in segments {
+        // The normaliser learns from this iteration's observations, after the update — but
+        // not while the actor is frozen: it feeds the policy, whose outputs must not move.
+        for seg in segments.iter().filter(|_| actor_trains) {
             for s in &seg.steps[..seg.len()] {
                 self.model.obs_norm_mut().update(self.step_layout.view(s.payload()).obs);
             }

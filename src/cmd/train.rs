@@ -62,6 +62,18 @@ pub struct Args {
     /// `run.record_every`; 0 = never).
     #[arg(long, value_name = "N")]
     pub record_every: Option<u64>,
+    /// Start from this pretrained checkpoint (`liftrl pretrain`): ArCHer keeps actor and
+    /// critic, BC's value head is re-initialised.
+    #[arg(long, value_name = "CHECKPOINT", conflicts_with = "resume")]
+    pub init: Option<PathBuf>,
+    /// Iterations at the start during which only the value head learns (overrides
+    /// `ppo.freeze_actor_iters`; seed 1 uses 100).
+    #[arg(long, value_name = "N")]
+    pub freeze_actor_iters: Option<u64>,
+    /// Iterations after the freeze over which the actor's learning rate ramps from 0 to its
+    /// target (overrides `ppo.lr_ramp_iters`).
+    #[arg(long, value_name = "N")]
+    pub lr_ramp_iters: Option<u64>,
     /// No live progress line (the metrics CSV is still written).
     #[arg(long)]
     pub quiet: bool,
@@ -74,6 +86,10 @@ pub fn run(args: Args) -> anyhow::Result<()> {
     let mut learner_args: Vec<OsString> = Vec::new();
     if resume {
         learner_args.push("--resume".into());
+    }
+    if let Some(init) = &args.init {
+        learner_args.push("--init".into());
+        learner_args.push(std::path::absolute(init)?.into_os_string());
     }
     let mut launched = Launched::start(&run, &cfg, Topology { learner: Some(learner_args), actor: Vec::new() })?;
     eprintln!(
@@ -117,6 +133,8 @@ fn prepare(args: &Args) -> anyhow::Result<(RunDir, RunConfig, bool)> {
     flag("run.seed", args.seed.map(|v| v.to_string()));
     flag("pipeline.max_policy_lag", args.max_policy_lag.map(|v| v.to_string()));
     flag("run.record_every", args.record_every.map(|v| v.to_string()));
+    flag("ppo.freeze_actor_iters", args.freeze_actor_iters.map(|v| v.to_string()));
+    flag("ppo.lr_ramp_iters", args.lr_ramp_iters.map(|v| v.to_string()));
     if args.sync {
         overrides.push("pipeline.sync=true".into());
     }
@@ -132,7 +150,14 @@ fn prepare(args: &Args) -> anyhow::Result<(RunDir, RunConfig, bool)> {
         cfg.save(&run.config())?;
         return Ok((run, cfg, true));
     }
-    let cfg = RunConfig::resolve(&args.preset, args.config.as_deref(), &overrides)?;
+    let mut cfg = RunConfig::resolve(&args.preset, args.config.as_deref(), &overrides)?;
+    if let Some(init) = &args.init {
+        // The run takes the pretrained model's architecture; checked before anything is
+        // created, so a wrong file fails early.
+        let model = shared::nn::checkpoint::load_model(init, None).with_context(|| format!("--init {}", init.display()))?;
+        cfg.model = model.config().clone();
+        cfg.validate()?;
+    }
     let name = args.name.clone().unwrap_or_else(timestamp_name);
     let run = RunDir::new(args.runs_dir.join(&name));
     if run.root().exists() {
