@@ -16,7 +16,8 @@
 //! of the snapshot, posed in the object's frame. Foxglove has no capsule primitive: a capsule is
 //! drawn as a cylinder plus a sphere at each end. The goal, a pure frame in the snapshot, is drawn
 //! as a translucent sphere whose radius is the success threshold. Each step's update replaces
-//! every entity by id; nothing is ever deleted.
+//! every entity by id; nothing is ever deleted. Every field the published schema requires is
+//! written, the unused primitive arrays as `[]`.
 //!
 //! # Step
 //!
@@ -34,9 +35,9 @@ use simworker::snapshot::{ObjectSnapshot, PoseSnapshot, ShapeKind, SceneSnapshot
 use super::episode::Frame;
 use super::geom;
 
-/// JSON schema of `foxglove.SceneUpdate` (see the file's `$comment` for its source).
+/// JSON schema of `foxglove.SceneUpdate`, as Foxglove publishes it (`schemas/README.md`).
 pub const SCENE_UPDATE_SCHEMA: &str = include_str!("schemas/foxglove.SceneUpdate.json");
-/// JSON schema of `foxglove.FrameTransforms`.
+/// JSON schema of `foxglove.FrameTransforms`, as Foxglove publishes it.
 pub const FRAME_TRANSFORMS_SCHEMA: &str = include_str!("schemas/foxglove.FrameTransforms.json");
 /// JSON schema of liftrl's per-step channel.
 pub const STEP_SCHEMA: &str = include_str!("schemas/liftrl.Step.json");
@@ -135,6 +136,9 @@ struct KeyValuePair {
     value: String,
 }
 
+/// liftrl draws no arrows, lines, triangles, texts or models; the schema requires the arrays.
+type Unused = [(); 0];
+
 #[derive(Serialize)]
 struct SceneEntity {
     timestamp: Time,
@@ -144,15 +148,20 @@ struct SceneEntity {
     lifetime: Time,
     frame_locked: bool,
     metadata: Vec<KeyValuePair>,
+    arrows: Unused,
     cubes: Vec<CubePrimitive>,
     spheres: Vec<SpherePrimitive>,
     cylinders: Vec<CylinderPrimitive>,
+    lines: Unused,
+    triangles: Unused,
+    texts: Unused,
+    models: Unused,
 }
 
 #[derive(Serialize)]
 struct SceneUpdate {
     /// Always empty: every entity is replaced by id at each step.
-    deletions: [(); 0],
+    deletions: Unused,
     entities: Vec<SceneEntity>,
 }
 
@@ -208,9 +217,14 @@ pub fn scene_update(scene: &SceneSnapshot, cfg: &EnvConfig, ns: u64) -> serde_js
         lifetime: Time::from_ns(0),
         frame_locked: true,
         metadata: vec![KeyValuePair { key: "colliding", value: o.colliding.to_string() }],
+        arrows: [],
         cubes: Vec::new(),
         spheres: Vec::new(),
         cylinders: Vec::new(),
+        lines: [],
+        triangles: [],
+        texts: [],
+        models: [],
     };
     let colored = scene
         .links
