@@ -340,3 +340,41 @@ fn reset_observation_is_the_default_pose_with_random_cube_and_goal() {
     let o = &batch.buffers().obs;
     assert_ne!(o[18], o[OBS_DIM + 18]);
 }
+
+/// The scene snapshot has every URDF link at its simulated pose with its shapes, and the cube,
+/// table and goal where the env has them; it serialises to JSON for the visualisation.
+#[test]
+fn snapshot_matches_the_simulated_scene() {
+    let cfg = EnvConfig::default();
+    let weights = RewardWeights::at_step(&cfg.reward, 0);
+    let mut env = env_with(cfg.clone(), 12);
+    let mut close = [0.0; ACT_DIM];
+    close[7] = -1.0;
+    for _ in 0..10 {
+        env.step(&close, &weights); // fingers part-way closed: the finger frames must follow
+    }
+    let snap = env.snapshot();
+    let model = env.model();
+    assert_eq!(snap.links.len(), model.links.len());
+    let link = |name: &str| snap.links.iter().find(|l| l.name == name).unwrap_or_else(|| panic!("no {name}"));
+    let v = |p: [f32; 3]| Vector::new(p[0], p[1], p[2]);
+    assert!((v(link("panda_hand_tcp").pose.pos) - env.tcp_position()).length() < 1e-5);
+    // The finger frames sit q1 + q2 apart along the hand's y axis.
+    let q = env.joint_positions();
+    let gap = (v(link("panda_leftfinger").pose.pos) - v(link("panda_rightfinger").pose.pos)).length();
+    assert!((gap - (q[ARM_DOF] + q[ARM_DOF + 1])).abs() < 1e-5, "finger frames {gap} apart, joints say {}", q[7] + q[8]);
+    assert!(q[ARM_DOF] < 0.039, "the fingers should be closing");
+    assert!(link("panda_hand").colliding && link("panda_leftfinger").colliding && !link("panda_link3").colliding);
+    assert!(!link("panda_link3").shapes.is_empty());
+    assert!((v(snap.cube.pose.pos) - env.cube_pose().translation).length() < 1e-6);
+    let table_top = snap.table.pose.pos[2]
+        + match snap.table.shapes[0].kind {
+            simworker::snapshot::ShapeKind::Box { half_extents } => half_extents[2],
+            other => panic!("table is a {other:?}"),
+        };
+    assert!(table_top.abs() < 1e-6, "table top at {table_top}");
+    assert_eq!(v(snap.goal.pose.pos), env.goal());
+    let json = serde_json::to_value(&snap).unwrap();
+    assert_eq!(json["links"][1]["shapes"][0]["kind"], "capsule");
+    assert!(json["cube"]["pose"]["quat"].as_array().unwrap().len() == 4);
+}
