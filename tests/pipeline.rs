@@ -214,3 +214,20 @@ fn rss_kb(pid: u32) -> u64 {
     let status = std::fs::read_to_string(format!("/proc/{pid}/status")).unwrap();
     status.lines().find(|l| l.starts_with("VmRSS:")).and_then(|l| l.split_whitespace().nth(1)).unwrap().parse().unwrap()
 }
+
+#[test]
+fn record_every_writes_evaluation_episodes_into_the_run() {
+    let dir = TempDir::new("record-every");
+    let mut a = small_train_args(dir.path(), "run", "4");
+    a.extend(["--record-every".to_string(), "2".to_string()]);
+    let out = run(&args(&a), LONG);
+    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    let rec = dir.path().join("run/recordings");
+    for it in ["000002", "000004"] {
+        for ext in ["mcap", "png"] {
+            let f = rec.join(format!("iter_{it}.{ext}"));
+            let len = std::fs::metadata(&f).map(|m| m.len()).unwrap_or(0);
+            assert!(len > 1000, "{} missing or empty", f.display());
+        }
+    }
+}

@@ -190,40 +190,53 @@ fn timestamp_name() -> String {
 
 
 /// Records an evaluation episode every `run.record_every` iterations, in a background thread
-/// of the launcher (one at a time: if the previous recording is still running, that iteration
-/// is skipped), from the checkpoint the learner wrote for that iteration.
+/// of the launcher, from the checkpoint the learner wrote for that iteration. One recording
+/// runs at a time; while it runs, the newest due iteration waits its turn (older ones it
+/// supersedes are skipped), and the last one is always recorded before the launcher exits.
 struct Recorder {
     run: RunDir,
     env: shared::env_config::EnvConfig,
     every: u64,
     seed: u64,
     busy: Option<std::thread::JoinHandle<()>>,
+    pending: Option<u64>,
 }
 
 impl Recorder {
     fn new(run: &RunDir, cfg: &RunConfig) -> Self {
-        Self { run: run.clone(), env: cfg.env.clone(), every: cfg.run.record_every, seed: cfg.run.seed, busy: None }
+        Self { run: run.clone(), env: cfg.env.clone(), every: cfg.run.record_every, seed: cfg.run.seed, busy: None, pending: None }
     }
 
     fn on_iteration(&mut self, iteration: u64) {
-        if self.every == 0 || iteration % self.every != 0 || self.busy.as_ref().is_some_and(|h| !h.is_finished()) {
-            return;
+        if self.every > 0 && iteration % self.every == 0 {
+            self.pending = Some(iteration);
         }
+        if self.busy.as_ref().is_none_or(|h| h.is_finished()) {
+            if let Some(it) = self.pending.take() {
+                self.busy = Some(self.start(it));
+            }
+        }
+    }
+
+    fn start(&self, iteration: u64) -> std::thread::JoinHandle<()> {
         let ckpt = self.run.checkpoint(iteration);
         let mcap = self.run.recordings().join(format!("iter_{iteration:06}.mcap"));
         let png = self.run.recordings().join(format!("iter_{iteration:06}.png"));
         let (env, seed) = (self.env.clone(), self.seed);
-        self.busy = Some(std::thread::spawn(move || {
+        std::thread::spawn(move || {
             if let Err(e) = crate::viz::record_checkpoint(&ckpt, &env, seed, &mcap, &png) {
                 eprintln!("liftrl: recording iteration {iteration} failed: {e:#}");
             }
-        }));
+        })
     }
 
-    /// Waits for a recording in progress.
+    /// Finishes the recording in progress and the one waiting.
     fn finish(&mut self) {
         if let Some(h) = self.busy.take() {
             let _ = h.join();
+        }
+        if let Some(it) = self.pending.take() {
+            let _ = self.start(it).join();
         }
     }
 }
