@@ -5,7 +5,8 @@
 //! - its poses and observations equal the simulator's for the same seed (`BatchEnv` + expert);
 //! - a checkpoint policy records deterministically with `--mean-action`, and renders;
 //! - the filmstrip PNG: size, not blank, different seeds give different pictures;
-//! - bad input (unknown policy, unreadable checkpoint, missing output folder, misplaced flag):
+//! - bad input (unknown policy, unreadable or incompatible checkpoint, missing output folder,
+//!   misplaced flag):
 //!   a clear error, a non-zero exit, and nothing written.
 
 use std::collections::{BTreeMap, BTreeSet, HashMap};
@@ -388,7 +389,7 @@ fn unknown_policy_fails_clearly_and_writes_nothing() {
 }
 
 #[test]
-fn unreadable_checkpoint_fails_clearly_and_writes_nothing() {
+fn unreadable_or_incompatible_checkpoint_fails_clearly_and_writes_nothing() {
     let dir = temp_dir();
     std::fs::write(dir.path().join("junk.safetensors"), b"this is not a checkpoint").unwrap();
     std::fs::write(dir.path().join("empty.safetensors"), b"").unwrap();
@@ -396,9 +397,15 @@ fn unreadable_checkpoint_fails_clearly_and_writes_nothing() {
     write_checkpoint(&dir.path().join("full.safetensors"));
     let full = std::fs::read(dir.path().join("full.safetensors")).unwrap();
     std::fs::write(dir.path().join("cut.safetensors"), &full[..full.len() / 2]).unwrap();
+    // A real checkpoint from an incompatible format version.
+    let (from, to) = (br#""liftrl.format_version":"1""#, br#""liftrl.format_version":"9""#);
+    let at = full.windows(from.len()).position(|w| w == from).expect("the checkpoint header names its format version");
+    let mut other = full.clone();
+    other[at..at + to.len()].copy_from_slice(to);
+    std::fs::write(dir.path().join("version9.safetensors"), other).unwrap();
     std::fs::remove_file(dir.path().join("full.safetensors")).unwrap();
     let before = listing(dir.path());
-    for file in ["junk.safetensors", "empty.safetensors", "cut.safetensors"] {
+    for file in ["junk.safetensors", "empty.safetensors", "cut.safetensors", "version9.safetensors"] {
         for (cmd, out) in [("record", "ep.mcap"), ("render", "strip.png")] {
             let err = fails(dir.path(), &[cmd, "--policy", file, "--out", out]);
             assert!(err.contains(file) && err.contains("checkpoint"), "{cmd} {file}: {err}");

@@ -3,7 +3,7 @@
 //! [`check`] runs before any work, so a bad path fails at once. [`PendingFile`] is a temp file
 //! next to the destination: written at leisure (an MCAP file streams into it), then fsynced and
 //! renamed onto the destination by [`PendingFile::commit`]; dropped without a commit, it is
-//! removed. [`write`] does the same for bytes already in memory.
+//! removed. [`write()`] does the same for bytes already in memory.
 
 use std::fs::File;
 use std::io::{BufWriter, Write};
