@@ -5,7 +5,7 @@
 //!
 //! | tensor | dtype | shape | content |
 //! |---|---|---|---|
-//! | every [`ParamLayout`] entry | F32 | its PyTorch shape | the parameters |
+//! | every [`super::ParamLayout`] entry | F32 | its PyTorch shape | the parameters |
 //! | `obs_norm.mean`, `obs_norm.var` | F32 | `[36]` | normaliser statistics |
 //! | `optim.exp_avg`, `optim.exp_avg_sq` | F32 | `[P]` | AdamW moments, slab order |
 //! | `optim.step` | I64 | `[tensors]` | AdamW update count per tensor, layout order |

@@ -57,11 +57,21 @@
 //!
 //! # Performance
 //!
-//! Every linear layer is one faer matmul over all tokens of all samples (e.g. `(B·5)×C · C×3C`
-//! for the encoder QKV), with `Par::Seq`. Attention over ≤ 17 tokens, LayerNorm, GELU and the
-//! optimiser are hand-written loops compiled per instruction set and dispatched at run time
-//! ([`simd`]). Threads split the batch into contiguous shards (rayon), one workspace shard
-//! each. Workspaces are sized once; calls do not allocate after warm-up.
+//! Activations are feature-major with token-major rows (see [`ops`]): one token of every sample
+//! is a contiguous run, so every linear layer is one faer matmul over all tokens of all samples
+//! (e.g. `(B·5)×C · C×3C` for the encoder QKV, `Par::Seq`), and attention over ≤ 17 tokens,
+//! LayerNorm and GELU are hand-written loops with 16 samples per SIMD vector ([`attention`]),
+//! compiled per instruction set and dispatched at run time (`simd.rs`). Batches are padded to
+//! 16 samples and cut into micro-shards of at most [`MICRO_BATCH`] samples (L2-sized working
+//! sets, matmuls of a few hundred rows); threads run contiguous runs of micro-shards (rayon).
+//! Workspaces are sized once; calls do not allocate after warm-up. `liftrl bench policy`
+//! measures it.
+//!
+//! # Checkpoint format
+//!
+//! `README-checkpoint.md` (next to this file) documents tensor names, shapes, layout and
+//! metadata, with a PyTorch loader; `reference_numpy.py` is the same model in numpy, checked
+//! against the Rust outputs.
 
 pub mod attention;
 pub mod checkpoint;
@@ -92,4 +102,4 @@ pub use model::{
 pub use norm::ObsNorm;
 pub use optim::{polyak_update, AdamW, AdamWConfig, OptimError, StepStats};
 pub use params::{Init, ParamEntry, ParamGroup, ParamLayout};
-pub use train::TrainWorkspace;
+pub use train::{TrainWorkspace, MICRO_BATCH};

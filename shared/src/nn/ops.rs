@@ -1,5 +1,5 @@
-//! Dense ops as `*_forward` / `*_backward` pairs, and the parameter handles ([`Linear`],
-//! [`LayerNorm`]) that apply them to tensors of the parameter slab.
+//! Dense ops as `*_forward` / `*_backward` pairs, and the parameter handles (`Linear`,
+//! `LayerNorm`) that apply them to tensors of the parameter slab.
 //!
 //! Layout (all activations): **feature-major** `[C, N]` — feature `c` of row `r` at `c·ld + r`,
 //! rows (tokens × samples) contiguous within a feature. The model orders rows token-major,

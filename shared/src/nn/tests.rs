@@ -955,3 +955,33 @@ fn no_allocation_after_warm_up() {
     let n = count_allocations(|| step(&mut model));
     assert_eq!(n, 0, "a training step allocated {n} times");
 }
+
+/// Writes a checkpoint and the model's outputs on fixed inputs for the independent numpy
+/// re-implementation `reference_numpy.py` (see README-checkpoint.md):
+/// `LIFTRL_REF_DIR=/tmp/ref cargo test --release -p liftrl-shared -- --ignored dump_reference`.
+#[test]
+#[ignore = "writes files for the numpy cross-check"]
+fn dump_reference() {
+    let dir = std::path::PathBuf::from(
+        std::env::var("LIFTRL_REF_DIR").unwrap_or_else(|_| "/tmp/liftrl-ref".into()),
+    );
+    std::fs::create_dir_all(&dir).unwrap();
+    let (b, k) = (5, 4);
+    let (model, obs) = model_with_norm(ModelConfig::preset("small", k).unwrap(), 77, b);
+    checkpoint::save(&dir.join("model.safetensors"), &model, None).unwrap();
+    let actions = randn(b * k * 8, 1.0, 78);
+    let mut ws = TrainWorkspace::new(&model, b);
+    let h = model.forward_train(&mut ws, &obs, &actions, true).unwrap();
+    let mut lp = vec![0.0; b];
+    gaussian_log_prob(h.mu, h.log_std, &actions, &mut lp);
+    let mut iws = InferWorkspace::new(&model, b);
+    let (mut a, mut l, mut v) = (vec![0.0; b * k * 8], vec![0.0; b], vec![0.0; b]);
+    model
+        .act(&mut iws, &obs, ActMode::Mean, &mut a, &mut l, &mut v)
+        .unwrap();
+    let j = serde_json::json!({
+        "obs": obs, "actions": actions, "mu": h.mu, "log_std": h.log_std, "value": h.value,
+        "q": h.q, "logp": lp, "mean_actions": a,
+    });
+    std::fs::write(dir.join("outputs.json"), j.to_string()).unwrap();
+}

@@ -1,0 +1,64 @@
+//! `liftrl bench policy` end to end: the real binary, a short run per preset, the JSON report's
+//! keys, and argument errors. No test asserts a speed.
+
+mod util;
+
+use std::time::Duration;
+
+use util::*;
+
+const DEADLINE: Duration = Duration::from_secs(120);
+
+fn bench_json(args: &[&str]) -> serde_json::Value {
+    let mut a = vec!["bench", "policy", "--json", "--seconds", "0.05", "--repeat", "1"];
+    a.extend_from_slice(args);
+    let out = run(&a, DEADLINE);
+    assert!(out.status.success(), "liftrl {a:?} failed:\n{}", String::from_utf8_lossy(&out.stderr));
+    let stdout = String::from_utf8(out.stdout).unwrap();
+    assert_eq!(stdout.lines().count(), 1, "stdout must hold exactly the JSON object:\n{stdout}");
+    serde_json::from_str(&stdout).unwrap_or_else(|e| panic!("not JSON ({e}):\n{stdout}"))
+}
+
+/// The report has every documented key, with positive rates.
+#[test]
+fn json_report_has_the_documented_keys() {
+    for (preset, params) in [("small", 180_626u64), ("base", 705_298)] {
+        let r = bench_json(&["--preset", preset, "--batch", "20", "--minibatch", "40", "--threads", "2"]);
+        assert_eq!(r["preset"], preset);
+        assert_eq!(r["params"], params);
+        assert_eq!((r["batch"].as_u64(), r["minibatch"].as_u64(), r["threads"].as_u64()), (Some(20), Some(40), Some(2)));
+        for key in ["infer_chunks_per_s", "train_samples_per_s", "infer_gflops", "train_gflops"] {
+            let v = r[key].as_f64().unwrap_or_else(|| panic!("{key} missing in {r}"));
+            assert!(v > 0.0, "{key} = {v}");
+        }
+    }
+}
+
+/// `--infer-only` leaves the training keys out; progress goes to stderr only.
+#[test]
+fn infer_only_and_progress_on_stderr() {
+    let out = run(&["bench", "policy", "--infer-only", "--seconds", "0.05", "--repeat", "1", "--chunk-len", "8"], DEADLINE);
+    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    let (stdout, stderr) = (String::from_utf8_lossy(&out.stdout), String::from_utf8_lossy(&out.stderr));
+    assert!(stdout.contains("chunks/s") && !stdout.contains("samples/s"), "{stdout}");
+    assert!(stderr.contains("inference run 1/1"), "{stderr}");
+    let r = bench_json(&["--infer-only"]);
+    assert!(r.get("train_samples_per_s").is_none() && r["infer_chunks_per_s"].as_f64().is_some(), "{r}");
+}
+
+/// Bad arguments fail with a message that names them.
+#[test]
+fn bad_arguments_are_refused() {
+    for (args, needle) in [
+        (vec!["--threads", "0"], "--threads"),
+        (vec!["--chunk-len", "0"], "chunk_len"),
+        (vec!["--preset", "huge"], "huge"),
+    ] {
+        let mut a = vec!["bench", "policy", "--seconds", "0.05", "--repeat", "1"];
+        a.extend_from_slice(&args);
+        let out = run(&a, DEADLINE);
+        assert!(!out.status.success(), "{a:?} should fail");
+        let err = String::from_utf8_lossy(&out.stderr);
+        assert!(err.contains(needle), "{a:?}: {err}");
+    }
+}
