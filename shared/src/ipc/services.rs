@@ -13,7 +13,7 @@ use iceoryx2::service::port_factory::publish_subscribe::PortFactory;
 use iceoryx2::service::port_factory::PortFactory as _;
 
 use super::inbox::{Doorbell, Inbox};
-use super::payload::{ActorStatus, IterationMetrics, StepHeader, WeightsHeader, ActionHeader};
+use super::payload::{ActionHeader, ActorStatus, IterationMetrics, StepHeader, WeightsHeader};
 use super::Ipc;
 
 /// A failed iceoryx2 operation: what was attempted, on which service, and why.
@@ -168,32 +168,24 @@ impl RunServices {
 
     /// `steps`: every worker publishes, the actor and the learner subscribe. Lossless.
     pub fn steps(&self) -> Result<StepsPort, IpcError> {
-        let (name, full) = self.name("steps")?;
-        let l = self.limits;
-        self.node
-            .service_builder(&name)
-            .publish_subscribe::<[f32]>()
-            .user_header::<StepHeader>()
-            .max_publishers(l.workers + 4)
-            .max_subscribers(6)
-            .max_nodes(l.max_nodes())
-            .history_size(0)
-            .subscriber_max_buffer_size(l.stream_buffer())
-            .subscriber_max_borrowed_samples(l.stream_borrowed())
-            .enable_safe_overflow(false)
-            .open_or_create()
-            .map_err(|e| IpcError::new("open service", &full, e))
+        self.stream("steps", self.limits.workers + 4)
     }
 
     /// `actions/<worker>`: the actor publishes; the worker and the learner subscribe. Lossless.
     pub fn actions(&self, worker: usize) -> Result<ActionsPort, IpcError> {
-        let (name, full) = self.name(&format!("actions/{worker}"))?;
+        self.stream(&format!("actions/{worker}"), 4)
+    }
+
+    /// A lossless stream service: no history, no overwriting, queues and borrows sized by the
+    /// [`TransportLimits`].
+    fn stream<H: core::fmt::Debug + ZeroCopySend>(&self, what: &str, max_publishers: usize) -> Result<PortFactory<Ipc, [f32], H>, IpcError> {
+        let (name, full) = self.name(what)?;
         let l = self.limits;
         self.node
             .service_builder(&name)
             .publish_subscribe::<[f32]>()
-            .user_header::<ActionHeader>()
-            .max_publishers(4)
+            .user_header::<H>()
+            .max_publishers(max_publishers)
             .max_subscribers(6)
             .max_nodes(l.max_nodes())
             .history_size(0)
