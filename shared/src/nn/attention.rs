@@ -30,9 +30,6 @@ pub const LANES: usize = 16;
 /// Most keys one query can see (`max(ENC_TOKENS, MAX_CHUNK_LEN + 1)`, rounded up).
 pub const MAX_KEYS: usize = 32;
 
-/// Largest head width a config may ask for.
-pub const MAX_HEAD_DIM: usize = 256;
-
 /// Geometry of one attention call.
 #[derive(Clone, Copy, Debug)]
 pub struct AttnDims {
@@ -99,18 +96,17 @@ simd_fn! {
             for i in 0..d.tq {
                 let jn = d.visible(i);
                 for b in (0..n).step_by(LANES) {
-                    // Scores: s[j] = Σ_e q_e·k_je / √dh, lanes = samples.
-                    for sj in &mut s[..jn] {
-                        *sj = [0.0; LANES];
-                    }
-                    for e in h * dh..(h + 1) * dh {
-                        let qe = load(q, e * ldq + i * n + b);
-                        for (j, sj) in s[..jn].iter_mut().enumerate() {
-                            let ke = load(k, e * ldkv + j * n + b);
+                    // Scores: s[j] = Σ_e q_e·k_je (scaled in the softmax), lanes = samples;
+                    // j outer so the accumulator stays in a register.
+                    for (j, sj) in s[..jn].iter_mut().enumerate() {
+                        let mut acc = [0.0f32; LANES];
+                        for e in h * dh..(h + 1) * dh {
+                            let (qe, ke) = (load(q, e * ldq + i * n + b), load(k, e * ldkv + j * n + b));
                             for l in 0..LANES {
-                                sj[l] += qe[l] * ke[l];
+                                acc[l] += qe[l] * ke[l];
                             }
                         }
+                        *sj = acc;
                     }
                     // Softmax over j, per lane.
                     let mut mx = [f32::NEG_INFINITY; LANES];
@@ -196,22 +192,21 @@ simd_fn! {
                     for (j, pj) in p[..jn].iter_mut().enumerate() {
                         *pj = *load(att, ((h * d.tq + i) * d.tk + j) * n + b);
                     }
-                    // dp_j = Σ_e dy_e·v_je (into ds), dv_je += p_j·dy_e.
-                    for dsj in &mut ds[..jn] {
-                        *dsj = [0.0; LANES];
-                    }
-                    for e in h * dh..(h + 1) * dh {
-                        let dye = *load(dy, e * ldy + i * n + b);
-                        for j in 0..jn {
-                            let ve = load(v, e * ldkv + j * n + b);
+                    // dp_j = Σ_e dy_e·v_je (into ds), dv_je += p_j·dy_e; j outer so dp_j and
+                    // p_j stay in registers.
+                    for j in 0..jn {
+                        let (pj, mut acc) = (p[j], [0.0f32; LANES]);
+                        for e in h * dh..(h + 1) * dh {
+                            let (dye, ve) = (load(dy, e * ldy + i * n + b), load(v, e * ldkv + j * n + b));
                             for l in 0..LANES {
-                                ds[j][l] += dye[l] * ve[l];
+                                acc[l] += dye[l] * ve[l];
                             }
                             let dve = load_mut(dv, e * ldkv + j * n + b);
                             for l in 0..LANES {
-                                dve[l] += p[j][l] * dye[l];
+                                dve[l] += pj[l] * dye[l];
                             }
                         }
+                        ds[j] = acc;
                     }
                     // ds_j = p_j (dp_j − Σ p·dp) / √dh.
                     let mut sp = [0.0f32; LANES];

@@ -251,9 +251,6 @@ simd_fn! {
     }
 }
 
-/// Widest LayerNorm a config may ask for.
-pub const MAX_LN_DIM: usize = 1024;
-
 // ---------------------------------------------------------------------------------------------
 // GELU, tanh approximation (PyTorch `nn.GELU(approximate="tanh")`)
 // ---------------------------------------------------------------------------------------------
