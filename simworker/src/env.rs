@@ -396,13 +396,12 @@ impl LiftEnv {
     /// Writes PD targets from a clamped action.
     fn apply_action(&mut self, a: &[f32; ACT_DIM]) {
         let c = &self.cfg.control;
-        for i in 0..ARM_DOF {
-            let target = self.q_default[i] + c.action_scale * a[i];
-            self.world.set_target(self.robot_joints[i], target);
+        for ((&joint, q0), a) in self.robot_joints.iter().zip(&self.q_default).zip(a).take(ARM_DOF) {
+            self.world.set_target(joint, q0 + c.action_scale * a);
         }
         let finger = if a[GRIPPER_ACTION] < 0.0 { c.gripper_closed } else { c.gripper_open };
-        for i in ARM_DOF..ROBOT_DOF {
-            self.world.set_target(self.robot_joints[i], finger);
+        for &joint in &self.robot_joints[ARM_DOF..] {
+            self.world.set_target(joint, finger);
         }
     }
 

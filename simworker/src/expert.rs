@@ -1,9 +1,9 @@
 //! The scripted expert: the demonstration source for BC/ArCHer and the proof that the grasp is
 //! physical.
 //!
-//! It acts from the observation alone (joint positions and velocities, cube position, goal) plus a small
-//! per-env memory, and outputs the same 8-float action a policy does, so it runs through exactly
-//! the path a learned policy takes. Per env it walks through [`Phase`]s:
+//! It acts from the observation alone (joint positions and velocities, cube position, goal)
+//! plus a small per-env memory, and outputs the same 8-float action a policy does, so it runs
+//! through exactly the path a learned policy takes. Per env it walks through [`Phase`]s:
 //!
 //! | phase      | TCP target                                  | gripper | next when                       |
 //! |------------|---------------------------------------------|---------|---------------------------------|

@@ -62,10 +62,10 @@ impl ArmKinematics {
         let mut axis_world = [Vector::ZERO; ARM_DOF];
         let mut origin_world = [Vector::ZERO; ARM_DOF];
         for i in 0..ARM_DOF {
-            frame = frame * self.origins[i];
+            frame *= self.origins[i];
             axis_world[i] = frame.rotation * self.axes[i];
             origin_world[i] = frame.translation;
-            frame = frame * Pose::from_rotation(Rotation::from_axis_angle(self.axes[i], q[i]));
+            frame *= Pose::from_rotation(Rotation::from_axis_angle(self.axes[i], q[i]));
         }
         let pose = frame * self.tcp;
         let mut jacobian = [[0.0; ARM_DOF]; 6];
@@ -131,6 +131,7 @@ impl ArmKinematics {
 }
 
 /// Solves `a x = b` for a 6×6 symmetric positive definite `a` (Cholesky).
+#[allow(clippy::needless_range_loop)] // Index arithmetic reads like the textbook algorithm.
 fn solve_spd6(mut a: [[f32; 6]; 6], b: [f32; 6]) -> [f32; 6] {
     for c in 0..6 {
         let mut d = a[c][c];
@@ -208,8 +209,8 @@ mod tests {
             let dv = (sp.pose.translation - s.pose.translation) / h;
             let dw = (sp.pose.rotation * s.pose.rotation.inverse()).to_scaled_axis() / h;
             let col = [dv.x, dv.y, dv.z, dw.x, dw.y, dw.z];
-            for r in 0..6 {
-                assert!((col[r] - s.jacobian[r][k]).abs() < 5e-3, "J[{r}][{k}] {} vs {}", s.jacobian[r][k], col[r]);
+            for (r, c) in col.iter().enumerate() {
+                assert!((c - s.jacobian[r][k]).abs() < 5e-3, "J[{r}][{k}] {} vs {c}", s.jacobian[r][k]);
             }
         }
     }

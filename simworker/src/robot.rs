@@ -500,14 +500,14 @@ fn build(robot: &urdf_rs::Robot, source: &str) -> Result<RobotModel, UrdfError> 
         }
         links.push(Link { name: ul.name.clone(), body, pose_in_body, shapes });
     }
-    for (b, body) in bodies.iter().enumerate().skip(1) {
-        if !(body.mass_properties.mass() > 0.0) {
+    for body in bodies.iter().skip(1) {
+        let mass = body.mass_properties.mass();
+        if mass.is_nan() || mass <= 0.0 {
             return Err(fail(
                 link_el(&body.name),
                 "a moving body needs a mass > 0 (<inertial><mass>) on it or on a link fixed to it".into(),
             ));
         }
-        debug_assert!(b > 0);
     }
 
     // The names the lift task needs.

@@ -120,7 +120,7 @@ impl SceneSnapshot {
                     .iter()
                     .map(|s| ShapeSnapshot { kind: s.geometry.into(), local_pose: s.pose.into() })
                     .collect(),
-                colliding: cfg.scene.colliding_links.iter().any(|n| *n == l.name),
+                colliding: cfg.scene.colliding_links.contains(&l.name),
             })
             .collect();
         let h = cfg.scene.cube_size / 2.0;

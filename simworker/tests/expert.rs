@@ -17,15 +17,15 @@ fn expert_rates(n: usize, episodes: usize, seed: u64, noise_std: f32) -> (f64, f
         expert.act(&batch.buffers().obs, &mut actions);
         batch.step(&actions);
         let b = batch.buffers();
-        for i in 0..n {
+        for (i, f) in finished.iter_mut().enumerate() {
             if b.done(i) {
                 expert.episode_ended(i);
-                if finished[i] < episodes {
+                if *f < episodes {
                     total += 1;
                     success += b.ep_success[i] as usize;
                     lifted += b.ep_lifted[i] as usize;
                 }
-                finished[i] += 1;
+                *f += 1;
             }
         }
     }

@@ -91,14 +91,14 @@ fn run_expert(n: usize, episodes: usize, seed: u64, mut check: impl FnMut(&Batch
         expert.act(&batch.buffers().obs, &mut actions);
         batch.step(&actions);
         check(&batch, &expert);
-        for i in 0..n {
+        for (i, f) in finished.iter_mut().enumerate() {
             if batch.buffers().done(i) {
                 expert.episode_ended(i);
-                if finished[i] < episodes {
+                if *f < episodes {
                     done += 1;
                     success += batch.buffers().ep_success[i] as usize;
                 }
-                finished[i] += 1;
+                *f += 1;
             }
         }
     }

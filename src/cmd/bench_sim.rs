@@ -6,7 +6,8 @@
 //! over all envs. The report has the rates, the episodes that finished and their success rate,
 //! and where the time went: the env stages (CPU time summed over threads, from
 //! [`simworker::env::StageTimes`]), the policy, and the parallel efficiency. The load average
-//! is reported too: on this shared machine other processes change the numbers.
+//! and the process CPU time are reported too: on a shared machine other processes take cores
+//! away, and env-steps per CPU-second stays meaningful when the wall-clock rate does not.
 
 use std::io::IsTerminal;
 use std::path::PathBuf;
@@ -156,6 +157,8 @@ pub fn run(args: Args) -> anyhow::Result<()> {
 /// What one run measured.
 struct Measured {
     wall: f64,
+    /// CPU time of the whole process over the measured window (s), if the OS reports it.
+    cpu: Option<f64>,
     env_steps: u64,
     policy: Duration,
     step: Duration,
@@ -178,6 +181,7 @@ fn measure(plan: &Plan, args: &Args, cfg: &EnvConfig) -> anyhow::Result<Measured
     let warmup = Duration::from_secs_f64((plan.seconds * 0.1).min(1.0));
     let mut measuring = false;
     let mut start = Instant::now();
+    let mut cpu_start = None;
     let (mut env_steps, mut policy_time, mut step_time) = (0u64, Duration::ZERO, Duration::ZERO);
     let mut episodes = Episodes::default();
     loop {
@@ -185,6 +189,7 @@ fn measure(plan: &Plan, args: &Args, cfg: &EnvConfig) -> anyhow::Result<Measured
             // Start the clock: everything before was warm-up.
             measuring = true;
             start = Instant::now();
+            cpu_start = process_cpu_seconds();
             batch.take_stage_times();
             (env_steps, policy_time, step_time) = (0, Duration::ZERO, Duration::ZERO);
             episodes = Episodes::default();
@@ -224,8 +229,19 @@ fn measure(plan: &Plan, args: &Args, cfg: &EnvConfig) -> anyhow::Result<Measured
         }
     }
     let wall = start.elapsed().as_secs_f64();
+    let cpu = process_cpu_seconds().zip(cpu_start).map(|(end, start)| end - start);
     progress.finish();
-    Ok(Measured { wall, env_steps, policy: policy_time, step: step_time, stages: batch.take_stage_times(), episodes })
+    Ok(Measured { wall, cpu, env_steps, policy: policy_time, step: step_time, stages: batch.take_stage_times(), episodes })
+}
+
+/// User + system CPU time of this process so far (s), from `/proc/self/stat` (10 ms ticks).
+fn process_cpu_seconds() -> Option<f64> {
+    let stat = std::fs::read_to_string("/proc/self/stat").ok()?;
+    // Fields after the parenthesised command name; utime and stime are fields 14 and 15.
+    let rest = &stat[stat.rfind(')')? + 2..];
+    let fields: Vec<&str> = rest.split_whitespace().collect();
+    let ticks: f64 = fields.get(11)?.parse::<f64>().ok()? + fields.get(12)?.parse::<f64>().ok()?;
+    Some(ticks / 100.0)
 }
 
 /// The 1-minute load average, if the OS reports it.
@@ -288,6 +304,8 @@ impl Report<'_> {
             "physics_steps_per_s": self.env_steps_per_s() * self.cfg.decimation as f64,
             "us_per_env_step": self.us_per_env_step(),
             "us_per_physics_step": self.us_per_env_step() / self.cfg.decimation as f64,
+            "cpu_s": self.m.cpu,
+            "env_steps_per_cpu_s": self.m.cpu.map(|c| self.m.env_steps as f64 / c),
             "episodes": e.finished,
             "successes": e.successes,
             "success_rate": e.success_rate(),
@@ -320,6 +338,9 @@ impl Report<'_> {
         println!("  env-steps/s        {:>10.0}   ({:.0} per thread)", self.env_steps_per_s(), self.env_steps_per_s() / p.threads as f64);
         println!("  physics-steps/s    {:>10.0}", self.env_steps_per_s() * self.cfg.decimation as f64);
         println!("  µs per env-step    {:>10.2}   (core time; {:.2} per physics step)", self.us_per_env_step(), self.us_per_env_step() / self.cfg.decimation as f64);
+        if let Some(cpu) = self.m.cpu {
+            println!("  env-steps/CPU-s    {:>10.0}   (process CPU time {cpu:.1} s: immune to waiting for a busy core)", self.m.env_steps as f64 / cpu);
+        }
         match e.success_rate() {
             Some(r) => println!(
                 "  episodes           {:>10}   success {:.1}% (within {} m), lifted {}, dropped {}",
