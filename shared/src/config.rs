@@ -64,8 +64,9 @@ impl Default for RunSection {
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 #[serde(default, deny_unknown_fields)]
 pub struct PipelineConfig {
-    /// Simworker processes (default: `2`: on a 2-core machine two workers keep both cores busy
-    /// while the actor answers one of them).
+    /// Simworker processes (default: the machine's cores, at most 8: while the actor answers
+    /// one worker the others keep stepping). The resolved value is written to the run's
+    /// `config.toml`, so a resumed run keeps it.
     pub workers: usize,
     /// Envs per simworker (default: `128`).
     pub envs_per_worker: usize,
@@ -90,7 +91,7 @@ pub struct PipelineConfig {
 impl Default for PipelineConfig {
     fn default() -> Self {
         Self {
-            workers: 2,
+            workers: std::thread::available_parallelism().map_or(2, |n| n.get()).clamp(1, 8),
             envs_per_worker: 128,
             threads_per_worker: 1,
             actor_threads: 1,
