@@ -446,6 +446,7 @@ fn tiny_model_fits_a_synthetic_target() {
         }
         last = (bc, vl);
     }
+    eprintln!("400 AdamW steps: BC loss {} → {}, value loss {} → {}", first.0, last.0, first.1, last.1);
     assert!(last.0 * 10.0 <= first.0, "BC loss {} → {}", first.0, last.0);
     assert!(
         last.1 * 10.0 <= first.1,
