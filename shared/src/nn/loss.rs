@@ -19,6 +19,25 @@
 //! model.backward(ws, &d.without_q(), &mut grads)
 //! ```
 //!
+//! ArCHer offline step (IQL critics + AWR actor; `tgt` a Polyak copy of the model, DESIGN §6):
+//!
+//! ```text
+//! tgt.value(iws, next_obs, &mut v_next)                       // V_target(s')
+//! y[b] = R[b] + γ^k·(1 − done[b])·v_next[b]
+//! q_t = tgt.forward_train(tws, obs, actions, true).q          // Q_target(s, A), copied out
+//! h = model.forward_train(ws, obs, actions, true)
+//! mse(h.q, y, 1.0, &mut d.q)                                  // Q by TD
+//! expectile_loss(h.value, q_t, 0.8, 1.0, &mut d.value)        // V toward Q_target
+//! gaussian_log_prob(h.mu, h.log_std, actions, &mut logp)
+//! awr_loss(&logp, adv = q_t − h.value, β, 100.0, 1.0, &mut d_logp)
+//! gaussian_log_prob_backward(h.mu, h.log_std, actions, &d_logp, &mut d.mu, &mut d.log_std)
+//! model.backward(ws, &d.all(), &mut grads); opt.step(model.params_mut(), &mut grads)
+//! polyak_update(tgt.params_mut(), model.params(), 0.005)   // and keep tgt's ObsNorm equal
+//! ```
+//!
+//! BC: `mse(h.mu, demo_actions, 1.0, &mut d.mu)` (seed 1), or the NLL
+//! `gaussian_log_prob` + `gaussian_log_prob_backward` with `d_logp = −1/B` (seed 2).
+//!
 //! [`HeadGradBuf`]: super::HeadGradBuf
 
 use super::model::HALF_LN_2PI;
