@@ -23,7 +23,6 @@
 //! values, and only returns them when all of it passed: nothing is ever half-loaded.
 
 use std::collections::{BTreeMap, HashMap};
-use std::io::Write;
 use std::path::{Path, PathBuf};
 
 use safetensors::tensor::{Dtype, TensorView};
@@ -353,34 +352,10 @@ pub fn encode(model: &ActorCritic, train: Option<&TrainState>) -> Result<Vec<u8>
 /// Saves atomically to `path` (temp file in the same folder, fsync, rename).
 pub fn save(path: &Path, model: &ActorCritic, train: Option<&TrainState>) -> Result<()> {
     let bytes = encode(model, train).map_err(|e| e.at(path))?;
-    write_atomic(path, &bytes)
+    crate::fsutil::write_atomic(path, &bytes)
         .map_err(|e| CheckpointError::from(CheckpointErrorKind::Io(e)).at(path))
 }
 
-fn write_atomic(path: &Path, bytes: &[u8]) -> std::io::Result<()> {
-    let dir = path
-        .parent()
-        .filter(|p| !p.as_os_str().is_empty())
-        .unwrap_or(Path::new("."));
-    let name = path
-        .file_name()
-        .ok_or_else(|| std::io::Error::other("path has no file name"))?;
-    let tmp = dir.join(format!(
-        ".{}.{}.tmp",
-        name.to_string_lossy(),
-        std::process::id()
-    ));
-    let result = (|| {
-        let mut f = std::fs::File::create(&tmp)?;
-        f.write_all(bytes)?;
-        f.sync_all()?;
-        std::fs::rename(&tmp, path)
-    })();
-    if result.is_err() {
-        let _ = std::fs::remove_file(&tmp);
-    }
-    result
-}
 
 /// Loads and validates `path`. With `expect`, the file's config must match it
 /// ([`ModelConfig::first_difference`]).
