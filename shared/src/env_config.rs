@@ -185,13 +185,13 @@ pub struct RewardConfig {
 pub struct SolverConfig {
     /// Solver substeps per physics step (rapier's `num_solver_iterations`) (default: `1`;
     /// rapier's is 4). rapier rebuilds the robot's mass matrix every substep, which is most of
-    /// the step's cost; one substep with 2 PGS iterations holds the grasp as well as 4 substeps
-    /// in the expert's success rate.
+    /// the step's cost (4 substeps: 768k instructions per physics step, 1: 225k); one substep
+    /// with 2 PGS iterations holds the grasp as well as 4 substeps in the expert's success rate.
     pub iterations: u32,
     /// PGS iterations inside each substep (default: `2`).
     pub pgs_iterations: u32,
-    /// Stabilization (unbiased relaxation) iterations per substep (default: `1`). With 0 the
-    /// expert drops the cube noticeably more often.
+    /// Stabilization (unbiased relaxation) iterations per substep (default: `1`). It costs
+    /// under 1 % of a step; with 0 the expert lost the cube in 2 of 256 episodes (0 with 1).
     pub stabilization_iterations: u32,
     /// Natural frequency of contact constraints (Hz) (default: `100`; rapier's is 30).
     /// Contact stiffness scales with the effective mass, and a finger pad weighs 15 g: at 30 Hz
