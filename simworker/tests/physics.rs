@@ -107,8 +107,8 @@ fn run_expert(n: usize, episodes: usize, seed: u64, mut check: impl FnMut(&Batch
 
 /// Once the expert has closed the gripper and lifted, the cube stays between the closed
 /// fingers while the arm carries it to the goal: at every carried step the cube is off the
-/// table, within 2 cm of the TCP, and the finger gap equals the cube width (held by the pads,
-/// not squeezed through them and not dangling).
+/// table, within 2 cm of the TCP, the finger gap equals the cube width (held by the pads, not
+/// squeezed through them and not dangling), and the coupled fingers stay symmetric.
 #[test]
 fn grasped_cube_stays_in_the_closed_gripper_while_carried() {
     let cfg = EnvConfig::default();
@@ -126,6 +126,8 @@ fn grasped_cube_stays_in_the_closed_gripper_while_carried() {
             assert!(env.cube_position().z > cfg.reward.lift_height, "env {i}: carried cube at z {}", env.cube_position().z);
             assert!(offset < 0.02, "env {i}: cube {offset} m from the TCP");
             assert!((gap - cfg.scene.cube_size).abs() < 0.004, "env {i}: finger gap {gap} for a {} m cube", cfg.scene.cube_size);
+            // The fingers are coupled (URDF <mimic>): they close symmetrically on the cube.
+            assert!((q[ARM_DOF] - q[ARM_DOF + 1]).abs() < 1e-3, "env {i}: fingers at {} and {}", q[ARM_DOF], q[ARM_DOF + 1]);
             carried_steps += 1;
             carried_envs.insert(i);
         }
