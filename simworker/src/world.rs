@@ -11,7 +11,8 @@
 //!   (arm: stiffness 80 / damping 4; fingers: 2000 / 100, from the config). It is built from
 //!   rapier's implicit joint spring and joint damping, integrated inside the multibody's mass
 //!   matrix like PhysX's implicit drives in Isaac Lab, so it adds no solver constraint
-//!   (see [`World::step`] for the effort and joint limits).
+//!   (see [`World::step`] for the effort, velocity and joint limits). Each joint also carries
+//!   the configured armature (reflected rotor inertia).
 //! - **Fingers coupled.** A URDF `<mimic>` becomes a multibody DoF coupling
 //!   `q_mimic = multiplier · q_lead + offset` (a bilateral velocity constraint), so the fingers
 //!   move as one, like the real gripper's rack.
