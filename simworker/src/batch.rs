@@ -22,6 +22,7 @@ use std::sync::Arc;
 
 use rayon::prelude::*;
 use shared::env_config::EnvConfig;
+use shared::ipc::payload::StepViewMut;
 use shared::layout::{ACT_DIM, OBS_DIM};
 
 use crate::env::{EpisodeEnd, LiftEnv, StageTimes};
@@ -154,21 +155,9 @@ impl BatchEnv {
     /// Plays `k` actions per env (`actions`: `N×k×8`, env-major then step), each env's chunk
     /// discounted by `gamma`, and fills [`BatchEnv::buffers`]. See the module docs.
     pub fn step_chunk(&mut self, actions: &[f32], k: usize, gamma: f32) {
-        let n = self.envs.len();
-        assert!(k >= 1, "a chunk has at least one action");
-        assert_eq!(actions.len(), n * k * ACT_DIM, "actions must be num_envs × k × {ACT_DIM}");
-        let weights = RewardWeights::at_step(&self.cfg.reward, self.common_step_counter);
-        self.envs
-            .par_iter_mut()
-            .zip(actions.par_chunks(k * ACT_DIM))
-            .zip(self.buffers.obs.par_chunks_mut(OBS_DIM))
-            .zip(self.out.par_iter_mut())
-            .for_each(|(((env, chunk), obs), out)| {
-                *out = play_chunk(env, chunk, &weights, gamma);
-                env.observe(obs);
-            });
-        self.common_step_counter += k as u64;
-
+        let mut obs = std::mem::take(&mut self.buffers.obs);
+        self.play(actions, k, gamma, &mut obs);
+        self.buffers.obs = obs;
         let b = &mut self.buffers;
         for (i, o) in self.out.iter().enumerate() {
             b.reward[i] = o.reward;
@@ -183,6 +172,64 @@ impl BatchEnv {
             b.ep_lifted[i] = e.lifted as u8;
             b.bad_action[i] = e.bad_action as u8;
             b.bad_state[i] = e.bad_state as u8;
+        }
+    }
+
+    /// [`step_chunk`](Self::step_chunk) writing its outputs straight into a step sample's
+    /// slices (a loaned shared-memory sample: nothing is copied afterwards) instead of
+    /// [`BatchEnv::buffers`], which it leaves as they were. Flags and counts are written as
+    /// `0.0`/`1.0` and whole numbers. Returns the control steps played, summed over envs.
+    ///
+    /// # Panics
+    /// If the view was laid out for another number of envs.
+    pub fn step_chunk_into(&mut self, actions: &[f32], k: usize, gamma: f32, out: StepViewMut<'_>) -> u64 {
+        assert_eq!(out.reward.len(), self.envs.len(), "the step view has another number of envs");
+        self.play(actions, k, gamma, out.obs);
+        let mut steps = 0u64;
+        for (i, o) in self.out.iter().enumerate() {
+            let e = o.end.unwrap_or_default();
+            out.reward[i] = o.reward;
+            out.steps[i] = o.steps as f32;
+            out.terminated[i] = f32::from(u8::from(e.terminated));
+            out.truncated[i] = f32::from(u8::from(e.truncated));
+            out.ep_return[i] = e.ep_return;
+            out.ep_length[i] = e.ep_length as f32;
+            out.ep_success[i] = f32::from(u8::from(e.success));
+            out.ep_lifted[i] = f32::from(u8::from(e.lifted));
+            steps += u64::from(o.steps);
+        }
+        steps
+    }
+
+    /// Writes every env's current observation into `obs` (`N×36`): the first observation of a
+    /// run, or the current one again.
+    pub fn observe_into(&self, obs: &mut [f32]) {
+        assert_eq!(obs.len(), self.envs.len() * OBS_DIM, "obs must be num_envs × {OBS_DIM}");
+        for (env, o) in self.envs.iter().zip(obs.chunks_mut(OBS_DIM)) {
+            env.observe(o);
+        }
+    }
+
+    /// The parallel part of a chunk: every env plays its actions and writes its observation
+    /// into its row of `obs`; per-env results land in `self.out`.
+    fn play(&mut self, actions: &[f32], k: usize, gamma: f32, obs: &mut [f32]) {
+        let n = self.envs.len();
+        assert!(k >= 1, "a chunk has at least one action");
+        assert_eq!(actions.len(), n * k * ACT_DIM, "actions must be num_envs × k × {ACT_DIM}");
+        assert_eq!(obs.len(), n * OBS_DIM, "obs must be num_envs × {OBS_DIM}");
+        let weights = RewardWeights::at_step(&self.cfg.reward, self.common_step_counter);
+        self.envs
+            .par_iter_mut()
+            .zip(actions.par_chunks(k * ACT_DIM))
+            .zip(obs.par_chunks_mut(OBS_DIM))
+            .zip(self.out.par_iter_mut())
+            .for_each(|(((env, chunk), obs), out)| {
+                *out = play_chunk(env, chunk, &weights, gamma);
+                env.observe(obs);
+            });
+        self.common_step_counter += k as u64;
+        for o in &self.out {
+            let e = o.end.unwrap_or_default();
             self.bad_action_resets += e.bad_action as u64;
             self.bad_state_resets += e.bad_state as u64;
         }
@@ -359,5 +406,39 @@ mod tests {
             }
         }
         assert!(short_chunks > 0, "5-step episodes must cut some 4-step chunks short");
+    }
+
+    /// Writing into a step sample's layout gives exactly what `step_chunk` puts in the
+    /// buffers, flags as 0/1 floats.
+    #[test]
+    fn step_chunk_into_writes_what_step_chunk_buffers() {
+        use shared::ipc::payload::StepLayout;
+        let cfg = EnvConfig { episode_length_s: 0.1, ..EnvConfig::default() };
+        let (n, k) = (3, 4);
+        let mut a = BatchEnv::new(&cfg, n, 5).unwrap();
+        let mut b = BatchEnv::new(&cfg, n, 5).unwrap();
+        let layout = StepLayout::new(n);
+        let mut slice = vec![f32::NAN; layout.len()];
+        b.observe_into(layout.view_mut(&mut slice).obs);
+        assert_eq!(layout.view(&slice).obs, &a.buffers().obs[..]);
+        for c in 0..4u64 {
+            let actions = random_actions(n, k, c);
+            a.step_chunk(&actions, k, 0.9);
+            let steps = b.step_chunk_into(&actions, k, 0.9, layout.view_mut(&mut slice));
+            let (x, v) = (a.buffers(), layout.view(&slice));
+            assert_eq!(v.obs, &x.obs[..]);
+            assert_eq!(steps, x.steps.iter().map(|&s| u64::from(s)).sum::<u64>());
+            for i in 0..n {
+                assert_eq!(v.reward[i].to_bits(), x.reward[i].to_bits());
+                assert_eq!(v.steps[i], x.steps[i] as f32);
+                assert_eq!(v.terminated[i], f32::from(x.terminated[i]));
+                assert_eq!(v.truncated[i], f32::from(x.truncated[i]));
+                assert_eq!(v.ep_return[i].to_bits(), x.ep_return[i].to_bits());
+                assert_eq!(v.ep_length[i], x.ep_length[i] as f32);
+                assert_eq!(v.ep_success[i], f32::from(x.ep_success[i]));
+                assert_eq!(v.ep_lifted[i], f32::from(x.ep_lifted[i]));
+            }
+        }
+        assert_eq!(a.common_step_counter(), b.common_step_counter());
     }
 }

@@ -9,9 +9,10 @@
 //!    follows the same number.
 //! 3. **step** — send the observation (with the previous chunk's rewards) as a step sample,
 //!    sleep until the actor's action sample for it arrives, play the k actions of every env
-//!    open-loop (an episode that ends inside the chunk ends that env's chunk), write the result
-//!    straight into the next loaned step sample, repeat. A restarted actor gets the current
-//!    observation again.
+//!    open-loop (an episode that ends inside the chunk ends that env's chunk) reading them in
+//!    place, the envs writing their outcome straight into the next loaned step sample
+//!    ([`BatchEnv::step_chunk_into`]), repeat. A restarted actor gets the current observation
+//!    again.
 
 use std::sync::atomic::{AtomicBool, Ordering};
 use std::time::{Duration, Instant};
@@ -22,7 +23,7 @@ use shared::ipc::payload::{now_ns, ActionLayout, StepHeader, StepLayout};
 use shared::ipc::{event, stream_publisher, stream_subscriber, Backpressure, IpcError, RunServices};
 use shared::rundir::RunDir;
 
-use crate::batch::{BatchBuffers, BatchEnv};
+use crate::batch::BatchEnv;
 use crate::error::EnvError;
 
 /// What a simworker needs to start.
@@ -49,6 +50,9 @@ pub enum WorkerError {
     /// The envs could not be built.
     #[error(transparent)]
     Env(#[from] EnvError),
+    /// The thread pool could not be built.
+    #[error("simworker: cannot start its threads: {0}")]
+    Threads(String),
     /// The consumers never answered the handshake.
     #[error("simworker {worker}: the {missing} did not connect within {secs} s")]
     Handshake {
@@ -77,7 +81,18 @@ pub struct WorkerSummary {
 const HANDSHAKE_TIMEOUT: Duration = Duration::from_secs(120);
 
 /// Runs worker slot `opts.worker` until `stop` is set or a STOP arrives.
+///
+/// The whole loop runs inside the worker's rayon pool, so stepping the envs does not hand work
+/// to another thread and back on every chunk (two wake-ups, ~40 µs each here).
 pub fn run(opts: WorkerOptions, stop: &AtomicBool) -> Result<WorkerSummary, WorkerError> {
+    let pool = rayon::ThreadPoolBuilder::new()
+        .num_threads(opts.config.pipeline.threads_per_worker)
+        .build()
+        .map_err(|e| WorkerError::Threads(e.to_string()))?;
+    pool.install(|| run_in_pool(opts, stop))
+}
+
+fn run_in_pool(opts: WorkerOptions, stop: &AtomicBool) -> Result<WorkerSummary, WorkerError> {
     let cfg = &opts.config;
     let w = opts.worker;
     let envs = cfg.pipeline.envs_per_worker;
@@ -99,7 +114,6 @@ pub fn run(opts: WorkerOptions, stop: &AtomicBool) -> Result<WorkerSummary, Work
     let learner_bell = if opts.no_learner { None } else { Some(svc.doorbell("learner")?) };
 
     let seed = shared::ipc::fnv1a(format!("{}/worker/{w}/{}", cfg.run.seed, opts.incarnation).as_bytes());
-    let pool = rayon::ThreadPoolBuilder::new().num_threads(cfg.pipeline.threads_per_worker).build().expect("rayon pool");
     let mut env = BatchEnv::new(&cfg.env, envs, seed)?;
 
     // 1. handshake
@@ -129,7 +143,7 @@ pub fn run(opts: WorkerOptions, stop: &AtomicBool) -> Result<WorkerSummary, Work
         ..Default::default()
     };
     let mut sample = steps_pub.loan_slice(step_layout.len()).map_err(|e| IpcError::new("loan", "steps", e))?;
-    write_step(env.buffers(), step_layout.view_mut(sample.payload_mut()), false);
+    env.observe_into(step_layout.view_mut(sample.payload_mut()).obs);
     let ring = |id| -> Result<(), IpcError> {
         actor_bell.ring(id)?;
         if let Some(b) = &learner_bell {
@@ -167,7 +181,7 @@ pub fn run(opts: WorkerOptions, stop: &AtomicBool) -> Result<WorkerSummary, Work
                 // A restarted actor never saw our last sample: send the observation again.
                 actions_sub.update_connections().map_err(|e| IpcError::new("connect", "actions", e))?;
                 let mut again = steps_pub.loan_slice(step_layout.len()).map_err(|e| IpcError::new("loan", "steps", e))?;
-                write_step(env.buffers(), step_layout.view_mut(again.payload_mut()), false);
+                env.observe_into(step_layout.view_mut(again.payload_mut()).obs);
                 *again.user_header_mut() = StepHeader { resend: 1, has_reward: 0, sent_at_ns: now_ns(), ..header };
                 again.send().map_err(|e| IpcError::new("send", "steps", e))?;
                 ring(event::STEP)?;
@@ -179,10 +193,7 @@ pub fn run(opts: WorkerOptions, stop: &AtomicBool) -> Result<WorkerSummary, Work
         // Play the chunk, writing the outcome straight into the next sample.
         sample = steps_pub.loan_slice(step_layout.len()).map_err(|e| IpcError::new("loan", "steps", e))?;
         let t0 = Instant::now();
-        let chunk: &[f32] = action_layout.view(actions.payload()).actions;
-        pool.install(|| env.step_chunk(chunk, k, gamma));
-        let env_steps = write_step(env.buffers(), step_layout.view_mut(sample.payload_mut()), true);
-        let copied = (step_layout.len() * size_of::<f32>()) as u64;
+        let env_steps = env.step_chunk_into(action_layout.view(actions.payload()).actions, k, gamma, step_layout.view_mut(sample.payload_mut()));
         let sim_ns = t0.elapsed().as_nanos() as u64;
         let actions_sent_at = actions.user_header().sent_at_ns;
         drop(actions);
@@ -206,7 +217,7 @@ pub fn run(opts: WorkerOptions, stop: &AtomicBool) -> Result<WorkerSummary, Work
             actions_received_at_ns: received_at,
             actions_sent_at_ns: actions_sent_at,
             resend: 0,
-            payload_copied_bytes: copied,
+            payload_copied_bytes: 0,
             ..header
         };
         summary.chunks += 1;
@@ -259,24 +270,3 @@ fn handshake(
     Ok(())
 }
 
-/// Writes the batch's outputs into a step sample (`with_reward = false`: observation only).
-/// Returns the control steps played.
-fn write_step(b: &BatchBuffers, v: shared::ipc::payload::StepViewMut<'_>, with_reward: bool) -> u64 {
-    v.obs.copy_from_slice(&b.obs);
-    if !with_reward {
-        return 0;
-    }
-    let mut steps = 0u64;
-    for i in 0..b.reward.len() {
-        v.reward[i] = b.reward[i];
-        v.steps[i] = b.steps[i] as f32;
-        v.terminated[i] = f32::from(b.terminated[i]);
-        v.truncated[i] = f32::from(b.truncated[i]);
-        v.ep_return[i] = b.ep_return[i];
-        v.ep_length[i] = b.ep_length[i] as f32;
-        v.ep_success[i] = f32::from(b.ep_success[i]);
-        v.ep_lifted[i] = f32::from(b.ep_lifted[i]);
-        steps += u64::from(b.steps[i]);
-    }
-    steps
-}
