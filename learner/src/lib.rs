@@ -9,11 +9,16 @@
 //! - [`runner`]: the process loop — collect, bound the policy lag, update, publish, log,
 //!   checkpoint.
 //! - [`metrics`]: the metrics CSV.
+//! - [`bc`]: offline behaviour cloning on demonstration chunks (MSE of the means, or NLL).
+//! - [`archer`]: offline ArCHer (IQL flavour): Q by chunk-level TD, V by expectile regression,
+//!   the actor by clipped advantage-weighted regression, a Polyak target.
 //!
 //! The learner depends on `shared` only; it talks to the simworkers and the actor over iceoryx2.
 
 #![warn(missing_docs)]
 
+pub mod archer;
+pub mod bc;
 pub mod metrics;
 pub mod ppo;
 pub mod rollout;

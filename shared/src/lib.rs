@@ -11,6 +11,8 @@
 //! - [`config`]: [`config::RunConfig`], the one config tree of a run (TOML), with its presets;
 //!   [`env_config`]: its `[env]` table, every parameter of the lift task, with Isaac Lab's
 //!   values as documented defaults.
+//! - [`dataset`]: expert demonstrations as MCAP (documented channels and ROS 2 schemas, an
+//!   atomic writer and a validating reader) and the chunk-level transitions cut from them.
 //! - [`ipc`]: the run's iceoryx2 services (names, settings, inboxes) and the `#[repr(C)]`
 //!   payloads that cross them, written and read in place.
 //! - [`nn`]: the transformer actor-critic ([`nn::ActorCritic`]) on faer with hand-written
@@ -21,6 +23,7 @@
 #![warn(missing_docs)]
 
 pub mod config;
+pub mod dataset;
 pub mod env_config;
 pub mod fsutil;
 pub mod ipc;

@@ -3,6 +3,10 @@
 mod bench_pipeline;
 mod bench_policy;
 mod bench_sim;
+mod demos;
+mod eval;
+mod experiment;
+mod pretrain;
 mod record;
 mod render;
 mod roles;
@@ -39,6 +43,14 @@ enum Command {
     Record(record::Args),
     /// Render one episode of a policy as a PNG filmstrip (side and top views).
     Render(render::Args),
+    /// Generate scripted-expert demonstrations (MCAP) for offline pretraining.
+    Demos(demos::Args),
+    /// Pretrain offline on demonstrations: BC or ArCHer (checkpoint for `train --init`).
+    Pretrain(pretrain::Args),
+    /// Evaluate a checkpoint: success rate (threshold, 95 % CI), lift rate, mean return.
+    Eval(eval::Args),
+    /// Run seed 1's comparisons (Table 1, Table 2, chunk length) and write tables and curves.
+    Experiment(experiment::Args),
     /// Role process (started by `train`/`serve`): step one worker's envs.
     Simworker(roles::SimworkerArgs),
     /// Role process (started by `train`/`serve`): chunked inference for every worker.
@@ -68,6 +80,10 @@ pub fn run(cli: Cli) -> anyhow::Result<()> {
         Command::Bench(Bench::Pipeline(a)) => bench_pipeline::run(a),
         Command::Record(a) => record::run(a),
         Command::Render(a) => render::run(a),
+        Command::Demos(a) => demos::run(a),
+        Command::Pretrain(a) => pretrain::run(a),
+        Command::Eval(a) => eval::run(a),
+        Command::Experiment(a) => experiment::run(a),
         Command::Simworker(a) => roles::simworker(a),
         Command::Actor(a) => roles::actor(a),
         Command::Learner(a) => roles::learner(a),

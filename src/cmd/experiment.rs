@@ -1,0 +1,712 @@
+//! `liftrl experiment table1|table2|chunks|all`: seed 1's comparisons on a CPU budget, as a
+//! documented sequence of ordinary `liftrl` commands.
+//!
+//! Each step runs this same binary as a child process (`demos`, `pretrain`, `eval --json`,
+//! `train`), exactly as a user would type it; its command line, wall-clock and the machine's
+//! load are recorded in `<out>/steps/<name>.json` (stdout kept there too, stderr in
+//! `<out>/logs/<name>.log`). A step whose output already exists is not run again (its recorded
+//! figures are reused), so an interrupted experiment continues where it stopped; `--force`
+//! reruns everything. The results go to markdown tables (`table1.md`, `table2.md`,
+//! `chunks.md`, all of them in `results.md`) that list every command with its wall-clock, and to
+//! PNG learning curves.
+//!
+//! - **table2** — offline success after pretraining: demos → BC and ArCHer (with periodic
+//!   small evaluations for the curves) → `eval` of each, sampled and mean action, plus the
+//!   expert and the untrained model for reference.
+//! - **table1** — PPO from scratch vs BC → PPO vs ArCHer → PPO (seed 1's rates, `--preset
+//!   seed1`; the pretrained starts freeze the actor for `--freeze` iterations, then ramp its
+//!   rate over `--ramp`): the first iteration at which the training success rate (rolling mean
+//!   over the last 100 episodes, sampled actions) reaches `--threshold`, then an `eval` of each
+//!   final checkpoint.
+//! - **chunks** — the chunk length k ∈ `--chunks`: PPO from scratch for `--chunk-iterations`
+//!   iterations each (return, lift and success curves), and ArCHer pretrained offline at each k
+//!   (offline success).
+
+use std::collections::HashMap;
+use std::fmt::Write as _;
+use std::path::{Path, PathBuf};
+use std::process::{Command, Stdio};
+use std::sync::OnceLock;
+use std::time::Instant;
+
+use anyhow::{bail, ensure, Context};
+use plotters::prelude::*;
+use plotters::style::{register_font, FontFamily, FontStyle};
+use serde::{Deserialize, Serialize};
+
+use super::eval::loadavg;
+
+/// Run seed 1's comparisons (Table 1, Table 2, chunk length) and write tables and curves.
+#[derive(clap::Args, Debug)]
+#[command(after_help = AFTER_HELP)]
+pub struct Args {
+    /// Which comparison.
+    #[arg(value_enum)]
+    pub which: Which,
+    /// Folder for everything the experiment writes.
+    #[arg(long, default_value = "experiments", value_name = "DIR")]
+    pub out: PathBuf,
+    /// Demonstrations to generate.
+    #[arg(long, default_value_t = 10_000)]
+    pub demos: u64,
+    /// Longest demonstration (control steps).
+    #[arg(long, default_value_t = 40)]
+    pub horizon: u32,
+    /// Expert action noise of the demonstrations.
+    #[arg(long, default_value_t = 0.05)]
+    pub noise: f32,
+    /// Offline gradient steps (seed 1: 12,000).
+    #[arg(long, default_value_t = 12_000)]
+    pub pretrain_steps: u64,
+    /// Offline minibatch.
+    #[arg(long, default_value_t = 256)]
+    pub batch: usize,
+    /// Offline learning rate of the policy path (seed 1: 6e-5).
+    #[arg(long, default_value_t = 6e-5)]
+    pub lr: f32,
+    /// Envs of the offline evaluations (Table 2; seed 1: 1000).
+    #[arg(long, default_value_t = 1000)]
+    pub eval_envs: usize,
+    /// Episodes per env of the offline evaluations (seed 1: 5).
+    #[arg(long, default_value_t = 5)]
+    pub eval_episodes: usize,
+    /// Envs of the smaller evaluations (final PPO checkpoints, chunk study).
+    #[arg(long, default_value_t = 200)]
+    pub small_eval_envs: usize,
+    /// PPO iterations per start (Table 1; seed 1: 5,000).
+    #[arg(long, default_value_t = 1000)]
+    pub iterations: u64,
+    /// Success rate that counts as reached (Table 1; seed 1: 0.9).
+    #[arg(long, default_value_t = 0.7)]
+    pub threshold: f64,
+    /// Iterations the pretrained actor stays frozen (seed 1: 100).
+    #[arg(long, default_value_t = 100)]
+    pub freeze: u64,
+    /// Iterations over which its learning rate then ramps to the target.
+    #[arg(long, default_value_t = 100)]
+    pub ramp: u64,
+    /// Simworker processes of the PPO runs.
+    #[arg(long, default_value_t = 2)]
+    pub workers: usize,
+    /// Envs per simworker of the PPO runs.
+    #[arg(long, default_value_t = 128)]
+    pub envs: usize,
+    /// Chunk lengths of the chunk study.
+    #[arg(long, value_delimiter = ',', default_value = "1,4,8")]
+    pub chunks: Vec<usize>,
+    /// PPO iterations per chunk length (chunk study).
+    #[arg(long, default_value_t = 400)]
+    pub chunk_iterations: u64,
+    /// Master seed of every step.
+    #[arg(long, default_value_t = 0)]
+    pub seed: u64,
+    /// Rerun steps whose outputs exist.
+    #[arg(long)]
+    pub force: bool,
+}
+
+const AFTER_HELP: &str = "\
+Every step is an ordinary liftrl command (printed, and listed with its wall-clock in the tables);
+steps whose outputs exist are reused, so an interrupted experiment continues. Budgets are flags:
+the defaults take a few hours on a 2-core machine (docs/offline.md has measured times).
+
+Examples:
+  liftrl experiment table2 --out experiments
+  liftrl experiment table1 --out experiments --iterations 1000 --threshold 0.7
+  liftrl experiment chunks --out experiments --chunks 1,4,8 --chunk-iterations 400
+  liftrl experiment all --out /tmp/quick --demos 500 --pretrain-steps 300 --eval-envs 16 \\
+      --eval-episodes 1 --iterations 20 --chunk-iterations 10 --envs 16";
+
+/// The comparison to run.
+#[derive(clap::ValueEnum, Clone, Copy, Debug, PartialEq, Eq)]
+pub enum Which {
+    /// Iterations to a success threshold: PPO from scratch vs BC → PPO vs ArCHer → PPO.
+    Table1,
+    /// Offline success of BC vs ArCHer, sampled vs mean action.
+    Table2,
+    /// Chunk length 1/4/8.
+    Chunks,
+    /// All three.
+    All,
+}
+
+/// What a step did (saved in `steps/<name>.json`).
+#[derive(Clone, Debug, Serialize, Deserialize)]
+struct StepRecord {
+    name: String,
+    command: String,
+    wall_s: f64,
+    load_start: Option<f64>,
+    load_end: Option<f64>,
+    stdout: String,
+}
+
+/// Runs the steps and remembers them.
+struct Runner {
+    exe: PathBuf,
+    dir: PathBuf,
+    force: bool,
+    done: Vec<StepRecord>,
+}
+
+/// Shell-quotes an argument for display.
+fn quote(a: &str) -> String {
+    if a.chars().all(|c| c.is_ascii_alphanumeric() || "-_./=,:".contains(c)) {
+        a.to_string()
+    } else {
+        format!("'{}'", a.replace('\'', "'\\''"))
+    }
+}
+
+impl Runner {
+    fn new(dir: &Path, force: bool) -> anyhow::Result<Self> {
+        for sub in ["steps", "logs", "runs"] {
+            std::fs::create_dir_all(dir.join(sub)).with_context(|| format!("cannot create {}", dir.join(sub).display()))?;
+        }
+        Ok(Self { exe: std::env::current_exe().context("cannot find the liftrl executable")?, dir: dir.to_path_buf(), force, done: Vec::new() })
+    }
+
+    fn path(&self, rel: &str) -> PathBuf {
+        self.dir.join(rel)
+    }
+
+    /// Runs `liftrl args…` unless `output` exists (and a record of the step does), returning
+    /// the record.
+    fn step(&mut self, name: &str, args: &[String], output: &Path) -> anyhow::Result<StepRecord> {
+        let record_path = self.path(&format!("steps/{name}.json"));
+        let command = std::iter::once("liftrl".to_string()).chain(args.iter().map(|a| quote(a))).collect::<Vec<_>>().join(" ");
+        if !self.force && output.exists() {
+            if let Some(r) = std::fs::read_to_string(&record_path).ok().and_then(|t| serde_json::from_str::<StepRecord>(&t).ok()) {
+                eprintln!("liftrl experiment: {name}: reusing {} ({:.0} s when it ran)", output.display(), r.wall_s);
+                self.done.push(r.clone());
+                return Ok(r);
+            }
+        }
+        let log = self.path(&format!("logs/{name}.log"));
+        eprintln!("liftrl experiment: {name}: {command}  (log: {})", log.display());
+        let err = std::fs::File::create(&log).with_context(|| format!("cannot create {}", log.display()))?;
+        let (t0, load_start) = (Instant::now(), loadavg());
+        let out = Command::new(&self.exe)
+            .args(args)
+            .env("IOX2_LOG_LEVEL", "Error")
+            .stdin(Stdio::null())
+            .stdout(Stdio::piped())
+            .stderr(err)
+            .output()
+            .with_context(|| format!("cannot run {command}"))?;
+        let wall_s = t0.elapsed().as_secs_f64();
+        if !out.status.success() {
+            let text = std::fs::read_to_string(&log).unwrap_or_default();
+            let tail: Vec<&str> = text.lines().rev().take(8).collect();
+            bail!(
+                "step {name} failed ({}): {command}\n{}",
+                out.status,
+                tail.into_iter().rev().collect::<Vec<_>>().join("\n")
+            );
+        }
+        let r = StepRecord {
+            name: name.into(),
+            command,
+            wall_s,
+            load_start,
+            load_end: loadavg(),
+            stdout: String::from_utf8_lossy(&out.stdout).into_owned(),
+        };
+        shared::fsutil::write_atomic(&record_path, serde_json::to_string_pretty(&r)?.as_bytes())
+            .with_context(|| format!("cannot write {}", record_path.display()))?;
+        eprintln!("liftrl experiment: {name}: done in {wall_s:.0} s");
+        self.done.push(r.clone());
+        Ok(r)
+    }
+
+    /// `liftrl eval … --json` of a checkpoint (or `--policy expert`).
+    fn eval(&mut self, name: &str, policy: &[String], envs: usize, episodes: usize, mean: bool, seed: u64) -> anyhow::Result<(Eval, StepRecord)> {
+        let out = self.path(&format!("steps/{name}.json"));
+        let mut a: Vec<String> = vec!["eval".into()];
+        a.extend(policy.iter().cloned());
+        a.extend(["--envs".into(), envs.to_string(), "--episodes-per-env".into(), episodes.to_string(), "--seed".into(), seed.to_string(), "--json".into(), "--quiet".into()]);
+        if mean {
+            a.push("--mean-action".into());
+        }
+        let r = self.step(name, &a, &out)?;
+        let e: Eval = serde_json::from_str(&r.stdout).with_context(|| format!("step {name}: cannot read its JSON report"))?;
+        Ok((e, r))
+    }
+}
+
+/// The fields of `liftrl eval --json` the tables use.
+#[derive(Clone, Debug, Deserialize)]
+struct Eval {
+    success_rate: f64,
+    ci95: [f64; 2],
+    episodes: u64,
+    threshold_m: f64,
+    lift_rate: f64,
+    mean_return: f64,
+}
+
+/// A CSV file as columns.
+struct Csv {
+    cols: HashMap<String, Vec<f64>>,
+}
+
+impl Csv {
+    fn read(path: &Path) -> anyhow::Result<Self> {
+        let text = std::fs::read_to_string(path).with_context(|| format!("cannot read {}", path.display()))?;
+        let mut lines = text.lines();
+        let header: Vec<String> = lines.next().unwrap_or_default().split(',').map(str::to_string).collect();
+        let mut cols: HashMap<String, Vec<f64>> = header.iter().map(|h| (h.clone(), Vec::new())).collect();
+        for l in lines.filter(|l| !l.is_empty()) {
+            for (h, v) in header.iter().zip(l.split(',')) {
+                cols.get_mut(h).expect("a header column").push(v.parse().unwrap_or(f64::NAN));
+            }
+        }
+        Ok(Self { cols })
+    }
+
+    fn col(&self, name: &str) -> &[f64] {
+        self.cols.get(name).map_or(&[], |v| v.as_slice())
+    }
+
+    /// `(x, y)` points where `y` is finite.
+    fn series(&self, x: &str, y: &str) -> Vec<(f64, f64)> {
+        self.col(x).iter().zip(self.col(y)).filter(|(a, b)| a.is_finite() && b.is_finite()).map(|(&a, &b)| (a, b)).collect()
+    }
+}
+
+/// Runs `liftrl experiment`.
+pub fn run(args: Args) -> anyhow::Result<()> {
+    ensure!(!args.chunks.is_empty() && args.chunks.iter().all(|&k| (1..=16).contains(&k)), "--chunks must list chunk lengths in 1..=16");
+    ensure!((0.0..=1.0).contains(&args.threshold), "--threshold must be a success rate in 0..=1");
+    let mut r = Runner::new(&args.out, args.force)?;
+    let started = Instant::now();
+    let mut sections = Vec::new();
+    if matches!(args.which, Which::Table2 | Which::All) {
+        sections.push(("table2", table2(&mut r, &args)?));
+    }
+    if matches!(args.which, Which::Table1 | Which::All) {
+        sections.push(("table1", table1(&mut r, &args)?));
+    }
+    if matches!(args.which, Which::Chunks | Which::All) {
+        sections.push(("chunks", chunks(&mut r, &args)?));
+    }
+    for (name, md) in &sections {
+        let p = r.path(&format!("{name}.md"));
+        shared::fsutil::write_atomic(&p, md.as_bytes()).with_context(|| format!("cannot write {}", p.display()))?;
+    }
+    // results.md: every table written so far in this folder.
+    let mut all = String::from("# liftrl experiment results\n\n");
+    for name in ["table2", "table1", "chunks"] {
+        if let Ok(t) = std::fs::read_to_string(r.path(&format!("{name}.md"))) {
+            all.push_str(&t);
+            all.push('\n');
+        }
+    }
+    shared::fsutil::write_atomic(&r.path("results.md"), all.as_bytes())?;
+    eprintln!("liftrl experiment: done in {:.0} s; results in {}", started.elapsed().as_secs_f64(), r.path("results.md").display());
+    for (_, md) in &sections {
+        println!("{md}");
+    }
+    Ok(())
+}
+
+/// demos → BC and ArCHer checkpoints (shared by every comparison).
+fn pretrained(r: &mut Runner, a: &Args, k: usize) -> anyhow::Result<(PathBuf, PathBuf)> {
+    let demos = demos(r, a)?;
+    let mut out = Vec::new();
+    for algo in ["bc", "archer"] {
+        let tag = if k == 4 { algo.to_string() } else { format!("{algo}_k{k}") };
+        if algo == "bc" && k != 4 {
+            out.push(PathBuf::new());
+            continue;
+        }
+        let ckpt = r.path(&format!("{tag}.safetensors"));
+        let args = vec![
+            "pretrain".into(),
+            "--algo".into(),
+            algo.into(),
+            "--demos".into(),
+            demos.display().to_string(),
+            "--steps".into(),
+            a.pretrain_steps.to_string(),
+            "--lr".into(),
+            a.lr.to_string(),
+            "--batch".into(),
+            a.batch.to_string(),
+            "--set".into(),
+            format!("model.chunk_len={k}"),
+            "--seed".into(),
+            a.seed.to_string(),
+            "--eval-every".into(),
+            (a.pretrain_steps / 6).max(1).to_string(),
+            "--eval-envs".into(),
+            "64".into(),
+            "--out".into(),
+            ckpt.display().to_string(),
+            "--json".into(),
+            "--quiet".into(),
+        ];
+        r.step(&format!("pretrain_{tag}"), &args, &ckpt)?;
+        out.push(ckpt);
+    }
+    Ok((out[0].clone(), out[1].clone()))
+}
+
+fn demos(r: &mut Runner, a: &Args) -> anyhow::Result<PathBuf> {
+    let path = r.path("demos.mcap");
+    let args = vec![
+        "demos".into(),
+        "--episodes".into(),
+        a.demos.to_string(),
+        "--horizon".into(),
+        a.horizon.to_string(),
+        "--noise".into(),
+        a.noise.to_string(),
+        "--seed".into(),
+        a.seed.to_string(),
+        "--out".into(),
+        path.display().to_string(),
+        "--json".into(),
+        "--quiet".into(),
+    ];
+    r.step("demos", &args, &path)?;
+    Ok(path)
+}
+
+fn pct(x: f64) -> String {
+    format!("{:.1} %", 100.0 * x)
+}
+
+fn with_ci(e: &Eval) -> String {
+    format!("{} [{:.1}, {:.1}]", pct(e.success_rate), 100.0 * e.ci95[0], 100.0 * e.ci95[1])
+}
+
+fn load(rec: &StepRecord) -> String {
+    let f = |l: Option<f64>| l.map_or("?".into(), |l| format!("{l:.1}"));
+    format!("load {}→{}", f(rec.load_start), f(rec.load_end))
+}
+
+/// The "Commands" list of a table: every step it used, with wall-clock and load.
+fn commands(recs: &[StepRecord]) -> String {
+    let mut s = String::from("Commands (wall-clock on this machine, 1-minute load average at start→end):\n\n");
+    for rec in recs {
+        let _ = writeln!(s, "- `{}` — {:.0} s, {}", rec.command, rec.wall_s, load(rec));
+    }
+    s
+}
+
+fn table2(r: &mut Runner, a: &Args) -> anyhow::Result<String> {
+    let first = r.done.len();
+    let (bc, archer) = pretrained(r, a, 4)?;
+    let untrained = r.path("untrained.safetensors");
+    let demos = r.path("demos.mcap");
+    r.step(
+        "pretrain_untrained",
+        &["pretrain".into(), "--algo".into(), "bc".into(), "--demos".into(), demos.display().to_string(), "--steps".into(), "0".into(), "--seed".into(), a.seed.to_string(), "--out".into(), untrained.display().to_string(), "--quiet".into()],
+        &untrained,
+    )?;
+    let (ee, ep) = (a.eval_envs, a.eval_episodes);
+    let seed = 1000 + a.seed;
+    let mut rows = Vec::new();
+    let mut evals = HashMap::new();
+    for (name, ck) in [("BC", &bc), ("ArCHer", &archer), ("untrained model", &untrained)] {
+        let tag = name.split(' ').next().unwrap_or(name).to_lowercase();
+        let pol = vec!["--checkpoint".into(), ck.display().to_string()];
+        let (s, _) = r.eval(&format!("eval_{tag}_sampled"), &pol, ee, ep, false, seed)?;
+        let (m, _) = r.eval(&format!("eval_{tag}_mean"), &pol, ee, ep, true, seed)?;
+        rows.push(format!(
+            "| {name} | {} | {} | {} / {} | {:.0} / {:.0} |",
+            with_ci(&s),
+            with_ci(&m),
+            pct(s.lift_rate),
+            pct(m.lift_rate),
+            s.mean_return,
+            m.mean_return
+        ));
+        evals.insert(tag, (s, m));
+    }
+    let (x, _) = r.eval("eval_expert", &["--policy".into(), "expert".into()], ee.min(200), 1, false, seed)?;
+    rows.push(format!("| scripted expert (no noise; reference) | {} | — | {} | {:.0} |", with_ci(&x), pct(x.lift_rate), x.mean_return));
+    let (_, m) = &evals["bc"];
+    let mut md = String::new();
+    let _ = writeln!(md, "## Table 2: offline success after {} steps (seed 1: BC 14 % / 14 %, ArCHer 70 % / 78 %)\n", a.pretrain_steps);
+    let _ = writeln!(
+        md,
+        "{} envs × {} episodes per cell ({} episodes), success threshold {:.3} m, 95 % Wilson intervals in brackets; lift and return as sampled / mean.\n",
+        ee,
+        ep,
+        m.episodes,
+        m.threshold_m
+    );
+    md.push_str("| method | success, sampled | success, mean action | lift rate | mean return |\n|---|---|---|---|---|\n");
+    for row in rows {
+        md.push_str(&row);
+        md.push('\n');
+    }
+    md.push('\n');
+    // Offline learning curves from the pretraining CSVs.
+    let png = r.path("table2.png");
+    let mut series = Vec::new();
+    for (name, ck, color) in [("BC", &bc, RGBColor(200, 60, 40)), ("ArCHer", &archer, RGBColor(40, 90, 200))] {
+        let csv = Csv::read(&ck.with_extension("csv"))?;
+        series.push((format!("{name}, mean action"), csv.series("step", "eval/success_mean"), color, false));
+        series.push((format!("{name}, sampled"), csv.series("step", "eval/success_sampled"), color, true));
+    }
+    plot(&png, "Offline success during pretraining (64 envs × 1 episode per point)", "gradient step", "success rate", &series, None, Some((0.0, 1.0)))?;
+    let _ = writeln!(md, "![offline curves](table2.png)\n");
+    md.push_str(&commands(&r.done[first..]));
+    Ok(md)
+}
+
+/// First iteration whose rolling success reaches `thr`.
+fn first_reaching(csv: &Csv, thr: f64) -> Option<f64> {
+    csv.series("iteration", "train/success_rate").into_iter().find(|&(_, s)| s >= thr).map(|(i, _)| i)
+}
+
+fn train_args(r: &Runner, a: &Args, name: &str, iterations: u64, extra: &[String]) -> Vec<String> {
+    let mut v: Vec<String> = vec![
+        "train".into(),
+        "--runs-dir".into(),
+        r.path("runs").display().to_string(),
+        "--name".into(),
+        name.into(),
+        "--preset".into(),
+        "seed1".into(),
+        "--iterations".into(),
+        iterations.to_string(),
+        "--workers".into(),
+        a.workers.to_string(),
+        "--envs".into(),
+        a.envs.to_string(),
+        "--seed".into(),
+        a.seed.to_string(),
+        "--quiet".into(),
+    ];
+    v.extend(extra.iter().cloned());
+    v
+}
+
+/// Runs a PPO training step; an unfinished run directory (interrupted) is removed first.
+fn train(r: &mut Runner, name: &str, args: &[String]) -> anyhow::Result<(Csv, StepRecord)> {
+    let run = r.path(&format!("runs/{name}"));
+    let fin = run.join("checkpoints/final.safetensors");
+    if run.exists() && (r.force || !fin.exists()) {
+        std::fs::remove_dir_all(&run).with_context(|| format!("cannot remove the unfinished run {}", run.display()))?;
+    }
+    let rec = r.step(name, args, &fin)?;
+    Ok((Csv::read(&run.join("metrics.csv"))?, rec))
+}
+
+fn table1(r: &mut Runner, a: &Args) -> anyhow::Result<String> {
+    let first = r.done.len();
+    let (bc, archer) = pretrained(r, a, 4)?;
+    let ramp = vec!["--freeze-actor-iters".into(), a.freeze.to_string(), "--lr-ramp-iters".into(), a.ramp.to_string()];
+    let starts: [(&str, &str, Vec<String>); 3] = [
+        ("PPO from scratch", "t1_scratch", vec!["--freeze-actor-iters".into(), "0".into(), "--lr-ramp-iters".into(), "0".into()]),
+        ("BC → PPO", "t1_bc", [vec!["--init".into(), bc.display().to_string()], ramp.clone()].concat()),
+        ("ArCHer → PPO", "t1_archer", [vec!["--init".into(), archer.display().to_string()], ramp].concat()),
+    ];
+    let mut rows = Vec::new();
+    let mut curves = Vec::new();
+    let colors = [RGBColor(90, 90, 90), RGBColor(200, 60, 40), RGBColor(40, 90, 200)];
+    let mut reached = Vec::new();
+    for ((label, name, extra), color) in starts.iter().zip(colors) {
+        let (csv, rec) = train(r, name, &train_args(r, a, name, a.iterations, extra))?;
+        let hit = first_reaching(&csv, a.threshold);
+        let succ = csv.col("train/success_rate");
+        let tail = &succ[succ.len().saturating_sub(20)..];
+        let last = tail.iter().filter(|v| v.is_finite()).sum::<f64>() / tail.iter().filter(|v| v.is_finite()).count().max(1) as f64;
+        let steps = csv.col("env_steps").last().copied().unwrap_or(0.0);
+        let fin = r.path(&format!("runs/{name}/checkpoints/final.safetensors"));
+        let (e, _) = r.eval(&format!("eval_{name}_final"), &["--checkpoint".into(), fin.display().to_string()], a.small_eval_envs, 2, false, 2000 + a.seed)?;
+        rows.push(format!(
+            "| {label} | {} | {} | {} | {:.2} M | {:.0} min |",
+            hit.map_or(format!("> {}", a.iterations), |i| format!("{i:.0}")),
+            pct(last),
+            with_ci(&e),
+            steps / 1e6,
+            rec.wall_s / 60.0
+        ));
+        reached.push(hit);
+        curves.push((label.to_string(), csv.series("iteration", "train/success_rate"), color, false));
+        curves.push((format!("{label}: lift"), csv.series("iteration", "train/lift_rate"), color, true));
+    }
+    let png = r.path("table1.png");
+    plot(&png, "PPO: training success (solid) and lift rate (dashed), rolling 100 episodes", "PPO iteration", "rate", &curves, Some(a.threshold), Some((0.0, 1.0)))?;
+    let mut md = String::new();
+    let _ = writeln!(
+        md,
+        "## Table 1: PPO iterations to {} success (seed 1: 90 % — scratch 3,700, BC → PPO > 5,000, ArCHer → PPO 2,500)\n",
+        pct(a.threshold)
+    );
+    let _ = writeln!(
+        md,
+        "{} iterations per start, {} workers × {} envs, {} control steps per env per iteration, `--preset seed1` (actor lr 4e-5, critic lr 2e-3, adaptive KL); pretrained starts freeze the actor for {} iterations, then ramp its rate over {}. Success = rolling mean of the last 100 training episodes (sampled actions); the final checkpoint is also evaluated ({} envs × 2 episodes, sampled).\n",
+        a.iterations,
+        a.workers,
+        a.envs,
+        shared::config::RunConfig::default().ppo.steps_per_env,
+        a.freeze,
+        a.ramp,
+        a.small_eval_envs
+    );
+    md.push_str("| start | iterations to threshold | training success, last 20 iterations | final checkpoint eval (95 % CI) | env steps | wall-clock |\n|---|---|---|---|---|---|\n");
+    for row in rows {
+        md.push_str(&row);
+        md.push('\n');
+    }
+    if let (Some(s), Some(ar)) = (reached[0], reached[2]) {
+        let _ = writeln!(md, "\nArCHer → PPO reached the threshold in {:.0} % fewer iterations than PPO from scratch (seed 1: 32 %).", 100.0 * (1.0 - ar / s.max(1.0)));
+    }
+    let _ = writeln!(md, "\n![PPO curves](table1.png)\n");
+    md.push_str(&commands(&r.done[first..]));
+    Ok(md)
+}
+
+fn chunks(r: &mut Runner, a: &Args) -> anyhow::Result<String> {
+    let first = r.done.len();
+    let mut rows = Vec::new();
+    let mut succ = Vec::new();
+    let mut ret = Vec::new();
+    let palette = [RGBColor(200, 60, 40), RGBColor(40, 90, 200), RGBColor(40, 150, 60), RGBColor(140, 60, 160)];
+    for (i, &k) in a.chunks.iter().enumerate() {
+        let color = palette[i % palette.len()];
+        let (_, archer) = pretrained(r, a, k)?;
+        let pol = vec!["--checkpoint".into(), archer.display().to_string()];
+        let (m, _) = r.eval(&format!("eval_archer_k{k}_mean"), &pol, a.small_eval_envs, 2, true, 3000 + a.seed)?;
+        let (s, _) = r.eval(&format!("eval_archer_k{k}_sampled"), &pol, a.small_eval_envs, 2, false, 3000 + a.seed)?;
+        let name = format!("chunk_k{k}");
+        let extra = vec!["--set".into(), format!("model.chunk_len={k}"), "--freeze-actor-iters".into(), "0".into(), "--lr-ramp-iters".into(), "0".into()];
+        let (csv, rec) = train(r, &name, &train_args(r, a, &name, a.chunk_iterations, &extra))?;
+        let tail = |col: &str| {
+            let v = csv.col(col);
+            let t: Vec<f64> = v[v.len().saturating_sub(20)..].iter().copied().filter(|x| x.is_finite()).collect();
+            t.iter().sum::<f64>() / t.len().max(1) as f64
+        };
+        rows.push(format!(
+            "| {k} | {} | {} | {:.0} | {} | {} | {:.1} min |",
+            with_ci(&s),
+            with_ci(&m),
+            tail("train/mean_return"),
+            pct(tail("train/lift_rate")),
+            pct(tail("train/success_rate")),
+            rec.wall_s / 60.0
+        ));
+        succ.push((format!("k = {k}: success"), csv.series("iteration", "train/success_rate"), color, false));
+        succ.push((format!("k = {k}: lift"), csv.series("iteration", "train/lift_rate"), color, true));
+        ret.push((format!("k = {k}"), csv.series("iteration", "train/mean_return"), color, false));
+    }
+    plot(&r.path("chunks.png"), "PPO from scratch: success (solid) and lift rate (dashed) by chunk length", "PPO iteration", "rate", &succ, None, Some((0.0, 1.0)))?;
+    plot(&r.path("chunks_return.png"), "PPO from scratch: mean episode return by chunk length", "PPO iteration", "return", &ret, None, None)?;
+    let mut md = String::new();
+    let _ = writeln!(md, "## Chunk length k (seed 1: k = 4 beats 1 and 8)\n");
+    let _ = writeln!(
+        md,
+        "Offline: ArCHer pretrained at each k ({} steps), evaluated on {} envs × 2 episodes. Online: PPO from scratch, {} iterations, `--preset seed1`, {} workers × {} envs; return, lift and success are means over the last 20 iterations (rolling 100 episodes).\n",
+        a.pretrain_steps,
+        a.small_eval_envs,
+        a.chunk_iterations,
+        a.workers,
+        a.envs
+    );
+    md.push_str("| k | ArCHer offline, sampled | ArCHer offline, mean | PPO return | PPO lift | PPO success | PPO wall-clock |\n|---|---|---|---|---|---|---|\n");
+    for row in rows {
+        md.push_str(&row);
+        md.push('\n');
+    }
+    let _ = writeln!(md, "\n![chunk study](chunks.png) ![returns](chunks_return.png)\n");
+    md.push_str(&commands(&r.done[first..]));
+    Ok(md)
+}
+
+const FONT: &str = "liftrl-plot-sans";
+
+/// The embedded DejaVu Sans, registered with plotters once (no system font is assumed; the
+/// same approach as the filmstrip).
+fn font() -> anyhow::Result<FontFamily<'static>> {
+    static REGISTERED: OnceLock<bool> = OnceLock::new();
+    let ok = *REGISTERED.get_or_init(|| register_font(FONT, FontStyle::Normal, dejavu::sans::regular()).is_ok());
+    ensure!(ok, "the embedded DejaVu Sans font could not be loaded");
+    Ok(FontFamily::Name(FONT))
+}
+
+/// A line chart as PNG, written atomically: `(label, points, colour, dashed)` per series, an
+/// optional horizontal reference line, an optional fixed y range.
+fn plot(
+    path: &Path,
+    title: &str,
+    x_label: &str,
+    y_label: &str,
+    series: &[(String, Vec<(f64, f64)>, RGBColor, bool)],
+    hline: Option<f64>,
+    y_range: Option<(f64, f64)>,
+) -> anyhow::Result<()> {
+    let font = font()?;
+    let (w, h) = (960u32, 560u32);
+    let mut rgb = vec![255u8; (w * h * 3) as usize];
+    let pts = series.iter().flat_map(|s| s.1.iter());
+    let (mut x0, mut x1, mut y0, mut y1) = (f64::INFINITY, f64::NEG_INFINITY, f64::INFINITY, f64::NEG_INFINITY);
+    for &(x, y) in pts {
+        (x0, x1, y0, y1) = (x0.min(x), x1.max(x), y0.min(y), y1.max(y));
+    }
+    if !x0.is_finite() {
+        (x0, x1, y0, y1) = (0.0, 1.0, 0.0, 1.0);
+    }
+    if x1 <= x0 {
+        x1 = x0 + 1.0;
+    }
+    let (y0, y1) = y_range.unwrap_or_else(|| {
+        let pad = ((y1 - y0) * 0.05).max(1e-6);
+        (y0 - pad, y1 + pad)
+    });
+    {
+        let root = BitMapBackend::with_buffer(&mut rgb, (w, h)).into_drawing_area();
+        let mut chart = ChartBuilder::on(&root)
+            .caption(title, (font, 18))
+            .margin(12)
+            .x_label_area_size(40)
+            .y_label_area_size(60)
+            .build_cartesian_2d(x0..x1, y0..y1)?;
+        chart
+            .configure_mesh()
+            .x_desc(x_label)
+            .y_desc(y_label)
+            .label_style((font, 13))
+            .axis_desc_style((font, 14))
+            .light_line_style(RGBColor(235, 235, 235))
+            .draw()?;
+        for (label, points, color, dashed) in series {
+            let style = color.stroke_width(2);
+            let anno = if *dashed {
+                chart.draw_series(DashedLineSeries::new(points.iter().copied(), 6, 4, style))?
+            } else {
+                chart.draw_series(LineSeries::new(points.iter().copied(), style))?
+            };
+            let c = *color;
+            anno.label(label.as_str()).legend(move |(x, y)| PathElement::new(vec![(x, y), (x + 20, y)], c.stroke_width(2)));
+        }
+        if let Some(t) = hline {
+            chart
+                .draw_series(DashedLineSeries::new([(x0, t), (x1, t)], 3, 3, BLACK.stroke_width(1)))?
+                .label(format!("threshold {t}"))
+                .legend(|(x, y)| PathElement::new(vec![(x, y), (x + 20, y)], BLACK));
+        }
+        chart
+            .configure_series_labels()
+            .label_font((font, 13))
+            .background_style(WHITE.mix(0.85))
+            .border_style(RGBColor(180, 180, 180))
+            .position(SeriesLabelPosition::UpperLeft)
+            .draw()?;
+        root.present()?;
+    }
+    let mut png = Vec::new();
+    {
+        let mut enc = png::Encoder::new(&mut png, w, h);
+        enc.set_color(png::ColorType::Rgb);
+        enc.set_depth(png::BitDepth::Eight);
+        let mut wr = enc.write_header().context("encoding the PNG")?;
+        wr.write_image_data(&rgb).context("encoding the PNG")?;
+    }
+    shared::fsutil::write_atomic(path, &png).with_context(|| format!("cannot write {}", path.display()))
+}

@@ -1,0 +1,505 @@
+//! `liftrl pretrain`: offline pretraining on demonstrations, BC or ArCHer — the runner.
+//!
+//! The algorithms ([`learner::bc`], [`learner::archer`]) own their model, optimiser and
+//! buffers and expose `update(batch)`; this file owns the loop: load and validate the
+//! demonstrations, build the model from the run config (architecture, chunk length k, γ — the
+//! same `--preset`/`--config`/`--set` tree as `liftrl train`), fit the observation normaliser to
+//! the dataset once, then per step draw a minibatch of chunk-level transitions uniformly (with
+//! replacement, seeded) from [`ChunkSamples`], update, and every `--log-every` steps report the
+//! mean losses (progress line + metrics CSV, rewritten atomically). With `--eval-every N` the
+//! policy is evaluated every N steps ([`super::eval::evaluate`], sampled and mean action) and
+//! the success rates go into the CSV. The checkpoint is written atomically at the end (also on
+//! Ctrl-C); it loads in `train --init`, `serve`, `eval` and `record`.
+
+use std::fmt::Write as _;
+use std::io::IsTerminal;
+use std::path::{Path, PathBuf};
+use std::sync::atomic::Ordering;
+use std::time::{Duration, Instant};
+
+use anyhow::{bail, Context};
+use learner::archer::{Archer, ArcherConfig, ArcherStats};
+use learner::bc::{Bc, BcConfig, BcLoss, BcStats};
+use rand::{Rng, SeedableRng};
+use shared::config::RunConfig;
+use shared::dataset::{ChunkBatch, ChunkSamples, Demos};
+use shared::nn::{checkpoint, ActorCritic};
+
+use super::eval::{evaluate, loadavg, pool, EvalOptions, EvalPolicy, EvalReport};
+
+/// Pretrain the actor-critic offline on demonstrations (BC or ArCHer).
+#[derive(clap::Args, Debug)]
+#[command(after_help = AFTER_HELP)]
+pub struct Args {
+    /// The algorithm: `bc` (behaviour cloning) or `archer` (Q/V critic + advantage-weighted
+    /// actor).
+    #[arg(long, value_enum)]
+    pub algo: Algo,
+    /// The demonstrations (`liftrl demos`).
+    #[arg(long, value_name = "FILE")]
+    pub demos: PathBuf,
+    /// Output checkpoint (safetensors).
+    #[arg(long, value_name = "FILE")]
+    pub out: PathBuf,
+    /// Gradient steps (seed 1: 12,000).
+    #[arg(long, default_value_t = 12_000)]
+    pub steps: u64,
+    /// Learning rate of the policy path (seed 1: 6e-5).
+    #[arg(long, default_value_t = 6e-5)]
+    pub lr: f32,
+    /// Chunk samples per minibatch.
+    #[arg(long, default_value_t = 256)]
+    pub batch: usize,
+    /// BC loss: `mse` of the predicted means (seed 1) or `nll` of the demonstrated chunk.
+    #[arg(long, value_enum, default_value_t = Loss::Mse)]
+    pub bc_loss: Loss,
+    /// ArCHer: learning rate of the V and Q heads.
+    #[arg(long, default_value_t = ArcherConfig::default().critic_lr)]
+    pub critic_lr: f32,
+    /// ArCHer: expectile τ of the V regression (0.7–0.9).
+    #[arg(long, default_value_t = ArcherConfig::default().expectile)]
+    pub expectile: f32,
+    /// ArCHer: inverse temperature β of the advantage weights exp(β·(Q − V)).
+    #[arg(long, default_value_t = ArcherConfig::default().beta)]
+    pub beta: f32,
+    /// ArCHer: cap on the advantage weights.
+    #[arg(long, default_value_t = ArcherConfig::default().max_weight)]
+    pub max_weight: f32,
+    /// ArCHer: Polyak rate of the target network per step.
+    #[arg(long, default_value_t = ArcherConfig::default().polyak)]
+    pub polyak: f32,
+    /// ArCHer: factor on the rewards while learning (the saved V/Q heads are in raw units).
+    #[arg(long, default_value_t = ArcherConfig::default().reward_scale)]
+    pub reward_scale: f32,
+    /// Train only on demonstrations cut from successful expert episodes.
+    #[arg(long)]
+    pub only_success: bool,
+    /// Start from this checkpoint's weights and normaliser instead of a fresh model (its
+    /// architecture must match the config).
+    #[arg(long, value_name = "CHECKPOINT")]
+    pub init: Option<PathBuf>,
+    /// Config preset (model architecture and γ come from the run config, as in `train`).
+    #[arg(long, default_value = "default")]
+    pub preset: String,
+    /// A TOML file with overrides on top of the preset.
+    #[arg(long, value_name = "FILE")]
+    pub config: Option<PathBuf>,
+    /// Override one config value, e.g. `--set model.chunk_len=8` or `--set ppo.gamma=0.99`.
+    #[arg(long = "set", value_name = "KEY=VALUE")]
+    pub set: Vec<String>,
+    /// Seed of the model's initialisation and of the minibatch sampling (overrides
+    /// `run.seed`).
+    #[arg(long)]
+    pub seed: Option<u64>,
+    /// Threads of the rayon pool [default: the machine's cores].
+    #[arg(long)]
+    pub threads: Option<usize>,
+    /// Report (progress line and CSV row) every this many steps.
+    #[arg(long, default_value_t = 100)]
+    pub log_every: u64,
+    /// Evaluate the policy every this many steps (0 = only at the end if --eval-envs > 0).
+    #[arg(long, default_value_t = 0)]
+    pub eval_every: u64,
+    /// Envs of those evaluations (one episode each, sampled and mean action; 0 = none).
+    #[arg(long, default_value_t = 0)]
+    pub eval_envs: usize,
+    /// Metrics CSV [default: the output path with `.csv`].
+    #[arg(long, value_name = "FILE")]
+    pub metrics: Option<PathBuf>,
+    /// Print a JSON summary on stdout.
+    #[arg(long)]
+    pub json: bool,
+    /// No progress display.
+    #[arg(long)]
+    pub quiet: bool,
+}
+
+const AFTER_HELP: &str = "\
+BC: MSE of the predicted means vs the demonstrated actions (log σ is not trained), or NLL.
+ArCHer: Q(s,A) by TD toward c·R + γᵏ(1−terminated)V_target(s'), V by expectile regression toward
+Q_target(s,A), actor by AWR with weights min(exp(β(Q_target−V)), max_weight) over the chunk's
+actions, Polyak target. Checkpoints carry pretrain.critic = 1 for ArCHer (train --init keeps the
+V head) and not for BC (the V head is re-initialised).
+
+Examples:
+  liftrl pretrain --algo bc --demos data/demos.mcap --steps 12000 --lr 6e-5 --out pre/bc.safetensors
+  liftrl pretrain --algo archer --demos data/demos.mcap --steps 12000 --out pre/archer.safetensors \\
+      --eval-every 2000 --eval-envs 64
+  liftrl pretrain --algo archer --demos data/demos.mcap --set model.chunk_len=8 --out pre/k8.safetensors";
+
+/// The offline algorithm.
+#[derive(clap::ValueEnum, Clone, Copy, Debug, PartialEq, Eq)]
+pub enum Algo {
+    /// Behaviour cloning.
+    Bc,
+    /// ArCHer (IQL critic + AWR actor).
+    Archer,
+}
+
+/// BC's loss.
+#[derive(clap::ValueEnum, Clone, Copy, Debug, PartialEq, Eq)]
+pub enum Loss {
+    /// Mean squared error of the means.
+    Mse,
+    /// Negative log-likelihood.
+    Nll,
+}
+
+/// The algorithm being run.
+enum Offline {
+    Bc(Box<Bc>),
+    Archer(Box<Archer>),
+}
+
+/// Sums of one reporting interval; field order is [`COLUMNS`] after `step, wall_s`.
+#[derive(Clone, Copy, Default)]
+struct Acc {
+    n: u64,
+    sums: [f64; 12],
+}
+
+/// CSV columns.
+const COLUMNS: &[&str] = &[
+    "step",
+    "wall_s",
+    "loss/bc",
+    "loss/q",
+    "loss/v",
+    "loss/actor",
+    "train/mse",
+    "train/logp",
+    "train/log_std",
+    "critic/q_mean",
+    "critic/v_mean",
+    "critic/adv_mean",
+    "awr/weight_mean",
+    "awr/weight_clip_frac",
+    "eval/success_sampled",
+    "eval/success_mean",
+    "eval/lift_sampled",
+    "eval/lift_mean",
+    "eval/return_mean",
+];
+
+impl Acc {
+    fn add_bc(&mut self, s: &BcStats) {
+        self.n += 1;
+        for (i, v) in [(0, s.loss), (4, s.mse), (6, s.log_std)] {
+            self.sums[i] += v;
+        }
+        self.sums[5] = f64::NAN;
+        for i in [1, 2, 3, 7, 8, 9, 10, 11] {
+            self.sums[i] = f64::NAN;
+        }
+    }
+
+    fn add_archer(&mut self, s: &ArcherStats) {
+        self.n += 1;
+        for (i, v) in [
+            (1, s.q_loss),
+            (2, s.v_loss),
+            (3, s.actor_loss),
+            (4, s.mse),
+            (5, s.logp),
+            (7, s.q_mean),
+            (8, s.v_mean),
+            (9, s.adv_mean),
+            (10, s.weight_mean),
+            (11, s.weight_clip_frac),
+        ] {
+            self.sums[i] += v;
+        }
+        self.sums[0] = f64::NAN;
+        self.sums[6] = f64::NAN;
+    }
+
+    fn means(&self) -> [f64; 12] {
+        self.sums.map(|s| s / self.n.max(1) as f64)
+    }
+}
+
+impl Offline {
+    fn model(&self) -> &ActorCritic {
+        match self {
+            Self::Bc(a) => a.model(),
+            Self::Archer(a) => a.model(),
+        }
+    }
+
+    fn update(&mut self, batch: &ChunkBatch, acc: &mut Acc) -> anyhow::Result<()> {
+        match self {
+            Self::Bc(a) => acc.add_bc(&a.update(batch)?),
+            Self::Archer(a) => acc.add_archer(&a.update(batch)?),
+        }
+        Ok(())
+    }
+
+    fn save(&self, path: &Path) -> anyhow::Result<()> {
+        match self {
+            Self::Bc(a) => a.save(path)?,
+            Self::Archer(a) => a.save(path)?,
+        }
+        Ok(())
+    }
+}
+
+/// Final figures, for `--json`.
+#[derive(serde::Serialize)]
+struct Summary {
+    algo: &'static str,
+    steps: u64,
+    batch: usize,
+    chunk_len: usize,
+    gamma: f32,
+    demos: usize,
+    samples: usize,
+    out: String,
+    metrics: String,
+    wall_s: f64,
+    last: serde_json::Value,
+    eval_sampled: Option<EvalReport>,
+    eval_mean: Option<EvalReport>,
+}
+
+/// Runs `liftrl pretrain`.
+pub fn run(args: Args) -> anyhow::Result<()> {
+    let stop = crate::launch::stop_flag()?;
+    if args.batch == 0 {
+        bail!("--batch must be at least 1");
+    }
+    if args.log_every == 0 {
+        bail!("--log-every must be at least 1");
+    }
+    if !(args.lr.is_finite() && args.lr >= 0.0) {
+        bail!("--lr must be a finite number >= 0 (got {})", args.lr);
+    }
+    let mut overrides = args.set.clone();
+    if let Some(s) = args.seed {
+        overrides.push(format!("run.seed={s}"));
+    }
+    let cfg = RunConfig::resolve(&args.preset, args.config.as_deref(), &overrides)?;
+    if let Some(dir) = args.out.parent().filter(|d| !d.as_os_str().is_empty()) {
+        if !dir.is_dir() {
+            bail!("--out {}: the folder {} does not exist", args.out.display(), dir.display());
+        }
+    }
+    if args.out.is_dir() {
+        bail!("--out {} is a folder; give a file name", args.out.display());
+    }
+    let metrics = args.metrics.clone().unwrap_or_else(|| args.out.with_extension("csv"));
+    let demos = Demos::read(&args.demos).context("--demos")?;
+    let k = cfg.model.chunk_len;
+    let gamma = cfg.ppo.gamma;
+    let samples = ChunkSamples::new(&demos, k, gamma, args.only_success);
+    if samples.is_empty() {
+        bail!(
+            "--demos {}: no chunk of {k} steps fits in its demonstrations{} (horizon {})",
+            args.demos.display(),
+            if args.only_success { " from successful episodes" } else { "" },
+            demos.meta.horizon
+        );
+    }
+    if demos.meta.env != cfg.env {
+        eprintln!("liftrl: warning: the demonstrations were recorded with another env config than this run's");
+    }
+    let model = match &args.init {
+        Some(p) => checkpoint::load_model(p, Some(&cfg.model)).with_context(|| format!("--init {}", p.display()))?,
+        None => {
+            let mut m = ActorCritic::new(cfg.model.clone(), cfg.run.seed)?;
+            m.obs_norm_mut().update(&demos.obs);
+            m
+        }
+    };
+    let (pool, threads) = pool(args.threads)?;
+    let mut algo = match args.algo {
+        Algo::Bc => {
+            let loss = match args.bc_loss {
+                Loss::Mse => BcLoss::Mse,
+                Loss::Nll => BcLoss::Nll,
+            };
+            let c = BcConfig { lr: args.lr, loss, ..BcConfig::default() };
+            Offline::Bc(Box::new(Bc::new(model, c, args.batch, threads)))
+        }
+        Algo::Archer => {
+            let c = ArcherConfig {
+                actor_lr: args.lr,
+                critic_lr: args.critic_lr,
+                gamma,
+                expectile: args.expectile,
+                beta: args.beta,
+                max_weight: args.max_weight,
+                polyak: args.polyak,
+                reward_scale: args.reward_scale,
+                ..ArcherConfig::default()
+            };
+            Offline::Archer(Box::new(Archer::new(model, c, args.batch, threads)?))
+        }
+    };
+    let algo_name = match args.algo {
+        Algo::Bc => "bc",
+        Algo::Archer => "archer",
+    };
+    eprintln!(
+        "liftrl: pretraining {algo_name} on {} ({} demonstrations, {} steps → {} chunk samples, k = {k}, γ = {gamma}) for {} steps of {} (≈ {:.1} epochs), {threads} threads; load {}",
+        args.demos.display(),
+        demos.num_demos(),
+        demos.num_steps(),
+        samples.len(),
+        args.steps,
+        args.batch,
+        (args.steps as f64 * args.batch as f64) / samples.len() as f64,
+        loadavg().map_or("?".into(), |l| format!("{l:.2}")),
+    );
+
+    let mut rng = rand_pcg::Pcg64::seed_from_u64(cfg.run.seed ^ 0x0ff1_13e5);
+    let mut batch = ChunkBatch::new(args.batch, k);
+    let mut idx = vec![0u32; args.batch];
+    let mut acc = Acc::default();
+    let mut csv = COLUMNS.join(",") + "\n";
+    let mut last = [f64::NAN; 12];
+    let (mut eval_s, mut eval_m): (Option<EvalReport>, Option<EvalReport>) = (None, None);
+    let eval_opts = EvalOptions { env: cfg.env.clone(), envs: args.eval_envs, episodes_per_env: 1, seed: 1, threads };
+    let mut progress = Line::new(args.steps, args.quiet);
+    let t0 = Instant::now();
+    let n_samples = samples.len() as u32;
+    let mut step = 0u64;
+    pool.install(|| -> anyhow::Result<()> {
+        while step < args.steps && !stop.load(Ordering::Relaxed) {
+            for i in idx.iter_mut() {
+                *i = rng.random_range(0..n_samples);
+            }
+            samples.gather(&demos, &idx, &mut batch);
+            algo.update(&batch, &mut acc)?;
+            step += 1;
+            let eval_now = args.eval_envs > 0 && ((args.eval_every > 0 && step % args.eval_every == 0) || step == args.steps);
+            if eval_now {
+                let m = algo.model();
+                eval_s = Some(evaluate(&EvalPolicy::Model { model: m, mean: false }, &eval_opts, |_, _| {})?);
+                eval_m = Some(evaluate(&EvalPolicy::Model { model: m, mean: true }, &eval_opts, |_, _| {})?);
+            }
+            if step % args.log_every == 0 || step == args.steps || eval_now {
+                last = acc.means();
+                let ev = |r: &Option<EvalReport>, f: fn(&EvalReport) -> f64| if eval_now { r.as_ref().map_or(f64::NAN, f) } else { f64::NAN };
+                let evals = [
+                    ev(&eval_s, |r| r.success_rate),
+                    ev(&eval_m, |r| r.success_rate),
+                    ev(&eval_s, |r| r.lift_rate),
+                    ev(&eval_m, |r| r.lift_rate),
+                    ev(&eval_m, |r| r.mean_return),
+                ];
+                let mut row = format!("{step},{:.3}", t0.elapsed().as_secs_f64());
+                for v in last.iter().chain(&evals) {
+                    if v.is_finite() {
+                        let _ = write!(row, ",{v:.6}");
+                    } else {
+                        row.push(',');
+                    }
+                }
+                csv.push_str(&row);
+                csv.push('\n');
+                shared::fsutil::write_atomic(&metrics, csv.as_bytes()).with_context(|| format!("cannot write {}", metrics.display()))?;
+                progress.update(step, &describe(args.algo, &last, eval_now.then_some((&eval_s, &eval_m))));
+                acc = Acc::default();
+            }
+        }
+        Ok(())
+    })?;
+    progress.finish();
+    algo.save(&args.out).with_context(|| format!("cannot save {}", args.out.display()))?;
+    let wall = t0.elapsed().as_secs_f64();
+    let stopped = step < args.steps;
+    eprintln!(
+        "liftrl: {} {algo_name} after {step} steps in {wall:.1} s; checkpoint {}, metrics {}",
+        if stopped { "stopped" } else { "finished" },
+        args.out.display(),
+        metrics.display()
+    );
+    if args.json {
+        let names = &COLUMNS[2..14];
+        let last_json: serde_json::Map<String, serde_json::Value> = names
+            .iter()
+            .zip(last)
+            .filter(|(_, v)| v.is_finite())
+            .map(|(n, v)| (n.to_string(), serde_json::json!(v)))
+            .collect();
+        let s = Summary {
+            algo: algo_name,
+            steps: step,
+            batch: args.batch,
+            chunk_len: k,
+            gamma,
+            demos: demos.num_demos(),
+            samples: samples.len(),
+            out: args.out.display().to_string(),
+            metrics: metrics.display().to_string(),
+            wall_s: wall,
+            last: serde_json::Value::Object(last_json),
+            eval_sampled: eval_s,
+            eval_mean: eval_m,
+        };
+        println!("{}", serde_json::to_string_pretty(&s)?);
+    }
+    Ok(())
+}
+
+fn describe(algo: Algo, m: &[f64; 12], eval: Option<(&Option<EvalReport>, &Option<EvalReport>)>) -> String {
+    let mut s = match algo {
+        Algo::Bc => format!("loss {:.4} | mse {:.4} | log σ {:.2}", m[0], m[4], m[6]),
+        Algo::Archer => format!(
+            "Q {:.4} V {:.4} actor {:.2} | Q̄ {:.0} V̄ {:.0} adv {:.1} | w {:.2} (clip {:.1} %) | mse {:.4}",
+            m[1],
+            m[2],
+            m[3],
+            m[7],
+            m[8],
+            m[9],
+            m[10],
+            100.0 * m[11],
+            m[4]
+        ),
+    };
+    if let Some((Some(a), Some(b))) = eval {
+        let _ = write!(s, " | eval success {:.0} % / {:.0} % (sampled / mean)", 100.0 * a.success_rate, 100.0 * b.success_rate);
+    }
+    s
+}
+
+/// Progress on stderr: a bar on a terminal, a plain line every 10 s otherwise.
+struct Line {
+    bar: Option<indicatif::ProgressBar>,
+    plain: bool,
+    last: Instant,
+    total: u64,
+}
+
+impl Line {
+    fn new(total: u64, quiet: bool) -> Self {
+        let tty = std::io::stderr().is_terminal();
+        let bar = (!quiet && tty).then(|| {
+            let b = indicatif::ProgressBar::with_draw_target(Some(total), indicatif::ProgressDrawTarget::stderr_with_hz(4));
+            b.set_style(
+                indicatif::ProgressStyle::with_template("{elapsed_precise} [{bar:25}] step {pos}/{len} {msg}")
+                    .expect("valid template")
+                    .progress_chars("=> "),
+            );
+            b
+        });
+        Self { bar, plain: !quiet && !tty, last: Instant::now() - Duration::from_secs(10), total }
+    }
+
+    fn update(&mut self, step: u64, msg: &str) {
+        if let Some(b) = &self.bar {
+            b.set_position(step);
+            b.set_message(msg.to_string());
+        } else if self.plain && (self.last.elapsed() >= Duration::from_secs(10) || step == self.total) {
+            self.last = Instant::now();
+            eprintln!("step {step}/{} {msg}", self.total);
+        }
+    }
+
+    fn finish(&mut self) {
+        if let Some(b) = self.bar.take() {
+            b.finish();
+        }
+    }
+}
