@@ -86,6 +86,10 @@ pub struct PipelineConfig {
     /// Seconds without data from a worker after which the learner trains without it
     /// (default: `30`).
     pub worker_timeout_s: f32,
+    /// Start each worker's first episodes at random steps, so that envs do not all time out
+    /// at once (default: `true`, as Isaac Lab's rsl_rl training script's
+    /// `init_at_random_ep_len`).
+    pub spread_episode_ends: bool,
 }
 
 impl Default for PipelineConfig {
@@ -99,6 +103,7 @@ impl Default for PipelineConfig {
             max_policy_lag: 1,
             sync: false,
             worker_timeout_s: 30.0,
+            spread_episode_ends: true,
         }
     }
 }

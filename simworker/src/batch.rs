@@ -201,6 +201,17 @@ impl BatchEnv {
         steps
     }
 
+    /// Starts every env's current episode at a step drawn uniformly from the episode length
+    /// (deterministic in `seed` and the env index), so episode ends spread out over time
+    /// instead of coming all at once (rsl_rl's `init_at_random_ep_len`).
+    pub fn spread_episode_ends(&mut self, seed: u64) {
+        let max = self.cfg.max_episode_steps();
+        for (i, env) in self.envs.iter_mut().enumerate() {
+            let x = (seed ^ 0x5851_f42d_4c95_7f2d).wrapping_add(i as u64).wrapping_mul(0x9E37_79B9_7F4A_7C15);
+            env.set_step_in_episode(((x >> 33) % u64::from(max)) as u32);
+        }
+    }
+
     /// Writes every env's current observation into `obs` (`N×36`): the first observation of a
     /// run, or the current one again.
     pub fn observe_into(&self, obs: &mut [f32]) {

@@ -291,6 +291,13 @@ impl LiftEnv {
         self.step_in_episode
     }
 
+    /// Moves the current episode's clock to step `n` (clamped below the time-out), so that it
+    /// times out sooner: rsl_rl's `init_at_random_ep_len`, which spreads the envs' episode
+    /// ends instead of having every env time out at the same step.
+    pub fn set_step_in_episode(&mut self, n: u32) {
+        self.step_in_episode = n.min(self.max_steps.saturating_sub(1));
+    }
+
     /// The current goal (base frame, m).
     pub fn goal(&self) -> Vector {
         self.goal

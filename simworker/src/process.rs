@@ -115,6 +115,9 @@ fn run_in_pool(opts: WorkerOptions, stop: &AtomicBool) -> Result<WorkerSummary, 
 
     let seed = shared::ipc::fnv1a(format!("{}/worker/{w}/{}", cfg.run.seed, opts.incarnation).as_bytes());
     let mut env = BatchEnv::new(&cfg.env, envs, seed)?;
+    if cfg.pipeline.spread_episode_ends {
+        env.spread_episode_ends(seed);
+    }
 
     // 1. handshake
     handshake(&inbox, &actor_bell, learner_bell.as_ref(), w, stop)?;

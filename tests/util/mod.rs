@@ -195,6 +195,10 @@ pub fn small_train_args<'a>(dir: &'a Path, name: &'a str, iterations: &'a str) -
         "ppo.steps_per_env=8".into(),
         "--set".into(),
         "run.checkpoint_every=1000".into(),
+        // Every episode starts at step 0: no episode ends within a short run, so every chunk
+        // plays all k steps and env-step counts are exact.
+        "--set".into(),
+        "pipeline.spread_episode_ends=false".into(),
         "--quiet".into(),
     ]
 }
