@@ -136,7 +136,7 @@ fn measure(args: &Args, cfg: &RunConfig, run: &RunDir) -> anyhow::Result<serde_j
         "chunk_len": cfg.model.chunk_len,
         "seconds": args.seconds,
         "cores": std::thread::available_parallelism().map_or(1, |n| n.get()),
-        "load_average": load_average(),
+        "load_average": super::machine::load_average(),
     }))
 }
 
@@ -299,14 +299,6 @@ fn read_rows(
         .collect())
 }
 
-fn load_average() -> Option<f64> {
-    std::fs::read_to_string("/proc/loadavg")
-        .ok()?
-        .split_whitespace()
-        .next()?
-        .parse()
-        .ok()
-}
 
 fn print_table(r: &serde_json::Value) {
     let f = |k: &str| r[k].as_f64().unwrap_or(f64::NAN);

@@ -146,14 +146,6 @@ fn clock_ghz() -> Option<f64> {
     Some(mhz / 1000.0)
 }
 
-fn load_avg() -> Option<f64> {
-    std::fs::read_to_string("/proc/loadavg")
-        .ok()?
-        .split_whitespace()
-        .next()?
-        .parse()
-        .ok()
-}
 
 /// Runs the command.
 pub fn run(args: Args) -> anyhow::Result<()> {
@@ -175,7 +167,7 @@ pub fn run(args: Args) -> anyhow::Result<()> {
     let (k, a) = (args.chunk_len, shared::layout::ACT_DIM);
     let obs_dim = shared::layout::OBS_DIM;
     let flops = model.flops();
-    let load = load_avg();
+    let load = super::machine::load_average();
     eprintln!(
         "bench policy: preset {} (k = {k}, {} params), batch {}, minibatch {}, {} thread(s), load average {}",
         args.preset,

@@ -141,11 +141,11 @@ pub fn run(args: Args) -> anyhow::Result<()> {
         .thread_name(|i| format!("sim-{i}"))
         .build()
         .context("cannot start the thread pool")?;
-    let load_start = loadavg();
+    let load_start = super::machine::load_average();
     // The whole loop runs on a pool thread: handing every step from the main thread to the pool
     // would cost two thread wake-ups (~40 µs each on this VM) per step.
     let measured = pool.install(|| measure(&plan, &args, &cfg))?;
-    let report = Report { plan: &plan, args: &args, cfg: &cfg, m: &measured, load: (load_start, loadavg()) };
+    let report = Report { plan: &plan, args: &args, cfg: &cfg, m: &measured, load: (load_start, super::machine::load_average()) };
     if args.json {
         println!("{}", serde_json::to_string_pretty(&report.json())?);
     } else {
@@ -244,10 +244,6 @@ fn process_cpu_seconds() -> Option<f64> {
     Some(ticks / 100.0)
 }
 
-/// The 1-minute load average, if the OS reports it.
-fn loadavg() -> Option<f64> {
-    std::fs::read_to_string("/proc/loadavg").ok()?.split_whitespace().next()?.parse().ok()
-}
 
 /// The report of one run.
 struct Report<'a> {

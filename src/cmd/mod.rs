@@ -6,6 +6,7 @@ mod bench_sim;
 mod demos;
 mod eval;
 mod experiment;
+mod machine;
 mod pretrain;
 mod record;
 mod render;
