@@ -8,7 +8,8 @@
 //!    here. Advantages are normalised over the whole batch (rsl_rl's default);
 //! 2. **epochs × minibatches** — for a random permutation of all (segment, step, env)
 //!    samples: gather the minibatch, one teacher-forced pass for log π(chunk | s), V and the
-//!    entropy, the clipped surrogate + (clipped) value loss − entropy bonus, backward, AdamW
+//!    entropy, the clipped surrogate + (clipped) value loss − entropy bonus (on the entropy
+//!    per control step), backward, AdamW
 //!    with gradient-norm clipping; the adaptive-KL rule adjusts the learning rates after every
 //!    minibatch (rsl_rl's);
 //! 3. **normaliser** — the observation statistics absorb this iteration's observations, after
@@ -415,7 +416,11 @@ impl Ppo {
                 gaussian_log_prob(heads.mu, heads.log_std, act, logp);
                 let ppo = ppo_clip_loss(logp, &self.mb_logp_old[..b], &self.mb_adv[..b], self.cfg.clip, 1.0, d_logp);
                 gaussian_log_prob_backward(heads.mu, heads.log_std, act, d_logp, &mut hg.mu[..mu_len], &mut hg.log_std[..mu_len]);
-                let entropy = gaussian_entropy(heads.log_std, b, -self.cfg.entropy_coef, &mut hg.log_std[..mu_len]);
+                // The bonus is on the entropy per control step (the chunk's over k): advantages
+                // are normalised, so a bonus on the chunk's entropy would weigh k times more
+                // against the surrogate than rsl_rl's coefficient means.
+                let per_step = 1.0 / self.action_layout.chunk_len as f32;
+                let entropy = gaussian_entropy(heads.log_std, b, -self.cfg.entropy_coef * per_step, &mut hg.log_std[..mu_len]);
                 let clipped = self.cfg.clipped_value_loss.then_some((&self.mb_v_old[..b], self.cfg.clip));
                 let vl = value_loss(heads.value, &self.mb_ret[..b], clipped, self.cfg.value_coef, &mut hg.value[..b]);
                 let d = shared::nn::HeadGrads { mu: &hg.mu[..mu_len], log_std: &hg.log_std[..mu_len], value: &hg.value[..b], q: &[] };

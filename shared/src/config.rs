@@ -141,7 +141,8 @@ pub struct PpoConfig {
     pub lam: f32,
     /// Surrogate clip ε (default: `0.2`).
     pub clip: f32,
-    /// Entropy bonus coefficient (default: `0.006`).
+    /// Entropy bonus coefficient (default: `0.006`, rsl_rl's), on the policy's entropy per
+    /// control step: the chunk's entropy divided by k.
     pub entropy_coef: f32,
     /// Value loss coefficient (default: `1.0`).
     pub value_coef: f32,
