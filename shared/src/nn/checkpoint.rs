@@ -174,14 +174,9 @@ impl std::fmt::Display for CheckpointError {
     }
 }
 
-impl std::error::Error for CheckpointError {
-    fn source(&self) -> Option<&(dyn std::error::Error + 'static)> {
-        match &self.kind {
-            CheckpointErrorKind::Io(e) => Some(e),
-            _ => None,
-        }
-    }
-}
+/// The message already contains the cause (the OS error included), so there is no `source`:
+/// printed as a chain, it would appear twice.
+impl std::error::Error for CheckpointError {}
 
 impl From<CheckpointErrorKind> for CheckpointError {
     fn from(kind: CheckpointErrorKind) -> Self {
