@@ -506,9 +506,9 @@ pub fn chunk_gae(
 ) {
     let t_len = values.len() / envs;
     debug_assert_eq!(values.len(), t_len * envs);
-    for e in 0..envs {
+    for (e, &last_value) in last_values.iter().enumerate().take(envs) {
         let mut next_adv = 0.0f32;
-        let mut next_value = last_values[e];
+        let mut next_value = last_value;
         for t in (0..t_len).rev() {
             let i = t * envs + e;
             let disc = gamma.powf(steps[i]);

@@ -457,7 +457,7 @@ pub fn run(opts: LearnerOptions, stop: &AtomicBool) -> Result<LearnerSummary, Le
         csv.write(&row).map_err(|source| LearnerError::Metrics { path: csv.path().to_path_buf(), source })?;
         // The checkpoint comes before the metrics: a launcher that records an evaluation
         // episode when it sees iteration `version` finds its checkpoint on disk.
-        let every = |n: u64| n > 0 && version % n == 0;
+        let every = |n: u64| n > 0 && version.is_multiple_of(n);
         if opts.mode == LearnerMode::Train && (every(cfg.run.checkpoint_every) || every(cfg.run.record_every)) {
             ppo.save(&opts.run.checkpoint(version))?;
         }

@@ -347,7 +347,7 @@ impl RunConfig {
         }
         let o = &self.ppo;
         let k = self.model.chunk_len;
-        if o.steps_per_env == 0 || o.steps_per_env % k != 0 {
+        if o.steps_per_env == 0 || !o.steps_per_env.is_multiple_of(k) {
             return Err(invalid("ppo.steps_per_env", o.steps_per_env.to_string(), &format!("expected a positive multiple of model.chunk_len = {k}")));
         }
         if o.minibatches == 0 || o.epochs == 0 {

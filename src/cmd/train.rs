@@ -208,7 +208,7 @@ impl Recorder {
     }
 
     fn on_iteration(&mut self, iteration: u64) {
-        if self.every > 0 && iteration % self.every == 0 {
+        if self.every > 0 && iteration.is_multiple_of(self.every) {
             self.pending = Some(iteration);
         }
         if self.busy.as_ref().is_none_or(|h| h.is_finished()) {
