@@ -285,6 +285,10 @@ impl Launched {
     pub fn start(run: &RunDir, cfg: &RunConfig, topology: Topology) -> anyhow::Result<Self> {
         shared::ipc::init_logging();
         let svc = RunServices::new(run.run_id(), cfg.transport_limits(), "launcher")?;
+        let stale = svc.cleanup_dead_nodes();
+        if stale > 0 {
+            eprintln!("liftrl: removed the shared-memory leftovers of {stale} dead process(es)");
+        }
         let inbox = svc.inbox("launcher")?;
         let mut sup = Supervisor::new(run)?;
         let with_learner = topology.learner.is_some();

@@ -113,12 +113,6 @@ fn run_in_pool(opts: WorkerOptions, stop: &AtomicBool) -> Result<WorkerSummary, 
     let actor_bell = svc.doorbell("actor")?;
     let learner_bell = if opts.no_learner { None } else { Some(svc.doorbell("learner")?) };
 
-    let seed = shared::ipc::fnv1a(format!("{}/worker/{w}/{}", cfg.run.seed, opts.incarnation).as_bytes());
-    let mut env = BatchEnv::new(&cfg.env, envs, seed)?;
-    if cfg.pipeline.spread_episode_ends {
-        env.spread_episode_ends(seed);
-    }
-
     // 1. handshake
     handshake(&inbox, &actor_bell, learner_bell.as_ref(), w, stop)?;
     // 2. start where the run is
@@ -127,6 +121,13 @@ fn run_in_pool(opts: WorkerOptions, stop: &AtomicBool) -> Result<WorkerSummary, 
         segment = s.user_header().version;
     }
     drop(status_sub);
+    // The envs' randomness depends on where this process joins the run, so a restarted or
+    // resumed worker does not replay the episodes its predecessor began with.
+    let seed = shared::ipc::fnv1a(format!("{}/worker/{w}/{}/{segment}", cfg.run.seed, opts.incarnation).as_bytes());
+    let mut env = BatchEnv::new(&cfg.env, envs, seed)?;
+    if cfg.pipeline.spread_episode_ends {
+        env.spread_episode_ends(seed);
+    }
     if !opts.no_learner {
         env.set_common_step_counter(segment * cfg.ppo.steps_per_env as u64);
     }

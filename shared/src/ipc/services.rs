@@ -145,6 +145,23 @@ impl RunServices {
         Ok(Self { node, run, limits })
     }
 
+    /// Removes what dead nodes of any run left behind (shared-memory segments, service
+    /// entries): processes that were SIGKILLed cannot clean up after themselves. Returns how
+    /// many nodes were cleaned. (Creating a node already does this by iceoryx2's default; the
+    /// launcher calls it explicitly to report it.)
+    pub fn cleanup_dead_nodes(&self) -> usize {
+        let mut cleaned = 0;
+        let _ = Node::<Ipc>::list(self.node.config(), |state| {
+            if let NodeState::Dead(view) = state {
+                if view.try_remove_stale_resources().is_ok() {
+                    cleaned += 1;
+                }
+            }
+            CallbackProgression::Continue
+        });
+        cleaned
+    }
+
     /// The run id.
     pub fn run(&self) -> &RunId {
         &self.run
