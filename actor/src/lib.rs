@@ -288,8 +288,10 @@ fn swap_in(
 
 /// The generator of one batch's sampling noise.
 fn batch_rng(seed: u64, h: &StepHeader) -> rand_pcg::Pcg64Mcg {
-    let key = [seed, u64::from(h.worker), u64::from(h.incarnation), h.seq];
-    let bytes: Vec<u8> = key.iter().flat_map(|k| k.to_le_bytes()).collect();
+    let mut bytes = [0u8; 32];
+    for (chunk, k) in bytes.chunks_exact_mut(8).zip([seed, u64::from(h.worker), u64::from(h.incarnation), h.seq]) {
+        chunk.copy_from_slice(&k.to_le_bytes());
+    }
     rand_pcg::Pcg64Mcg::seed_from_u64(shared::ipc::fnv1a(&bytes))
 }
 
