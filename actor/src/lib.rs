@@ -17,6 +17,12 @@
 //!    tag it with the policy version, send it to `actions/<w>` and ring the worker (and the
 //!    learner, which reads the same sample). Batches that need a newer policy wait for it.
 //!
+//! One inference batch is one worker's step batch (all its E envs), read where the worker
+//! wrote it. Stacking several workers' batches into one pass would mean copying their
+//! observations into one buffer; at E = 64–128 envs a batch already runs the model's matmuls
+//! near their best rate (`liftrl bench policy`), so the actor answers workers one by one, in
+//! arrival order, and a worker's physics overlaps the others' inference.
+//!
 //! The actor depends on `shared` only.
 
 #![warn(missing_docs)]
