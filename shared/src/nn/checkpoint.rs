@@ -1,6 +1,6 @@
 //! Checkpoints as safetensors: the model's tensors under their layout names, the observation
 //! normaliser, and optionally the training state (AdamW moments and step counts, counters,
-//! RNG, extra tensors) in the same file. `README-checkpoint.md` documents the format for
+//! RNG, extra tensors) in the same file. The top-level README ("Checkpoints") documents the format for
 //! readers outside liftrl (PyTorch).
 //!
 //! | tensor | dtype | shape | content |

@@ -69,7 +69,7 @@
 //!
 //! # Checkpoint format
 //!
-//! `README-checkpoint.md` (next to this file) documents tensor names, shapes, layout and
+//! The top-level README ("Checkpoints") documents tensor names, shapes, layout and
 //! metadata, with a PyTorch loader; `reference_numpy.py` is the same model in numpy, checked
 //! against the Rust outputs.
 

@@ -3,7 +3,7 @@
 //! crate-private [`Net`] of handles the forward and backward use to find each layer's tensors.
 //!
 //! Tensor names and order are a stable contract (checkpoints, the PyTorch loader in
-//! `README-checkpoint.md`); [`ParamLayout::build`] is the one place that defines them.
+//! the top-level README, "Checkpoints"); [`ParamLayout::build`] is the one place that defines them.
 
 use rand::Rng;
 use rand_distr::{Distribution, Normal};

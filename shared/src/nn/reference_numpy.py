@@ -1,6 +1,6 @@
 """Independent numpy (f64) re-implementation of the liftrl actor-critic from a checkpoint.
 
-It follows README-checkpoint.md line by line (the PyTorch snippet there is the same code with
+It follows the top-level README's "Checkpoints" section line by line (the PyTorch snippet there is the same code with
 torch ops) and checks it against outputs the Rust model wrote:
 
     LIFTRL_REF_DIR=/tmp/liftrl-ref cargo test --release -p liftrl-shared -- --ignored dump_reference

@@ -958,7 +958,7 @@ fn no_allocation_after_warm_up() {
 }
 
 /// Writes a checkpoint and the model's outputs on fixed inputs for the independent numpy
-/// re-implementation `reference_numpy.py` (see README-checkpoint.md):
+/// re-implementation `reference_numpy.py` (see the top-level README, "Checkpoints"):
 /// `LIFTRL_REF_DIR=/tmp/ref cargo test --release -p liftrl-shared -- --ignored dump_reference`.
 #[test]
 #[ignore = "writes files for the numpy cross-check"]
