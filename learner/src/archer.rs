@@ -27,7 +27,9 @@
 //! reach ~37 per control step and discounted values ~1,800, which a head initialised near 0
 //! cannot reach at offline learning rates). [`Archer::save`] writes the V and Q heads rescaled
 //! by 1/c (their last linear layer, exactly), so the checkpoint's V and Q are in raw reward
-//! units, the units PPO's value loss uses after `train --init`. The checkpoint carries
+//! units, the units PPO's value loss uses after `train --init` (times
+//! [`ArcherConfig::value_units`] when the run's reward scale differs from the
+//! demonstrations'). The checkpoint carries
 //! `pretrain.critic = 1`, which tells PPO to keep the V head.
 
 use std::path::Path;
@@ -75,6 +77,11 @@ pub struct ArcherConfig {
     pub actor_coef: f32,
     /// Global gradient-norm clip (default: `1.0`).
     pub max_grad_norm: f32,
+    /// Factor from the demonstrations' reward units to the units of the saved V and Q heads
+    /// (default: `1`). The `pretrain` runner sets it to the run's `env.reward.scale` over the
+    /// one the demonstrations were recorded with, so the critic arrives in the units PPO sees;
+    /// training itself (and so the policy) does not depend on it.
+    pub value_units: f32,
 }
 
 impl Default for ArcherConfig {
@@ -92,6 +99,7 @@ impl Default for ArcherConfig {
             v_coef: 1.0,
             actor_coef: 1.0,
             max_grad_norm: 1.0,
+            value_units: 1.0,
         }
     }
 }
@@ -107,7 +115,7 @@ impl ArcherConfig {
                 return bad(field, v, "a finite number >= 0");
             }
         }
-        for (field, v) in [("reward_scale", self.reward_scale), ("max_grad_norm", self.max_grad_norm)] {
+        for (field, v) in [("reward_scale", self.reward_scale), ("max_grad_norm", self.max_grad_norm), ("value_units", self.value_units)] {
             if !(v.is_finite() && v > 0.0) {
                 return bad(field, v, "a positive number");
             }
@@ -331,10 +339,11 @@ impl Archer {
         Ok(st)
     }
 
-    /// The model as it is saved: V and Q heads rescaled to raw reward units.
+    /// The model as it is saved: V and Q heads rescaled by `value_units / reward_scale` (raw
+    /// reward units by default).
     pub fn export_model(&self) -> ActorCritic {
         let mut m = self.model.clone();
-        scale_critic_heads(&mut m, 1.0 / self.cfg.reward_scale);
+        scale_critic_heads(&mut m, self.cfg.value_units / self.cfg.reward_scale);
         m
     }
 

@@ -132,7 +132,7 @@ pub fn run(args: Args) -> anyhow::Result<()> {
         let o = v.as_object_mut().expect("an object");
         o.insert("out".into(), args.out.display().to_string().into());
         o.insert("horizon".into(), args.horizon.into());
-        o.insert("noise".into(), args.noise.into());
+        o.insert("noise".into(), args.noise.to_string().parse::<f64>().unwrap_or(f64::NAN).into());
         o.insert("seed".into(), args.seed.into());
         o.insert("envs".into(), args.envs.into());
         o.insert("threads".into(), threads.into());
@@ -171,6 +171,9 @@ fn generate(args: &Args, env: &shared::env_config::EnvConfig, writer: &mut DemoW
     let (mut successes, mut lifted, mut dropped, mut env_steps) = (0u64, 0u64, 0u64, 0u64);
     let t0 = Instant::now();
     let h = args.horizon as usize;
+    // The display is refreshed every REPORT_EVERY control steps (formatting allocates).
+    const REPORT_EVERY: u32 = 50;
+    let mut steps_since_report = 0;
     'outer: loop {
         let obs = &batch.buffers().obs;
         expert.act(obs, &mut actions);
@@ -222,7 +225,11 @@ fn generate(args: &Args, env: &shared::env_config::EnvConfig, writer: &mut DemoW
                 }
             }
         }
-        progress.update(writer.demos(), env_steps as f64 / t0.elapsed().as_secs_f64().max(1e-9), s.source_episodes, successes);
+        steps_since_report += 1;
+        if steps_since_report == REPORT_EVERY {
+            steps_since_report = 0;
+            progress.update(writer.demos(), env_steps as f64 / t0.elapsed().as_secs_f64().max(1e-9), s.source_episodes, successes);
+        }
     }
     let e = s.source_episodes.max(1) as f64;
     s.expert_success_rate = successes as f64 / e;

@@ -70,6 +70,10 @@ pub struct Args {
     /// Episodes per env of the offline evaluations (seed 1: 5).
     #[arg(long, default_value_t = 5)]
     pub eval_episodes: usize,
+    /// Envs of the periodic evaluations during pretraining (the offline curves; 1 episode
+    /// each, every 1/6 of the steps).
+    #[arg(long, default_value_t = 64)]
+    pub curve_envs: usize,
     /// Envs of the smaller evaluations (final PPO checkpoints, chunk study).
     #[arg(long, default_value_t = 200)]
     pub small_eval_envs: usize,
@@ -97,6 +101,10 @@ pub struct Args {
     /// PPO iterations per chunk length (chunk study).
     #[arg(long, default_value_t = 400)]
     pub chunk_iterations: u64,
+    /// Override a config value in every `pretrain` and `train` step (and, for `env.*` keys, in
+    /// every `eval`), e.g. `--set model.log_std_min=-3` (repeatable).
+    #[arg(long = "set", value_name = "KEY=VALUE")]
+    pub set: Vec<String>,
     /// Master seed of every step.
     #[arg(long, default_value_t = 0)]
     pub seed: u64,
@@ -146,6 +154,8 @@ struct Runner {
     exe: PathBuf,
     dir: PathBuf,
     force: bool,
+    /// `--set` overrides of `env.*` keys, passed to every `eval`.
+    env_sets: Vec<String>,
     done: Vec<StepRecord>,
 }
 
@@ -159,11 +169,12 @@ fn quote(a: &str) -> String {
 }
 
 impl Runner {
-    fn new(dir: &Path, force: bool) -> anyhow::Result<Self> {
+    fn new(dir: &Path, force: bool, sets: &[String]) -> anyhow::Result<Self> {
         for sub in ["steps", "logs", "runs"] {
             std::fs::create_dir_all(dir.join(sub)).with_context(|| format!("cannot create {}", dir.join(sub).display()))?;
         }
-        Ok(Self { exe: std::env::current_exe().context("cannot find the liftrl executable")?, dir: dir.to_path_buf(), force, done: Vec::new() })
+        let env_sets = sets.iter().filter(|s| s.trim_start().starts_with("env.")).cloned().collect();
+        Ok(Self { exe: std::env::current_exe().context("cannot find the liftrl executable")?, dir: dir.to_path_buf(), force, env_sets, done: Vec::new() })
     }
 
     fn path(&self, rel: &str) -> PathBuf {
@@ -228,6 +239,9 @@ impl Runner {
         if mean {
             a.push("--mean-action".into());
         }
+        for s in &self.env_sets {
+            a.extend(["--set".into(), s.clone()]);
+        }
         let r = self.step(name, &a, &out)?;
         let e: Eval = serde_json::from_str(&r.stdout).with_context(|| format!("step {name}: cannot read its JSON report"))?;
         Ok((e, r))
@@ -278,21 +292,19 @@ impl Csv {
 pub fn run(args: Args) -> anyhow::Result<()> {
     ensure!(!args.chunks.is_empty() && args.chunks.iter().all(|&k| (1..=16).contains(&k)), "--chunks must list chunk lengths in 1..=16");
     ensure!((0.0..=1.0).contains(&args.threshold), "--threshold must be a success rate in 0..=1");
-    let mut r = Runner::new(&args.out, args.force)?;
+    let mut r = Runner::new(&args.out, args.force, &args.set)?;
     let started = Instant::now();
     let mut sections = Vec::new();
-    if matches!(args.which, Which::Table2 | Which::All) {
-        sections.push(("table2", table2(&mut r, &args)?));
-    }
-    if matches!(args.which, Which::Table1 | Which::All) {
-        sections.push(("table1", table1(&mut r, &args)?));
-    }
-    if matches!(args.which, Which::Chunks | Which::All) {
-        sections.push(("chunks", chunks(&mut r, &args)?));
-    }
-    for (name, md) in &sections {
-        let p = r.path(&format!("{name}.md"));
-        shared::fsutil::write_atomic(&p, md.as_bytes()).with_context(|| format!("cannot write {}", p.display()))?;
+    type Section = fn(&mut Runner, &Args) -> anyhow::Result<String>;
+    let plan: [(Which, &str, Section); 3] = [(Which::Table2, "table2", table2), (Which::Table1, "table1", table1), (Which::Chunks, "chunks", chunks)];
+    for (which, name, section) in plan {
+        if args.which == which || args.which == Which::All {
+            let md = section(&mut r, &args)?;
+            // Written as soon as the section is done: a long experiment shows its tables early.
+            let p = r.path(&format!("{name}.md"));
+            shared::fsutil::write_atomic(&p, md.as_bytes()).with_context(|| format!("cannot write {}", p.display()))?;
+            sections.push(md);
+        }
     }
     // results.md: every table written so far in this folder.
     let mut all = String::from("# liftrl experiment results\n\n");
@@ -304,7 +316,7 @@ pub fn run(args: Args) -> anyhow::Result<()> {
     }
     shared::fsutil::write_atomic(&r.path("results.md"), all.as_bytes())?;
     eprintln!("liftrl experiment: done in {:.0} s; results in {}", started.elapsed().as_secs_f64(), r.path("results.md").display());
-    for (_, md) in &sections {
+    for md in &sections {
         println!("{md}");
     }
     Ok(())
@@ -340,12 +352,13 @@ fn pretrained(r: &mut Runner, a: &Args, k: usize) -> anyhow::Result<(PathBuf, Pa
             "--eval-every".into(),
             (a.pretrain_steps / 6).max(1).to_string(),
             "--eval-envs".into(),
-            "64".into(),
+            a.curve_envs.to_string(),
             "--out".into(),
             ckpt.display().to_string(),
             "--json".into(),
             "--quiet".into(),
         ];
+        let args = [args, sets(a)].concat();
         r.step(&format!("pretrain_{tag}"), &args, &ckpt)?;
         out.push(ckpt);
     }
@@ -389,7 +402,8 @@ fn load(rec: &StepRecord) -> String {
 /// The "Commands" list of a table: every step it used, with wall-clock and load.
 fn commands(recs: &[StepRecord]) -> String {
     let mut s = String::from("Commands (wall-clock on this machine, 1-minute load average at start→end):\n\n");
-    for rec in recs {
+    let mut seen = std::collections::HashSet::new();
+    for rec in recs.iter().filter(|r| seen.insert(r.name.clone())) {
         let _ = writeln!(s, "- `{}` — {:.0} s, {}", rec.command, rec.wall_s, load(rec));
     }
     s
@@ -402,7 +416,11 @@ fn table2(r: &mut Runner, a: &Args) -> anyhow::Result<String> {
     let demos = r.path("demos.mcap");
     r.step(
         "pretrain_untrained",
-        &["pretrain".into(), "--algo".into(), "bc".into(), "--demos".into(), demos.display().to_string(), "--steps".into(), "0".into(), "--seed".into(), a.seed.to_string(), "--out".into(), untrained.display().to_string(), "--quiet".into()],
+        &[
+            vec!["pretrain".into(), "--algo".into(), "bc".into(), "--demos".into(), demos.display().to_string(), "--steps".into(), "0".into(), "--seed".into(), a.seed.to_string(), "--out".into(), untrained.display().to_string(), "--quiet".into()],
+            sets(a),
+        ]
+        .concat(),
         &untrained,
     )?;
     let (ee, ep) = (a.eval_envs, a.eval_episodes);
@@ -452,7 +470,7 @@ fn table2(r: &mut Runner, a: &Args) -> anyhow::Result<String> {
         series.push((format!("{name}, mean action"), csv.series("step", "eval/success_mean"), color, false));
         series.push((format!("{name}, sampled"), csv.series("step", "eval/success_sampled"), color, true));
     }
-    plot(&png, "Offline success during pretraining (64 envs × 1 episode per point)", "gradient step", "success rate", &series, None, Some((0.0, 1.0)))?;
+    plot(&png, &format!("Offline success during pretraining ({} envs × 1 episode per point)", a.curve_envs), "gradient step", "success rate", &series, None, Some((0.0, 1.0)))?;
     let _ = writeln!(md, "![offline curves](table2.png)\n");
     md.push_str(&commands(&r.done[first..]));
     Ok(md)
@@ -483,7 +501,13 @@ fn train_args(r: &Runner, a: &Args, name: &str, iterations: u64, extra: &[String
         "--quiet".into(),
     ];
     v.extend(extra.iter().cloned());
+    v.extend(sets(a));
     v
+}
+
+/// `--set K=V` for every experiment-wide override.
+fn sets(a: &Args) -> Vec<String> {
+    a.set.iter().flat_map(|s| ["--set".to_string(), s.clone()]).collect()
 }
 
 /// Runs a PPO training step; an unfinished run directory (interrupted) is removed first.
@@ -519,9 +543,12 @@ fn table1(r: &mut Runner, a: &Args) -> anyhow::Result<String> {
         let steps = csv.col("env_steps").last().copied().unwrap_or(0.0);
         let fin = r.path(&format!("runs/{name}/checkpoints/final.safetensors"));
         let (e, _) = r.eval(&format!("eval_{name}_final"), &["--checkpoint".into(), fin.display().to_string()], a.small_eval_envs, 2, false, 2000 + a.seed)?;
+        let peak = csv.series("iteration", "train/success_rate").into_iter().fold((f64::NAN, 0.0), |b, p| if p.1 > b.1 || b.0.is_nan() { (p.0, p.1) } else { b });
         rows.push(format!(
-            "| {label} | {} | {} | {} | {:.2} M | {:.0} min |",
+            "| {label} | {} | {} (iteration {:.0}) | {} | {} | {:.2} M | {:.0} min |",
             hit.map_or(format!("> {}", a.iterations), |i| format!("{i:.0}")),
+            pct(peak.1),
+            peak.0,
             pct(last),
             with_ci(&e),
             steps / 1e6,
@@ -550,7 +577,7 @@ fn table1(r: &mut Runner, a: &Args) -> anyhow::Result<String> {
         a.ramp,
         a.small_eval_envs
     );
-    md.push_str("| start | iterations to threshold | training success, last 20 iterations | final checkpoint eval (95 % CI) | env steps | wall-clock |\n|---|---|---|---|---|---|\n");
+    md.push_str("| start | iterations to threshold | peak training success | training success, last 20 iterations | final checkpoint eval (95 % CI) | env steps | wall-clock |\n|---|---|---|---|---|---|---|\n");
     for row in rows {
         md.push_str(&row);
         md.push('\n');
@@ -673,17 +700,21 @@ fn plot(
             .y_desc(y_label)
             .label_style((font, 13))
             .axis_desc_style((font, 14))
-            .light_line_style(RGBColor(235, 235, 235))
+            .light_line_style(RGBColor(245, 245, 245))
             .draw()?;
         for (label, points, color, dashed) in series {
-            let style = color.stroke_width(2);
-            let anno = if *dashed {
-                chart.draw_series(DashedLineSeries::new(points.iter().copied(), 6, 4, style))?
+            let (style, c) = (color.stroke_width(2), *color);
+            if *dashed {
+                chart
+                    .draw_series(DashedLineSeries::new(points.iter().copied(), 6, 4, style))?
+                    .label(label.as_str())
+                    .legend(move |(x, y)| plotters::element::DashedPathElement::new(vec![(x, y), (x + 20, y)], 5, 3, c.stroke_width(2)));
             } else {
-                chart.draw_series(LineSeries::new(points.iter().copied(), style))?
-            };
-            let c = *color;
-            anno.label(label.as_str()).legend(move |(x, y)| PathElement::new(vec![(x, y), (x + 20, y)], c.stroke_width(2)));
+                chart
+                    .draw_series(LineSeries::new(points.iter().copied(), style))?
+                    .label(label.as_str())
+                    .legend(move |(x, y)| PathElement::new(vec![(x, y), (x + 20, y)], c.stroke_width(2)));
+            }
         }
         if let Some(t) = hline {
             chart

@@ -299,9 +299,14 @@ pub fn run(args: Args) -> anyhow::Result<()> {
             demos.meta.horizon
         );
     }
-    if demos.meta.env != cfg.env {
+    // The reward scale may differ (ArCHer's saved critic is converted); anything else is worth
+    // a warning: the policy is evaluated and fine-tuned on this run's env.
+    let mut demo_env = demos.meta.env.clone();
+    demo_env.reward.scale = cfg.env.reward.scale;
+    if demo_env != cfg.env {
         eprintln!("liftrl: warning: the demonstrations were recorded with another env config than this run's");
     }
+    let value_units = cfg.env.reward.scale / demos.meta.env.reward.scale;
     let model = match &args.init {
         Some(p) => checkpoint::load_model(p, Some(&cfg.model)).with_context(|| format!("--init {}", p.display()))?,
         None => {
@@ -330,6 +335,7 @@ pub fn run(args: Args) -> anyhow::Result<()> {
                 max_weight: args.max_weight,
                 polyak: args.polyak,
                 reward_scale: args.reward_scale,
+                value_units,
                 ..ArcherConfig::default()
             };
             Offline::Archer(Box::new(Archer::new(model, c, args.batch, threads)?))
