@@ -298,94 +298,27 @@ pub fn run(opts: LearnerOptions, stop: &AtomicBool) -> Result<LearnerSummary, Le
     let wall0 = Instant::now();
     let worker_timeout = Duration::from_secs_f32(cfg.pipeline.worker_timeout_s);
     let step_layout = StepLayout::new(cfg.pipeline.envs_per_worker);
-    let mut stopping = false;
     let mut last_iter_end_s = 0.0f64;
     let mut ep = EpisodeTally::new();
 
-    while ppo.iteration() < cfg.run.iterations && !stopping {
+    while ppo.iteration() < cfg.run.iterations {
         let iteration = ppo.iteration();
         acc.iteration = iteration;
         // 1. collect one segment `iteration` per live worker.
         let t_collect = Instant::now();
-        let mut got: Vec<Option<Segment>> = (0..workers).map(|_| None).collect();
-        loop {
-            if stop.load(Ordering::Relaxed) || ports.pump(&mut streams, Duration::from_millis(100), &mut acc)? {
-                stopping = true;
-                break;
-            }
-            for (w, st) in streams.iter_mut().enumerate() {
-                while got[w].is_none() {
-                    match st.ready() {
-                        Some(idx) if idx < iteration => {
-                            if let Some(seg) = st.take() {
-                                acc.segment(&seg, Fate::Stale);
-                            }
-                        }
-                        Some(idx) if idx == iteration => got[w] = st.take(),
-                        _ => break,
-                    }
-                }
-            }
-            let have = got.iter().filter(|g| g.is_some()).count();
-            if have == workers {
-                break;
-            }
-            // Leave out workers that went silent, once the others delivered.
-            let silent = streams.iter().enumerate().filter(|(w, st)| got[*w].is_none() && st.last_seen.elapsed() > worker_timeout).count();
-            if have > 0 && have + silent == workers {
-                eprintln!("learner: iteration {iteration}: {silent} worker(s) silent for {} s, training without them", worker_timeout.as_secs());
-                break;
-            }
-        }
-        if stopping {
-            break;
-        }
+        let Some(got) = collect(&ports, &mut streams, &mut acc, iteration, worker_timeout, stop)? else {
+            break; // asked to stop
+        };
         let collect_s = t_collect.elapsed().as_secs_f64();
 
         // 2. the lag bound.
-        let mut segments: Vec<Segment> = Vec::with_capacity(workers);
-        let (mut lag_min, mut lag_max, mut lag_sum, mut lag_n) = (u64::MAX, 0u64, 0u64, 0u64);
-        for seg in got.into_iter().flatten() {
-            let (vmin, _) = seg.versions();
-            let worst = iteration.saturating_sub(vmin);
-            if worst > lag_bound {
-                acc.segment(&seg, Fate::TooOld);
-                continue;
-            }
-            acc.segment(&seg, Fate::Trained);
-            for a in &seg.actions {
-                let lag = iteration.saturating_sub(a.user_header().version);
-                lag_min = lag_min.min(lag);
-                lag_max = lag_max.max(lag);
-                lag_sum += lag;
-                lag_n += 1;
-            }
-            segments.push(seg);
-        }
+        let (segments, lag) = bound_lag(got, iteration, lag_bound, &mut acc);
         if segments.is_empty() {
             // Everything was too old (e.g. all workers restarted): collect again.
             continue;
         }
-
-        // Episode statistics, env steps and stage times of this data.
         ep.next_iteration();
-        let mut stages = StageSums::default();
-        for seg in &segments {
-            for s in &seg.steps[1..] {
-                ep.add(&step_layout.view(s.payload()));
-                let h = s.user_header();
-                stages.sim_s += h.sim_ns as f64 * 1e-9;
-                stages.wait_s += h.wait_ns as f64 * 1e-9;
-                stages.transport_s += h.actions_received_at_ns.saturating_sub(h.actions_sent_at_ns) as f64 * 1e-9;
-                stages.payload_copied_bytes += h.payload_copied_bytes;
-            }
-            for a in &seg.actions {
-                let h = a.user_header();
-                stages.infer_s += h.infer_ns as f64 * 1e-9;
-                stages.transport_s += h.received_at_ns.saturating_sub(h.step_sent_at_ns) as f64 * 1e-9;
-                stages.payload_copied_bytes += h.payload_copied_bytes;
-            }
-        }
+        let stages = tally(&segments, &step_layout, &mut ep);
         env_steps_total += ep.env_steps;
 
         // 3. update, receiving between minibatches.
@@ -423,8 +356,6 @@ pub fn run(opts: LearnerOptions, stop: &AtomicBool) -> Result<LearnerSummary, Le
         let iter_s = (wall_s - last_iter_end_s).max(1e-9);
         last_iter_end_s = wall_s;
         let env_steps_iter = ep.env_steps;
-        let lag_mean = if lag_n > 0 { lag_sum as f64 / lag_n as f64 } else { 0.0 };
-        let lag_min = if lag_n > 0 { lag_min } else { 0 };
         let row = Row {
             iteration: version,
             env_steps: env_steps_total,
@@ -438,9 +369,9 @@ pub fn run(opts: LearnerOptions, stop: &AtomicBool) -> Result<LearnerSummary, Le
             step_reward: ep.step_reward(),
             success_rate: ep.success_rate(),
             lift_rate: ep.lift_rate(),
-            lag_min: lag_min as f64,
-            lag_mean,
-            lag_max: lag_max as f64,
+            lag_min: lag.min,
+            lag_mean: lag.mean,
+            lag_max: lag.max,
             lost_segments: acc.lost_segments,
             dropped_segments: acc.dropped_segments,
             segments: summary.segments,
@@ -468,9 +399,9 @@ pub fn run(opts: LearnerOptions, stop: &AtomicBool) -> Result<LearnerSummary, Le
             mean_return: row.mean_return as f32,
             success_rate: row.success_rate as f32,
             lift_rate: row.lift_rate as f32,
-            lag_min: lag_min as f32,
-            lag_mean: lag_mean as f32,
-            lag_max: lag_max as f32,
+            lag_min: lag.min as f32,
+            lag_mean: lag.mean as f32,
+            lag_max: lag.max as f32,
             lost_segments: acc.lost_segments,
             dropped_segments: acc.dropped_segments,
             policy_version: version,
@@ -487,6 +418,99 @@ pub fn run(opts: LearnerOptions, stop: &AtomicBool) -> Result<LearnerSummary, Le
         eprintln!("learner: final checkpoint {} (iteration {})", path.display(), ppo.iteration());
     }
     Ok(summary)
+}
+
+/// Stage 1: receives until every live worker delivered segment `iteration` (older segments
+/// are dropped as stale; a worker silent for `timeout` is left out once the others delivered).
+/// `None` when asked to stop.
+fn collect(
+    ports: &Ports,
+    streams: &mut [WorkerStream],
+    acc: &mut Accounting,
+    iteration: u64,
+    timeout: Duration,
+    stop: &AtomicBool,
+) -> Result<Option<Vec<Segment>>, IpcError> {
+    let workers = streams.len();
+    let mut got: Vec<Option<Segment>> = (0..workers).map(|_| None).collect();
+    loop {
+        if stop.load(Ordering::Relaxed) || ports.pump(streams, Duration::from_millis(100), acc)? {
+            return Ok(None);
+        }
+        for (w, st) in streams.iter_mut().enumerate() {
+            while got[w].is_none() {
+                match st.ready() {
+                    Some(idx) if idx < iteration => {
+                        if let Some(seg) = st.take() {
+                            acc.segment(&seg, Fate::Stale);
+                        }
+                    }
+                    Some(idx) if idx == iteration => got[w] = st.take(),
+                    _ => break,
+                }
+            }
+        }
+        let have = got.iter().filter(|g| g.is_some()).count();
+        let silent = streams.iter().enumerate().filter(|(w, st)| got[*w].is_none() && st.last_seen.elapsed() > timeout).count();
+        if have == workers || (have > 0 && have + silent == workers) {
+            if silent > 0 && have < workers {
+                eprintln!("learner: iteration {iteration}: {silent} worker(s) silent for {} s, training without them", timeout.as_secs());
+            }
+            return Ok(Some(got.into_iter().flatten().collect()));
+        }
+    }
+}
+
+/// Policy lag over the chunks trained on: learner version − producing version.
+struct Lag {
+    min: f64,
+    mean: f64,
+    max: f64,
+}
+
+/// Stage 2: drops (and logs) the segments whose oldest chunk is older than the bound; logs the
+/// rest as trained and measures their lag.
+fn bound_lag(got: Vec<Segment>, iteration: u64, bound: u64, acc: &mut Accounting) -> (Vec<Segment>, Lag) {
+    let mut kept = Vec::with_capacity(got.len());
+    let (mut min, mut max, mut sum, mut n) = (u64::MAX, 0u64, 0u64, 0u64);
+    for seg in got {
+        if iteration.saturating_sub(seg.versions().0) > bound {
+            acc.segment(&seg, Fate::TooOld);
+            continue;
+        }
+        acc.segment(&seg, Fate::Trained);
+        for a in &seg.actions {
+            let lag = iteration.saturating_sub(a.user_header().version);
+            (min, max, sum, n) = (min.min(lag), max.max(lag), sum + lag, n + 1);
+        }
+        kept.push(seg);
+    }
+    let lag = if n > 0 { Lag { min: min as f64, mean: sum as f64 / n as f64, max: max as f64 } } else { Lag { min: 0.0, mean: 0.0, max: 0.0 } };
+    (kept, lag)
+}
+
+/// The episodes that ended in the data (into `ep`) and the time every stage took producing it,
+/// from the sample headers.
+fn tally(segments: &[Segment], layout: &StepLayout, ep: &mut EpisodeTally) -> StageSums {
+    let mut stages = StageSums::default();
+    let s = |ns: u64| ns as f64 * 1e-9;
+    for seg in segments {
+        for step in &seg.steps[1..] {
+            ep.add(&layout.view(step.payload()));
+            let h = step.user_header();
+            stages.sim_s += s(h.sim_ns);
+            stages.wait_s += s(h.wait_ns);
+            stages.transport_s += s(h.actions_received_at_ns.saturating_sub(h.actions_sent_at_ns));
+            stages.payload_copied_bytes += h.payload_copied_bytes;
+        }
+        for a in &seg.actions {
+            let h = a.user_header();
+            stages.infer_s += s(h.infer_ns);
+            stages.transport_s += s(h.received_at_ns.saturating_sub(h.step_sent_at_ns));
+            stages.payload_copied_bytes += h.payload_copied_bytes;
+        }
+    }
+    stages
 }
 
 /// Episode statistics over the last [`EPISODE_WINDOW`] finished episodes (rsl_rl's rolling
