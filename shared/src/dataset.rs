@@ -89,7 +89,6 @@
 //! # Ok::<(), Box<dyn std::error::Error>>(())
 //! ```
 
-use std::borrow::Cow;
 use std::collections::BTreeMap;
 use std::fs::File;
 use std::io::BufWriter;
@@ -708,7 +707,7 @@ impl Cursor<'_> {
 }
 
 impl Decoder {
-    fn step(&mut self, d: &mut Demos, data: &Cow<'_, [u8]>) -> Result<(), DatasetErrorKind> {
+    fn step(&mut self, d: &mut Demos, data: &[u8]) -> Result<(), DatasetErrorKind> {
         let index = self.steps_seen;
         let bad = |reason: String| DatasetErrorKind::Message { topic: STEP_TOPIC, index, reason };
         if data.len() != STEP_MESSAGE_LEN || data[..4] != CDR_LE {
@@ -750,7 +749,7 @@ impl Decoder {
         Ok(())
     }
 
-    fn end(&mut self, d: &mut Demos, data: &Cow<'_, [u8]>) -> Result<(), DatasetErrorKind> {
+    fn end(&mut self, d: &mut Demos, data: &[u8]) -> Result<(), DatasetErrorKind> {
         let index = self.ends_seen;
         let bad = |reason: String| DatasetErrorKind::Message { topic: END_TOPIC, index, reason };
         if data.len() != END_MESSAGE_LEN || data[..4] != CDR_LE {

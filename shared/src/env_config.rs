@@ -509,12 +509,10 @@ mod tests {
         assert_eq!(err.field, "scene.goal_z");
         assert!(err.to_string().contains("[0.5, 0.25]"), "{err}");
 
-        let mut c = EnvConfig::default();
-        c.physics_dt = f32::NAN;
+        let c = EnvConfig { physics_dt: f32::NAN, ..EnvConfig::default() };
         assert_eq!(c.validate().unwrap_err().field, "physics_dt");
 
-        let mut c = EnvConfig::default();
-        c.decimation = 0;
+        let c = EnvConfig { decimation: 0, ..EnvConfig::default() };
         assert_eq!(c.validate().unwrap_err().field, "decimation");
     }
 }

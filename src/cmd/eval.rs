@@ -192,17 +192,17 @@ pub fn evaluate(policy: &EvalPolicy<'_>, opts: &EvalOptions, mut progress: impl 
         batch.step_chunk(&actions, k, 1.0);
         let b = batch.buffers();
         env_steps += b.steps.iter().map(|&s| u64::from(s)).sum::<u64>();
-        for i in 0..n {
+        for (i, counted) in counted.iter_mut().enumerate() {
             if !b.done(i) {
                 continue;
             }
             if let Some(e) = expert.as_mut() {
                 e.episode_ended(i);
             }
-            if counted[i] >= opts.episodes_per_env {
+            if *counted >= opts.episodes_per_env {
                 continue;
             }
-            counted[i] += 1;
+            *counted += 1;
             episodes += 1;
             successes += u64::from(b.ep_success[i]);
             lifted += u64::from(b.ep_lifted[i]);

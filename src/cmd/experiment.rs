@@ -657,6 +657,9 @@ fn font() -> anyhow::Result<FontFamily<'static>> {
     Ok(FontFamily::Name(FONT))
 }
 
+/// One curve of a chart: label, points, colour, dashed.
+type Series = (String, Vec<(f64, f64)>, RGBColor, bool);
+
 /// A line chart as PNG, written atomically: `(label, points, colour, dashed)` per series, an
 /// optional horizontal reference line, an optional fixed y range.
 fn plot(
@@ -664,7 +667,7 @@ fn plot(
     title: &str,
     x_label: &str,
     y_label: &str,
-    series: &[(String, Vec<(f64, f64)>, RGBColor, bool)],
+    series: &[Series],
     hline: Option<f64>,
     y_range: Option<(f64, f64)>,
 ) -> anyhow::Result<()> {

@@ -377,13 +377,13 @@ pub fn run(args: Args) -> anyhow::Result<()> {
             samples.gather(&demos, &idx, &mut batch);
             algo.update(&batch, &mut acc)?;
             step += 1;
-            let eval_now = args.eval_envs > 0 && ((args.eval_every > 0 && step % args.eval_every == 0) || step == args.steps);
+            let eval_now = args.eval_envs > 0 && ((args.eval_every > 0 && step.is_multiple_of(args.eval_every)) || step == args.steps);
             if eval_now {
                 let m = algo.model();
                 eval_s = Some(evaluate(&EvalPolicy::Model { model: m, mean: false }, &eval_opts, |_, _| {})?);
                 eval_m = Some(evaluate(&EvalPolicy::Model { model: m, mean: true }, &eval_opts, |_, _| {})?);
             }
-            if step % args.log_every == 0 || step == args.steps || eval_now {
+            if step.is_multiple_of(args.log_every) || step == args.steps || eval_now {
                 last = acc.means();
                 let ev = |r: &Option<EvalReport>, f: fn(&EvalReport) -> f64| if eval_now { r.as_ref().map_or(f64::NAN, f) } else { f64::NAN };
                 let evals = [
