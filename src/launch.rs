@@ -136,18 +136,11 @@ impl Supervisor {
             .open(&log_path)
             .with_context(|| format!("cannot open log file {}", log_path.display()))?;
         let mut cmd = Command::new(&self.exe);
-        cmd.arg(slot.role.subcommand())
-            .arg("--run-dir")
-            .arg(self.run.root())
-            .arg("--incarnation")
-            .arg(slot.incarnation.to_string());
+        cmd.arg(slot.role.subcommand()).arg("--run-dir").arg(self.run.root()).arg("--incarnation").arg(slot.incarnation.to_string());
         if let Role::Worker(w) = slot.role {
             cmd.arg("--worker").arg(w.to_string());
         }
-        cmd.args(&slot.extra)
-            .stdin(Stdio::null())
-            .stdout(log.try_clone()?)
-            .stderr(log);
+        cmd.args(&slot.extra).stdin(Stdio::null()).stdout(log.try_clone()?).stderr(log);
         // SAFETY: prctl is async-signal-safe; nothing else runs between fork and exec.
         unsafe {
             cmd.pre_exec(|| {
@@ -373,7 +366,12 @@ fn wait_ready(inbox: &shared::ipc::Inbox, sup: &mut Supervisor, id: usize, role:
             }
         }
         if t0.elapsed() > START_TIMEOUT {
-            bail!("the {} process did not become ready within {} s:\n{}", role.name(), START_TIMEOUT.as_secs(), log_tail(&run.log(&role.name())));
+            bail!(
+                "the {} process did not become ready within {} s:\n{}",
+                role.name(),
+                START_TIMEOUT.as_secs(),
+                log_tail(&run.log(&role.name()))
+            );
         }
     }
 }

@@ -55,7 +55,20 @@ fn during_the_freeze_the_actor_is_bit_identical_while_the_value_head_learns() {
     let rows = train(
         dir.path(),
         "frozen",
-        &["--init", init.to_str().unwrap(), "--freeze-actor-iters", "4", "--iterations", "4", "--workers", "1", "--envs", "8", "--set", "ppo.steps_per_env=8"],
+        &[
+            "--init",
+            init.to_str().unwrap(),
+            "--freeze-actor-iters",
+            "4",
+            "--iterations",
+            "4",
+            "--workers",
+            "1",
+            "--envs",
+            "8",
+            "--set",
+            "ppo.steps_per_env=8",
+        ],
     );
     assert_eq!(rows.len(), 4);
     let lr: Vec<f64> = column(&rows, "lr/actor");

@@ -123,7 +123,8 @@ fn truncated_corrupt_or_foreign_demonstrations_are_refused_naming_the_file() {
     let good = dir.path().join("good.mcap");
     ok(&["demos", "--episodes", "8", "--envs", "2", "--out", s(&good), "--quiet"]);
     let bytes = std::fs::read(&good).unwrap();
-    let pretrain = |p: &Path| fails(&["pretrain", "--algo", "bc", "--demos", s(p), "--steps", "1", "--out", s(&dir.path().join("x.safetensors"))]);
+    let pretrain =
+        |p: &Path| fails(&["pretrain", "--algo", "bc", "--demos", s(p), "--steps", "1", "--out", s(&dir.path().join("x.safetensors"))]);
 
     let cut = dir.path().join("cut.mcap");
     std::fs::write(&cut, &bytes[..bytes.len() * 2 / 3]).unwrap();
@@ -173,7 +174,19 @@ fn bad_input_gives_clear_errors_and_a_nonzero_exit() {
     // A k = 4 checkpoint cannot start a k = 8 pretraining, nor be read as demonstrations.
     let ck = dir.path().join("k4.safetensors");
     ok(&["pretrain", "--algo", "bc", "--demos", s(&demos), "--steps", "0", "--out", s(&ck), "--quiet"]);
-    let e = fails(&["pretrain", "--algo", "archer", "--demos", s(&demos), "--init", s(&ck), "--set", "model.chunk_len=8", "--out", &out("b.safetensors")]);
+    let e = fails(&[
+        "pretrain",
+        "--algo",
+        "archer",
+        "--demos",
+        s(&demos),
+        "--init",
+        s(&ck),
+        "--set",
+        "model.chunk_len=8",
+        "--out",
+        &out("b.safetensors"),
+    ]);
     assert!(e.contains("k4.safetensors") && e.contains("chunk_len"), "{e}");
     let e = fails(&["pretrain", "--algo", "bc", "--demos", s(&ck), "--out", &out("b.safetensors")]);
     assert!(e.contains("k4.safetensors") && e.contains("MCAP"), "{e}");
@@ -188,7 +201,19 @@ fn bad_input_gives_clear_errors_and_a_nonzero_exit() {
     assert!(e.contains("missing.safetensors"), "{e}");
 
     // Out-of-range hyper-parameters name the flag's field.
-    let e = fails(&["pretrain", "--algo", "archer", "--demos", s(&demos), "--expectile", "1.5", "--steps", "1", "--out", &out("c.safetensors")]);
+    let e = fails(&[
+        "pretrain",
+        "--algo",
+        "archer",
+        "--demos",
+        s(&demos),
+        "--expectile",
+        "1.5",
+        "--steps",
+        "1",
+        "--out",
+        &out("c.safetensors"),
+    ]);
     assert!(e.contains("expectile") && e.contains("1.5"), "{e}");
     // Demonstrations shorter than a chunk.
     let short = dir.path().join("short.mcap");
@@ -207,7 +232,9 @@ fn bc_on_expert_demos_clearly_beats_the_untrained_policy() {
     let (bc, untrained) = (dir.path().join("bc.safetensors"), dir.path().join("untrained.safetensors"));
     ok(&["pretrain", "--algo", "bc", "--demos", s(&demos), "--steps", "400", "--batch", "128", "--lr", "1e-3", "--out", s(&bc), "--quiet"]);
     ok(&["pretrain", "--algo", "bc", "--demos", s(&demos), "--steps", "0", "--out", s(&untrained), "--quiet"]);
-    let eval = |ck: &Path| json(&ok(&["eval", "--checkpoint", s(ck), "--envs", "24", "--episodes-per-env", "1", "--mean-action", "--json", "--quiet"]));
+    let eval = |ck: &Path| {
+        json(&ok(&["eval", "--checkpoint", s(ck), "--envs", "24", "--episodes-per-env", "1", "--mean-action", "--json", "--quiet"]))
+    };
     let (b, r) = (eval(&bc), eval(&untrained));
     for key in ["success_rate", "episodes", "threshold_m", "mean_return", "lift_rate", "ci95"] {
         assert!(b.get(key).is_some(), "eval --json lacks `{key}`: {b}");
@@ -226,7 +253,23 @@ fn an_archer_checkpoint_starts_ppo_and_evaluates() {
     let demos = dir.path().join("d.mcap");
     ok(&["demos", "--episodes", "40", "--envs", "4", "--out", s(&demos), "--quiet"]);
     let ck = dir.path().join("archer.safetensors");
-    let out = ok(&["pretrain", "--algo", "archer", "--demos", s(&demos), "--steps", "20", "--batch", "32", "--eval-envs", "2", "--out", s(&ck), "--json", "--quiet"]);
+    let out = ok(&[
+        "pretrain",
+        "--algo",
+        "archer",
+        "--demos",
+        s(&demos),
+        "--steps",
+        "20",
+        "--batch",
+        "32",
+        "--eval-envs",
+        "2",
+        "--out",
+        s(&ck),
+        "--json",
+        "--quiet",
+    ]);
     let v = json(&out);
     assert_eq!(v["steps"], 20);
     assert!(v["last"]["loss/q"].as_f64().unwrap().is_finite(), "{v}");

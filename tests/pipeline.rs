@@ -95,10 +95,7 @@ fn ctrl_c_writes_a_final_checkpoint_and_resume_continues_from_it() {
     assert!(done >= 3);
 
     let target = (done + 2).to_string();
-    let out = run(
-        &["train", "--resume", run_dir.to_str().unwrap(), "--iterations", &target, "--quiet"],
-        LONG,
-    );
+    let out = run(&["train", "--resume", run_dir.to_str().unwrap(), "--iterations", &target, "--quiet"], LONG);
     assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
     let metrics = read_csv(&run_dir.join("metrics.csv"));
     let its: Vec<u64> = column(&metrics, "iteration");
@@ -127,7 +124,10 @@ fn a_killed_simworker_is_restarted_and_its_lost_segment_is_counted() {
     let lost = rows.iter().filter(|r| r["fate"] == "lost").count();
     let lost_metric: u64 = *column::<u64>(&metrics, "data/lost_segments").last().unwrap();
     assert!(lost >= 1 && lost as u64 == lost_metric, "lost segments logged {lost}, counted {lost_metric}");
-    assert!(rows.iter().any(|r| r["worker"] == "0" && r["incarnation"] == "1" && r["fate"] == "trained"), "the new worker's data is trained on");
+    assert!(
+        rows.iter().any(|r| r["worker"] == "0" && r["incarnation"] == "1" && r["fate"] == "trained"),
+        "the new worker's data is trained on"
+    );
     assert_segments_once_in_order(&run_dir);
 }
 

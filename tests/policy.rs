@@ -49,11 +49,9 @@ fn infer_only_and_progress_on_stderr() {
 /// Bad arguments fail with a message that names them.
 #[test]
 fn bad_arguments_are_refused() {
-    for (args, needle) in [
-        (vec!["--threads", "0"], "--threads"),
-        (vec!["--chunk-len", "0"], "chunk_len"),
-        (vec!["--preset", "huge"], "huge"),
-    ] {
+    for (args, needle) in
+        [(vec!["--threads", "0"], "--threads"), (vec!["--chunk-len", "0"], "chunk_len"), (vec!["--preset", "huge"], "huge")]
+    {
         let mut a = vec!["bench", "policy", "--seconds", "0.05", "--repeat", "1"];
         a.extend_from_slice(&args);
         let out = run(&a, DEADLINE);

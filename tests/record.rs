@@ -49,10 +49,7 @@ fn fails(dir: &Path, args: &[&str]) -> String {
 
 /// File names in `dir`, sorted.
 fn listing(dir: &Path) -> Vec<String> {
-    let mut names: Vec<String> = std::fs::read_dir(dir)
-        .unwrap()
-        .map(|e| e.unwrap().file_name().to_string_lossy().into_owned())
-        .collect();
+    let mut names: Vec<String> = std::fs::read_dir(dir).unwrap().map(|e| e.unwrap().file_name().to_string_lossy().into_owned()).collect();
     names.sort();
     names
 }
@@ -84,9 +81,9 @@ fn read_mcap(path: &Path) -> Recording {
     for m in mcap::MessageStream::new(&bytes).unwrap() {
         let m = m.unwrap();
         let schema = m.channel.schema.as_ref().expect("every channel has a schema");
-        channels.entry(m.channel.topic.clone()).or_insert_with(|| {
-            (schema.name.clone(), schema.encoding.clone(), schema.data.to_vec(), m.channel.message_encoding.clone())
-        });
+        channels
+            .entry(m.channel.topic.clone())
+            .or_insert_with(|| (schema.name.clone(), schema.encoding.clone(), schema.data.to_vec(), m.channel.message_encoding.clone()));
         messages.push(Msg { topic: m.channel.topic.clone(), log_time: m.log_time, json: serde_json::from_slice(&m.data).unwrap() });
     }
     let summary = mcap::Summary::read(&bytes).unwrap().expect("the file has a summary");

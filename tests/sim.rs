@@ -44,10 +44,7 @@ fn liftrl(dir: &Path, args: &[&str], timeout: Duration) -> Output {
         if start.elapsed() > timeout {
             let _ = child.kill();
             let out = child.wait_with_output().expect("collect output");
-            panic!(
-                "liftrl {args:?} still running after {timeout:?}\nstderr:\n{}",
-                String::from_utf8_lossy(&out.stderr)
-            );
+            panic!("liftrl {args:?} still running after {timeout:?}\nstderr:\n{}", String::from_utf8_lossy(&out.stderr));
         }
         std::thread::sleep(Duration::from_millis(20));
     }

@@ -78,12 +78,7 @@ impl Watcher {
 
     /// Runs `liftrl args…` while receiving; returns its status, stdout and stderr.
     fn collect_during(&mut self, args: &[&str], out: &mut Vec<Batch>) -> (bool, String, String) {
-        let child = liftrl()
-            .args(args)
-            .stdout(std::process::Stdio::piped())
-            .stderr(std::process::Stdio::piped())
-            .spawn()
-            .unwrap();
+        let child = liftrl().args(args).stdout(std::process::Stdio::piped()).stderr(std::process::Stdio::piped()).spawn().unwrap();
         let handle = std::thread::spawn(move || child.wait_with_output().unwrap());
         let t0 = Instant::now();
         self.collect_while(out, || !handle.is_finished() && t0.elapsed() < LONG);
@@ -145,7 +140,20 @@ fn swaps_take_effect_from_the_next_batch_and_misfits_are_refused_while_the_run_g
     let mut serve = Proc::start(
         dir.path(),
         "serve",
-        &["serve", "--checkpoint", a_path.to_str().unwrap(), "--workers", "1", "--envs", "4", "--mean-action", "--runs-dir", runs.to_str().unwrap(), "--name", "s"],
+        &[
+            "serve",
+            "--checkpoint",
+            a_path.to_str().unwrap(),
+            "--workers",
+            "1",
+            "--envs",
+            "4",
+            "--mean-action",
+            "--runs-dir",
+            runs.to_str().unwrap(),
+            "--name",
+            "s",
+        ],
     );
     let run_dir = runs.join("s");
     wait_for(LONG, || processes(&run_dir).contains_key("worker-0").then_some(())).expect("serve starts");
@@ -207,4 +215,3 @@ fn swaps_take_effect_from_the_next_batch_and_misfits_are_refused_while_the_run_g
     signal(serve.pid(), SIGINT);
     assert!(serve.wait(Duration::from_secs(60)).expect("serve stops").success(), "{}", serve.log());
 }
-

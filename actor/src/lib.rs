@@ -39,8 +39,7 @@ use iceoryx2::sample::Sample;
 use rand::SeedableRng;
 use shared::config::RunConfig;
 use shared::ipc::payload::{
-    now_ns, weights_source, ActionHeader, ActionLayout, ActorStatus, IterationMetrics, StepHeader, StepLayout, Text256,
-    WeightsHeader,
+    now_ns, weights_source, ActionHeader, ActionLayout, ActorStatus, IterationMetrics, StepHeader, StepLayout, Text256, WeightsHeader,
 };
 use shared::ipc::{event, stream_publisher, stream_subscriber, Backpressure, Doorbell, Ipc, IpcError, RunServices};
 use shared::nn::{ActMode, ActorCritic, InferWorkspace};
@@ -108,7 +107,12 @@ pub fn run(opts: ActorOptions, stop: &AtomicBool) -> Result<ActorSummary, ActorE
     let svc = RunServices::new(opts.run.run_id(), cfg.transport_limits(), "actor")?;
     let inbox = svc.inbox("actor")?;
     let weights_sub = stream_subscriber(&svc.weights()?, 2)?;
-    let status_pub = svc.actor_status()?.publisher_builder().initial_max_slice_len(1).create().map_err(|e| IpcError::new("create publisher", "actor_status", e))?;
+    let status_pub = svc
+        .actor_status()?
+        .publisher_builder()
+        .initial_max_slice_len(1)
+        .create()
+        .map_err(|e| IpcError::new("create publisher", "actor_status", e))?;
     let steps_sub = stream_subscriber(&svc.steps()?, 2)?;
     let bp = Backpressure { stop: std::sync::Arc::new(AtomicBool::new(false)), ..Default::default() };
     let mut action_pubs: Vec<Publisher<Ipc, [f32], ActionHeader>> = Vec::with_capacity(workers);
@@ -120,7 +124,13 @@ pub fn run(opts: ActorOptions, stop: &AtomicBool) -> Result<ActorSummary, ActorE
     let learner_bell = if opts.no_learner { None } else { Some(svc.doorbell("learner")?) };
     let launcher_bell = svc.doorbell("launcher")?;
     let metrics_pub = if opts.no_learner {
-        Some(svc.metrics()?.publisher_builder().initial_max_slice_len(1).create().map_err(|e| IpcError::new("create publisher", "metrics", e))?)
+        Some(
+            svc.metrics()?
+                .publisher_builder()
+                .initial_max_slice_len(1)
+                .create()
+                .map_err(|e| IpcError::new("create publisher", "metrics", e))?,
+        )
     } else {
         None
     };
@@ -202,7 +212,10 @@ pub fn run(opts: ActorOptions, stop: &AtomicBool) -> Result<ActorSummary, ActorE
             let h = *step.user_header();
             let w = h.worker as usize;
             if w >= workers || h.envs as usize != envs {
-                eprintln!("actor: ignoring a step batch from worker {} with {} envs (expected < {workers} workers, {envs} envs)", h.worker, h.envs);
+                eprintln!(
+                    "actor: ignoring a step batch from worker {} with {} envs (expected < {workers} workers, {envs} envs)",
+                    h.worker, h.envs
+                );
                 continue;
             }
             let received_at_ns = now_ns();

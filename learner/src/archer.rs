@@ -38,8 +38,7 @@ use shared::dataset::ChunkBatch;
 use shared::nn::checkpoint::{self, CheckpointError, TrainState};
 use shared::nn::loss::{awr_loss, expectile_loss, gaussian_log_prob, gaussian_log_prob_backward, value_loss};
 use shared::nn::{
-    polyak_update, ActorCritic, AdamW, AdamWConfig, HeadGradBuf, InferWorkspace, NnError, OptimError, ParamGroup,
-    TrainWorkspace,
+    polyak_update, ActorCritic, AdamW, AdamWConfig, HeadGradBuf, InferWorkspace, NnError, OptimError, ParamGroup, TrainWorkspace,
 };
 
 use crate::bc::COUNTER_STEPS;
@@ -107,9 +106,7 @@ impl Default for ArcherConfig {
 impl ArcherConfig {
     /// Checks the ranges; the message names the field.
     pub fn validate(&self) -> Result<(), ArcherError> {
-        let bad = |field: &'static str, value: f32, expected: &'static str| {
-            Err(ArcherError::Config { field, value, expected })
-        };
+        let bad = |field: &'static str, value: f32, expected: &'static str| Err(ArcherError::Config { field, value, expected });
         for (field, v) in [("actor_lr", self.actor_lr), ("critic_lr", self.critic_lr), ("max_weight", self.max_weight)] {
             if !(v.is_finite() && v >= 0.0) {
                 return bad(field, v, "a finite number >= 0");

@@ -54,7 +54,9 @@ pub enum PpoError {
         source: OptimError,
     },
     /// Non-finite values in the rollout.
-    #[error("ppo update at iteration {iteration}: non-finite {field} from worker {worker} (segment {segment}, chunk step {step}, env {env})")]
+    #[error(
+        "ppo update at iteration {iteration}: non-finite {field} from worker {worker} (segment {segment}, chunk step {step}, env {env})"
+    )]
     NonFinite {
         /// Iteration.
         iteration: u64,
@@ -339,7 +341,14 @@ impl Ppo {
                     self.values[i] = act.value[e];
                     for (field, v) in [("reward", next.reward[e]), ("value", act.value[e]), ("log-prob", act.logp[e])] {
                         if !v.is_finite() {
-                            return Err(PpoError::NonFinite { iteration: self.iteration, field, worker: seg.worker, segment: seg.index, step: t, env: e });
+                            return Err(PpoError::NonFinite {
+                                iteration: self.iteration,
+                                field,
+                                worker: seg.worker,
+                                segment: seg.index,
+                                step: t,
+                                env: e,
+                            });
                         }
                     }
                 }
@@ -427,9 +436,7 @@ impl Ppo {
                 self.grads.fill(0.0);
                 self.model.backward(&mut self.ws, &d, &mut self.grads)?;
                 let iteration = self.iteration;
-                self.opt
-                    .step(self.model.params_mut(), &mut self.grads)
-                    .map_err(|source| PpoError::Optim { iteration, source })?;
+                self.opt.step(self.model.params_mut(), &mut self.grads).map_err(|source| PpoError::Optim { iteration, source })?;
                 if actor_trains {
                     self.adapt(ppo.approx_kl);
                     self.set_rates();

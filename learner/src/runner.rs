@@ -176,11 +176,7 @@ impl Ports {
     }
 
     fn publish_weights(&self, flat: &[f32], version: u64, fingerprint: u64) -> Result<(), IpcError> {
-        let mut s = self
-            .weights
-            .loan_slice_uninit(flat.len())
-            .map_err(|e| IpcError::new("loan", "weights", e))?
-            .write_from_slice(flat);
+        let mut s = self.weights.loan_slice_uninit(flat.len()).map_err(|e| IpcError::new("loan", "weights", e))?.write_from_slice(flat);
         *s.user_header_mut() = WeightsHeader {
             version,
             fingerprint,
@@ -291,7 +287,8 @@ pub fn run(opts: LearnerOptions, stop: &AtomicBool) -> Result<LearnerSummary, Le
     eprintln!("learner: ready at iteration {} ({:?}, {} workers, segments of {t_len} chunk steps)", ppo.iteration(), opts.mode, workers);
 
     let mut streams: Vec<WorkerStream> = (0..workers).map(|w| WorkerStream::new(w, t_len)).collect();
-    let segment_log = SegmentLog::open(&opts.run.segments()).map_err(|source| LearnerError::Metrics { path: opts.run.segments(), source })?;
+    let segment_log =
+        SegmentLog::open(&opts.run.segments()).map_err(|source| LearnerError::Metrics { path: opts.run.segments(), source })?;
     let mut acc = Accounting { lost_segments: 0, dropped_segments: 0, log: segment_log, iteration: 0, log_error: None };
     let mut summary = LearnerSummary::default();
     let mut env_steps_total = ppo.env_steps();
@@ -485,7 +482,8 @@ fn bound_lag(got: Vec<Segment>, iteration: u64, bound: u64, acc: &mut Accounting
         }
         kept.push(seg);
     }
-    let lag = if n > 0 { Lag { min: min as f64, mean: sum as f64 / n as f64, max: max as f64 } } else { Lag { min: 0.0, mean: 0.0, max: 0.0 } };
+    let lag =
+        if n > 0 { Lag { min: min as f64, mean: sum as f64 / n as f64, max: max as f64 } } else { Lag { min: 0.0, mean: 0.0, max: 0.0 } };
     (kept, lag)
 }
 

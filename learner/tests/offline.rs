@@ -23,7 +23,16 @@ const K: usize = 4;
 
 /// A small, fast model (the equations do not depend on its size).
 fn tiny() -> ActorCritic {
-    let cfg = ModelConfig { d_model: 16, n_heads: 2, d_ff: 32, enc_layers: 1, dec_layers: 1, head_hidden: 16, chunk_len: K, ..ModelConfig::default() };
+    let cfg = ModelConfig {
+        d_model: 16,
+        n_heads: 2,
+        d_ff: 32,
+        enc_layers: 1,
+        dec_layers: 1,
+        head_hidden: 16,
+        chunk_len: K,
+        ..ModelConfig::default()
+    };
     ActorCritic::new(cfg, 3).unwrap()
 }
 
@@ -48,7 +57,15 @@ fn two_chunks() -> Demos {
             d.actions.extend(std::iter::repeat_n(a, ACT_DIM));
             d.rewards.push(if t == 0 { r } else { 0.0 });
         }
-        d.demos.push(DemoInfo { first_step: i * K, len: K, source_episode: i as u64, start_step: 0, ending: Ending::Terminated, success: true, lifted: true });
+        d.demos.push(DemoInfo {
+            first_step: i * K,
+            len: K,
+            source_episode: i as u64,
+            start_step: 0,
+            ending: Ending::Terminated,
+            success: true,
+            lifted: true,
+        });
     }
     d
 }

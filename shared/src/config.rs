@@ -265,8 +265,7 @@ impl RunConfig {
         })?;
         let mut overlay = parse_table(preset_toml, &format!("preset {preset:?}"))?;
         if let Some(path) = file {
-            let text = std::fs::read_to_string(path)
-                .map_err(|e| ConfigError::Io { path: path.to_path_buf(), message: e.to_string() })?;
+            let text = std::fs::read_to_string(path).map_err(|e| ConfigError::Io { path: path.to_path_buf(), message: e.to_string() })?;
             let name = path.display().to_string();
             let layer = parse_table(&text, &name)?;
             // Check the file on its own first, so that an unknown key is reported against it.
@@ -283,8 +282,7 @@ impl RunConfig {
 
     /// Reads a resolved config and applies `--set` overrides (for `--resume`).
     pub fn load_with_overrides(path: &Path, overrides: &[String]) -> Result<Self, ConfigError> {
-        let text = std::fs::read_to_string(path)
-            .map_err(|e| ConfigError::Io { path: path.to_path_buf(), message: e.to_string() })?;
+        let text = std::fs::read_to_string(path).map_err(|e| ConfigError::Io { path: path.to_path_buf(), message: e.to_string() })?;
         let overlay = parse_table(&text, &path.display().to_string())?;
         Self::build(RunConfig::default(), overlay, overrides, &path.display().to_string())
     }
@@ -321,17 +319,13 @@ impl RunConfig {
     /// Writes the config atomically (temp file + rename).
     pub fn save(&self, path: &Path) -> Result<(), ConfigError> {
         let text = toml::to_string_pretty(self).expect("a config serialises");
-        crate::fsutil::write_atomic(path, text.as_bytes())
-            .map_err(|e| ConfigError::Io { path: path.to_path_buf(), message: e.to_string() })
+        crate::fsutil::write_atomic(path, text.as_bytes()).map_err(|e| ConfigError::Io { path: path.to_path_buf(), message: e.to_string() })
     }
 
     /// Checks ranges across the tree.
     pub fn validate(&self) -> Result<(), ConfigError> {
-        let invalid = |field: &str, value: String, expected: &str| ConfigError::Invalid {
-            field: field.into(),
-            value,
-            expected: expected.into(),
-        };
+        let invalid =
+            |field: &str, value: String, expected: &str| ConfigError::Invalid { field: field.into(), value, expected: expected.into() };
         self.env.validate().map_err(|e| invalid("env", String::new(), &e.to_string()))?;
         let p = &self.pipeline;
         if p.workers == 0 || p.workers > 64 {
@@ -340,7 +334,11 @@ impl RunConfig {
         if p.envs_per_worker == 0 || p.envs_per_worker > 65536 {
             return Err(invalid("pipeline.envs_per_worker", p.envs_per_worker.to_string(), "expected 1..=65536"));
         }
-        for (f, v) in [("pipeline.threads_per_worker", p.threads_per_worker), ("pipeline.actor_threads", p.actor_threads), ("pipeline.learner_threads", p.learner_threads)] {
+        for (f, v) in [
+            ("pipeline.threads_per_worker", p.threads_per_worker),
+            ("pipeline.actor_threads", p.actor_threads),
+            ("pipeline.learner_threads", p.learner_threads),
+        ] {
             if v == 0 {
                 return Err(invalid(f, v.to_string(), "expected at least 1"));
             }
@@ -348,7 +346,11 @@ impl RunConfig {
         let o = &self.ppo;
         let k = self.model.chunk_len;
         if o.steps_per_env == 0 || !o.steps_per_env.is_multiple_of(k) {
-            return Err(invalid("ppo.steps_per_env", o.steps_per_env.to_string(), &format!("expected a positive multiple of model.chunk_len = {k}")));
+            return Err(invalid(
+                "ppo.steps_per_env",
+                o.steps_per_env.to_string(),
+                &format!("expected a positive multiple of model.chunk_len = {k}"),
+            ));
         }
         if o.minibatches == 0 || o.epochs == 0 {
             return Err(invalid("ppo.minibatches/epochs", format!("{}/{}", o.minibatches, o.epochs), "expected at least 1 each"));
@@ -358,7 +360,9 @@ impl RunConfig {
                 return Err(invalid(f, v.to_string(), "expected 0..=1"));
             }
         }
-        for (f, v) in [("ppo.actor_lr", o.actor_lr), ("ppo.critic_lr", o.critic_lr), ("ppo.clip", o.clip), ("ppo.max_grad_norm", o.max_grad_norm)] {
+        for (f, v) in
+            [("ppo.actor_lr", o.actor_lr), ("ppo.critic_lr", o.critic_lr), ("ppo.clip", o.clip), ("ppo.max_grad_norm", o.max_grad_norm)]
+        {
             if !(v.is_finite() && v > 0.0) {
                 return Err(invalid(f, v.to_string(), "expected a positive number"));
             }
@@ -382,8 +386,7 @@ impl RunConfig {
 }
 
 fn parse_table(text: &str, source_name: &str) -> Result<toml::Table, ConfigError> {
-    text.parse::<toml::Table>()
-        .map_err(|e| ConfigError::Parse { source_name: source_name.to_string(), message: e.message().to_string() })
+    text.parse::<toml::Table>().map_err(|e| ConfigError::Parse { source_name: source_name.to_string(), message: e.message().to_string() })
 }
 
 /// Overlays `top` onto `base`, table by table.

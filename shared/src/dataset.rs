@@ -252,8 +252,7 @@ impl DemoMeta {
             }
         }
         let env_json: String = get(m, "env_config")?;
-        let env = serde_json::from_str(&env_json)
-            .map_err(|e| DatasetErrorKind::Metadata { key: "env_config", reason: e.to_string() })?;
+        let env = serde_json::from_str(&env_json).map_err(|e| DatasetErrorKind::Metadata { key: "env_config", reason: e.to_string() })?;
         let meta = Self {
             format_version,
             horizon: get(m, "horizon")?,
@@ -301,7 +300,9 @@ pub enum DatasetErrorKind {
     #[error("corrupt MCAP file: {0}; regenerate it with `liftrl demos`")]
     Corrupt(String),
     /// A stored CRC does not match the bytes.
-    #[error("corrupt MCAP file: {section} CRC is {stored:08x} in the file but the bytes give {computed:08x}; regenerate it with `liftrl demos`")]
+    #[error(
+        "corrupt MCAP file: {section} CRC is {stored:08x} in the file but the bytes give {computed:08x}; regenerate it with `liftrl demos`"
+    )]
     Crc {
         /// `data section` or `summary section`.
         section: &'static str,
@@ -526,13 +527,9 @@ impl Demos {
             Some(Err(e)) => return Err(corrupt(e)),
             _ => return Err(DatasetErrorKind::Corrupt("the first record is not a header".into())),
         }
-        let summary = mcap::Summary::read(buf)
-            .map_err(corrupt)?
-            .ok_or_else(|| DatasetErrorKind::Corrupt("no summary section".into()))?;
+        let summary = mcap::Summary::read(buf).map_err(corrupt)?.ok_or_else(|| DatasetErrorKind::Corrupt("no summary section".into()))?;
         // Channels and schemas.
-        for (topic, schema_name, schema_text) in
-            [(STEP_TOPIC, STEP_SCHEMA_NAME, STEP_SCHEMA), (END_TOPIC, END_SCHEMA_NAME, END_SCHEMA)]
-        {
+        for (topic, schema_name, schema_text) in [(STEP_TOPIC, STEP_SCHEMA_NAME, STEP_SCHEMA), (END_TOPIC, END_SCHEMA_NAME, END_SCHEMA)] {
             let ch = summary
                 .channels
                 .values()
@@ -699,9 +696,7 @@ impl Cursor<'_> {
         self.buf[self.pos - 1]
     }
     fn f32s(&mut self, out: &mut Vec<f32>, n: usize) {
-        out.extend(
-            self.buf[self.pos..self.pos + 4 * n].chunks_exact(4).map(|b| f32::from_le_bytes(b.try_into().expect("4 bytes"))),
-        );
+        out.extend(self.buf[self.pos..self.pos + 4 * n].chunks_exact(4).map(|b| f32::from_le_bytes(b.try_into().expect("4 bytes"))));
         self.pos += 4 * n;
     }
 }
@@ -725,11 +720,7 @@ impl Decoder {
         let mut c = Cursor { buf: data, pos: 4 };
         let (demo, step) = (c.u32(), c.u32());
         if demo as usize != d.demos.len() || step as usize != self.open {
-            return Err(bad(format!(
-                "numbered demo {demo} step {step}, expected demo {} step {}",
-                d.demos.len(),
-                self.open
-            )));
+            return Err(bad(format!("numbered demo {demo} step {step}, expected demo {} step {}", d.demos.len(), self.open)));
         }
         let (o0, a0, r0) = (d.obs.len(), d.actions.len(), d.rewards.len());
         c.f32s(&mut d.obs, OBS_DIM);
@@ -1165,7 +1156,15 @@ mod tests {
             next_obs: (0..2 * OBS_DIM).map(|i| -(i as f32)).collect(),
             demos: vec![
                 DemoInfo { first_step: 0, len: 3, source_episode: 4, start_step: 0, ending: Ending::Cut, success: true, lifted: true },
-                DemoInfo { first_step: 3, len: 2, source_episode: 4, start_step: 3, ending: Ending::Truncated, success: true, lifted: true },
+                DemoInfo {
+                    first_step: 3,
+                    len: 2,
+                    source_episode: 4,
+                    start_step: 3,
+                    ending: Ending::Truncated,
+                    success: true,
+                    lifted: true,
+                },
             ],
         }
     }

@@ -219,17 +219,27 @@ impl EnvConfig {
 
     /// Checks every range once, before any env is built.
     pub fn validate(&self) -> Result<(), EnvConfigError> {
-        let bad = |field: &'static str, value: String, expected: &'static str| {
-            Err(EnvConfigError { field, value, expected })
-        };
+        let bad = |field: &'static str, value: String, expected: &'static str| Err(EnvConfigError { field, value, expected });
         let positive = |field: &'static str, v: f32| {
-            if v.is_finite() && v > 0.0 { Ok(()) } else { bad(field, v.to_string(), "a finite number > 0") }
+            if v.is_finite() && v > 0.0 {
+                Ok(())
+            } else {
+                bad(field, v.to_string(), "a finite number > 0")
+            }
         };
         let non_negative = |field: &'static str, v: f32| {
-            if v.is_finite() && v >= 0.0 { Ok(()) } else { bad(field, v.to_string(), "a finite number >= 0") }
+            if v.is_finite() && v >= 0.0 {
+                Ok(())
+            } else {
+                bad(field, v.to_string(), "a finite number >= 0")
+            }
         };
         let finite = |field: &'static str, v: f32| {
-            if v.is_finite() { Ok(()) } else { bad(field, v.to_string(), "a finite number") }
+            if v.is_finite() {
+                Ok(())
+            } else {
+                bad(field, v.to_string(), "a finite number")
+            }
         };
         let range = |field: &'static str, r: [f32; 2]| {
             if r[0].is_finite() && r[1].is_finite() && r[0] <= r[1] {
@@ -385,11 +395,7 @@ impl Default for SceneConfig {
             goal_y: [-0.25, 0.25],
             goal_z: [0.25, 0.5],
             cube_can_sleep: true,
-            colliding_links: vec![
-                "panda_hand".to_owned(),
-                "panda_leftfinger".to_owned(),
-                "panda_rightfinger".to_owned(),
-            ],
+            colliding_links: vec!["panda_hand".to_owned(), "panda_leftfinger".to_owned(), "panda_rightfinger".to_owned()],
         }
     }
 }

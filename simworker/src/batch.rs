@@ -127,10 +127,8 @@ impl BatchEnv {
         }
         cfg.validate()?;
         let cfg = Arc::new(cfg.clone());
-        let envs = (0..num_envs)
-            .into_par_iter()
-            .map(|i| LiftEnv::new(cfg.clone(), model.clone(), seed, i))
-            .collect::<Result<Vec<_>, _>>()?;
+        let envs =
+            (0..num_envs).into_par_iter().map(|i| LiftEnv::new(cfg.clone(), model.clone(), seed, i)).collect::<Result<Vec<_>, _>>()?;
         let mut batch = Self {
             cfg,
             model,
@@ -351,11 +349,7 @@ mod tests {
     #[test]
     fn stepping_allocates_nothing_outside_rapier() {
         let cfg = EnvConfig { episode_length_s: 0.2, ..EnvConfig::default() }; // resets every 10 steps
-        let pool = rayon::ThreadPoolBuilder::new()
-            .num_threads(2)
-            .start_handler(|_| alloc_count::measure_this_thread())
-            .build()
-            .unwrap();
+        let pool = rayon::ThreadPoolBuilder::new().num_threads(2).start_handler(|_| alloc_count::measure_this_thread()).build().unwrap();
         let mut batch = pool.install(|| BatchEnv::new(&cfg, 8, 3)).unwrap();
         let chunks: Vec<Vec<f32>> = (0..40).map(|s| random_actions(8, 2, s)).collect();
         // Warm up: rapier's internal buffers and rayon's queues reach their steady sizes.
@@ -387,8 +381,7 @@ mod tests {
         let (n, k, gamma) = (3, 4, 0.9f32);
         let mut batch = BatchEnv::new(&cfg, n, 11).unwrap();
         let cfg_arc = Arc::new(cfg.clone());
-        let mut singles: Vec<LiftEnv> =
-            (0..n).map(|i| LiftEnv::new(cfg_arc.clone(), batch.model().clone(), 11, i).unwrap()).collect();
+        let mut singles: Vec<LiftEnv> = (0..n).map(|i| LiftEnv::new(cfg_arc.clone(), batch.model().clone(), 11, i).unwrap()).collect();
         let weights = RewardWeights::at_step(&cfg.reward, 0);
         let mut short_chunks = 0;
         for c in 0..4u64 {

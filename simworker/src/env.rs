@@ -164,10 +164,7 @@ impl LiftEnv {
             if !(joint.lower..=joint.upper).contains(&q_default[i]) {
                 return Err(EnvError::ConfigVsRobot {
                     field: if i < ARM_DOF { "control.default_joint_pos" } else { "control.default_finger_pos" },
-                    message: format!(
-                        "{} = {} is outside the joint's limits [{}, {}]",
-                        joint.name, q_default[i], joint.lower, joint.upper
-                    ),
+                    message: format!("{} = {} is outside the joint's limits [{}, {}]", joint.name, q_default[i], joint.lower, joint.upper),
                 });
             }
         }
@@ -355,16 +352,8 @@ impl LiftEnv {
         let t0 = Instant::now();
         let s = &self.cfg.scene;
         let [sx, sy, sz] = s.cube_spawn;
-        let cube = Vector::new(
-            sx + uniform(&mut self.rng, s.cube_offset_x),
-            sy + uniform(&mut self.rng, s.cube_offset_y),
-            sz,
-        );
-        self.goal = Vector::new(
-            uniform(&mut self.rng, s.goal_x),
-            uniform(&mut self.rng, s.goal_y),
-            uniform(&mut self.rng, s.goal_z),
-        );
+        let cube = Vector::new(sx + uniform(&mut self.rng, s.cube_offset_x), sy + uniform(&mut self.rng, s.cube_offset_y), sz);
+        self.goal = Vector::new(uniform(&mut self.rng, s.goal_x), uniform(&mut self.rng, s.goal_y), uniform(&mut self.rng, s.goal_z));
         self.world.set_robot_state(&self.q_default_model);
         self.world.set_cube(Pose::from_translation(cube));
         let open = [0.0; ACT_DIM];

@@ -183,11 +183,7 @@ impl Expert {
             noise: self.noise,
             down: self.down,
         };
-        self.envs
-            .par_iter_mut()
-            .zip(obs.par_chunks(OBS_DIM))
-            .zip(out.par_chunks_mut(ACT_DIM))
-            .for_each(|((m, o), a)| ctx.act_one(m, o, a));
+        self.envs.par_iter_mut().zip(obs.par_chunks(OBS_DIM)).zip(out.par_chunks_mut(ACT_DIM)).for_each(|((m, o), a)| ctx.act_one(m, o, a));
     }
 }
 
@@ -234,9 +230,7 @@ impl Context<'_> {
                 to(m, Phase::Lift)
             }
             Phase::Lift | Phase::Carry if (cube - tcp).length() > s.lost_distance => to(m, Phase::Approach),
-            Phase::Lift if (tcp - (m.grasp_tcp + Vector::new(0.0, 0.0, s.lift_height))).length() < 0.02 => {
-                to(m, Phase::Carry)
-            }
+            Phase::Lift if (tcp - (m.grasp_tcp + Vector::new(0.0, 0.0, s.lift_height))).length() < 0.02 => to(m, Phase::Carry),
             _ => {}
         }
         let (target, closed) = match m.phase {
@@ -253,11 +247,7 @@ impl Context<'_> {
         let dt = self.dt;
         let d = target - m.setpoint.translation;
         let dist = d.length();
-        let v_want = if dist > 1e-9 {
-            d * (s.speed.min((2.0 * s.accel * dist).sqrt()).min(dist / dt) / dist)
-        } else {
-            Vector::ZERO
-        };
+        let v_want = if dist > 1e-9 { d * (s.speed.min((2.0 * s.accel * dist).sqrt()).min(dist / dt) / dist) } else { Vector::ZERO };
         m.setpoint_vel += (v_want - m.setpoint_vel).clamp_length_max(s.accel * dt);
         m.setpoint.translation += m.setpoint_vel * dt;
         // The same profile for the hand orientation, toward "pointing down".

@@ -197,7 +197,8 @@ fn run_in_pool(opts: WorkerOptions, stop: &AtomicBool) -> Result<WorkerSummary, 
         // Play the chunk, writing the outcome straight into the next sample.
         sample = steps_pub.loan_slice(step_layout.len()).map_err(|e| IpcError::new("loan", "steps", e))?;
         let t0 = Instant::now();
-        let env_steps = env.step_chunk_into(action_layout.view(actions.payload()).actions, k, gamma, step_layout.view_mut(sample.payload_mut()));
+        let env_steps =
+            env.step_chunk_into(action_layout.view(actions.payload()).actions, k, gamma, step_layout.view_mut(sample.payload_mut()));
         let sim_ns = t0.elapsed().as_nanos() as u64;
         let actions_sent_at = actions.user_header().sent_at_ns;
         drop(actions);
@@ -273,4 +274,3 @@ fn handshake(
     }
     Ok(())
 }
-

@@ -39,15 +39,8 @@ pub const EMBEDDED_URDF: &str = include_str!("../../assets/franka_panda.urdf");
 /// How the embedded URDF is named in error messages.
 pub const EMBEDDED_SOURCE: &str = "<embedded franka_panda.urdf>";
 /// Arm joints, in observation order.
-pub const ARM_JOINTS: [&str; ARM_DOF] = [
-    "panda_joint1",
-    "panda_joint2",
-    "panda_joint3",
-    "panda_joint4",
-    "panda_joint5",
-    "panda_joint6",
-    "panda_joint7",
-];
+pub const ARM_JOINTS: [&str; ARM_DOF] =
+    ["panda_joint1", "panda_joint2", "panda_joint3", "panda_joint4", "panda_joint5", "panda_joint6", "panda_joint7"];
 /// Finger joints, in observation order.
 pub const FINGER_JOINTS: [&str; FINGER_DOF] = ["panda_finger_joint1", "panda_finger_joint2"];
 /// The hand link (the fingers are mounted on it).
@@ -208,8 +201,7 @@ impl RobotModel {
 
     /// Loads a URDF file.
     pub fn from_file(path: &Path) -> Result<Self, UrdfError> {
-        let text = std::fs::read_to_string(path)
-            .map_err(|err| UrdfError::Read { path: path.to_owned(), err })?;
+        let text = std::fs::read_to_string(path).map_err(|err| UrdfError::Read { path: path.to_owned(), err })?;
         Self::from_urdf_str(&text, &path.display().to_string())
     }
 
@@ -256,11 +248,7 @@ fn diagnose(text: &str, source: &str, err: urdf_rs::UrdfError) -> UrdfError {
         Ok(root) => root,
         Err(e) => return UrdfError::Xml { file: source.to_owned(), message: e.to_string() },
     };
-    let element_error = |element: String, message: String| UrdfError::Element {
-        file: source.to_owned(),
-        element,
-        message,
-    };
+    let element_error = |element: String, message: String| UrdfError::Element { file: source.to_owned(), element, message };
     if root.name != "robot" {
         return element_error(describe(&root), "the root element must be <robot>".to_owned());
     }
@@ -282,23 +270,14 @@ fn v3(v: &urdf_rs::Vec3) -> Vector {
 
 /// URDF `<origin xyz rpy>`: fixed-axis roll-pitch-yaw, i.e. `Rz(yaw)·Ry(pitch)·Rx(roll)`.
 fn urdf_pose(p: &urdf_rs::Pose) -> Pose {
-    let rotation = Rotation::from_euler(
-        rapier3d::math::glamx::glam::EulerRot::ZYX,
-        p.rpy[2] as f32,
-        p.rpy[1] as f32,
-        p.rpy[0] as f32,
-    );
+    let rotation = Rotation::from_euler(rapier3d::math::glamx::glam::EulerRot::ZYX, p.rpy[2] as f32, p.rpy[1] as f32, p.rpy[0] as f32);
     Pose::from_parts(v3(&p.xyz), rotation)
 }
 
 fn build(robot: &urdf_rs::Robot, source: &str) -> Result<RobotModel, UrdfError> {
     let link_el = |name: &str| format!("<link name=\"{name}\">");
     let joint_el = |name: &str| format!("<joint name=\"{name}\">");
-    let fail = |element: String, message: String| UrdfError::Element {
-        file: source.to_owned(),
-        element,
-        message,
-    };
+    let fail = |element: String, message: String| UrdfError::Element { file: source.to_owned(), element, message };
     let missing = |element: String| UrdfError::Missing { file: source.to_owned(), element };
 
     // Names are unique, references resolve, every link has at most one parent.
@@ -314,12 +293,12 @@ fn build(robot: &urdf_rs::Robot, source: &str) -> Result<RobotModel, UrdfError> 
         if joint_names.insert(joint.name.as_str(), j).is_some() {
             return Err(fail(joint_el(&joint.name), "joint name used twice".into()));
         }
-        let parent = *link_index.get(joint.parent.link.as_str()).ok_or_else(|| {
-            fail(joint_el(&joint.name), format!("parent link \"{}\" is not defined", joint.parent.link))
-        })?;
-        let child = *link_index.get(joint.child.link.as_str()).ok_or_else(|| {
-            fail(joint_el(&joint.name), format!("child link \"{}\" is not defined", joint.child.link))
-        })?;
+        let parent = *link_index
+            .get(joint.parent.link.as_str())
+            .ok_or_else(|| fail(joint_el(&joint.name), format!("parent link \"{}\" is not defined", joint.parent.link)))?;
+        let child = *link_index
+            .get(joint.child.link.as_str())
+            .ok_or_else(|| fail(joint_el(&joint.name), format!("child link \"{}\" is not defined", joint.child.link)))?;
         if parent == child {
             return Err(fail(joint_el(&joint.name), "parent and child are the same link".into()));
         }
@@ -349,11 +328,7 @@ fn build(robot: &urdf_rs::Robot, source: &str) -> Result<RobotModel, UrdfError> 
 
     // Depth-first from the root: fixed joints merge into the parent's body.
     let mut link_body: Vec<Option<(usize, Pose)>> = vec![None; robot.links.len()];
-    let mut bodies = vec![Body {
-        name: robot.links[root].name.clone(),
-        mass_properties: MassProperties::default(),
-        parent_joint: None,
-    }];
+    let mut bodies = vec![Body { name: robot.links[root].name.clone(), mass_properties: MassProperties::default(), parent_joint: None }];
     let mut joints: Vec<Joint> = Vec::new();
     let mut joint_of_urdf: Vec<Option<usize>> = vec![None; robot.joints.len()];
     link_body[root] = Some((0, Pose::IDENTITY));
@@ -375,10 +350,7 @@ fn build(robot: &urdf_rs::Robot, source: &str) -> Result<RobotModel, UrdfError> 
                 urdf_rs::JointType::Revolute => JointKind::Revolute,
                 urdf_rs::JointType::Prismatic => JointKind::Prismatic,
                 other => {
-                    return Err(fail(
-                        joint_el(&uj.name),
-                        format!("joint type {other:?} is not supported (fixed, revolute or prismatic)"),
-                    ))
+                    return Err(fail(joint_el(&uj.name), format!("joint type {other:?} is not supported (fixed, revolute or prismatic)")))
                 }
             };
             let axis = v3(&uj.axis.xyz);
@@ -387,10 +359,7 @@ fn build(robot: &urdf_rs::Robot, source: &str) -> Result<RobotModel, UrdfError> 
             }
             let (lower, upper) = (uj.limit.lower as f32, uj.limit.upper as f32);
             if !(lower.is_finite() && upper.is_finite() && lower < upper) {
-                return Err(fail(
-                    joint_el(&uj.name),
-                    format!("<limit lower=\"{lower}\" upper=\"{upper}\">: need finite lower < upper"),
-                ));
+                return Err(fail(joint_el(&uj.name), format!("<limit lower=\"{lower}\" upper=\"{upper}\">: need finite lower < upper")));
             }
             let effort = uj.limit.effort as f32;
             if !(effort.is_finite() && effort > 0.0) {
@@ -398,11 +367,7 @@ fn build(robot: &urdf_rs::Robot, source: &str) -> Result<RobotModel, UrdfError> 
             }
             let child_body = bodies.len();
             joint_of_urdf[j] = Some(joints.len());
-            bodies.push(Body {
-                name: uj.child.link.clone(),
-                mass_properties: MassProperties::default(),
-                parent_joint: Some(joints.len()),
-            });
+            bodies.push(Body { name: uj.child.link.clone(), mass_properties: MassProperties::default(), parent_joint: Some(joints.len()) });
             joints.push(Joint {
                 name: uj.name.clone(),
                 kind,
@@ -429,11 +394,8 @@ fn build(robot: &urdf_rs::Robot, source: &str) -> Result<RobotModel, UrdfError> 
             .get(mimic.joint.as_str())
             .and_then(|&u| joint_of_urdf[u])
             .ok_or_else(|| fail(joint_el(&uj.name), format!("<mimic joint=\"{}\">: no such movable joint", mimic.joint)))?;
-        joints[me].mimic = Some(Mimic {
-            joint: lead,
-            multiplier: mimic.multiplier.unwrap_or(1.0) as f32,
-            offset: mimic.offset.unwrap_or(0.0) as f32,
-        });
+        joints[me].mimic =
+            Some(Mimic { joint: lead, multiplier: mimic.multiplier.unwrap_or(1.0) as f32, offset: mimic.offset.unwrap_or(0.0) as f32 });
     }
 
     // Links: frames, shapes and mass.
@@ -484,9 +446,15 @@ fn build(robot: &urdf_rs::Robot, source: &str) -> Result<RobotModel, UrdfError> 
         if mass > 0.0 {
             let t = &inertial.inertia;
             let inertia = Matrix::from_cols_array(&[
-                t.ixx as f32, t.ixy as f32, t.ixz as f32,
-                t.ixy as f32, t.iyy as f32, t.iyz as f32,
-                t.ixz as f32, t.iyz as f32, t.izz as f32,
+                t.ixx as f32,
+                t.ixy as f32,
+                t.ixz as f32,
+                t.ixy as f32,
+                t.iyy as f32,
+                t.iyz as f32,
+                t.ixz as f32,
+                t.iyz as f32,
+                t.izz as f32,
             ]);
             if !inertia.is_finite() || t.ixx <= 0.0 || t.iyy <= 0.0 || t.izz <= 0.0 {
                 return Err(fail(link_el(&ul.name), "<inertia>: need finite values and a positive diagonal".into()));
@@ -495,8 +463,7 @@ fn build(robot: &urdf_rs::Robot, source: &str) -> Result<RobotModel, UrdfError> 
             // The inertia tensor is given in the inertial frame; express it in the link frame.
             let rot = Matrix::from_quat(frame.rotation);
             let inertia_body = rot * inertia * rot.transpose();
-            bodies[body].mass_properties +=
-                MassProperties::with_inertia_matrix(frame.translation, mass, inertia_body);
+            bodies[body].mass_properties += MassProperties::with_inertia_matrix(frame.translation, mass, inertia_body);
         }
         links.push(Link { name: ul.name.clone(), body, pose_in_body, shapes });
     }
@@ -612,7 +579,17 @@ mod tests {
     #[test]
     fn ready_pose_matches_franka_forward_kinematics() {
         let m = RobotModel::embedded().unwrap();
-        let ready = [0.0, -std::f32::consts::FRAC_PI_4, 0.0, -3.0 * std::f32::consts::FRAC_PI_4, 0.0, std::f32::consts::FRAC_PI_2, std::f32::consts::FRAC_PI_4, 0.0, 0.0];
+        let ready = [
+            0.0,
+            -std::f32::consts::FRAC_PI_4,
+            0.0,
+            -3.0 * std::f32::consts::FRAC_PI_4,
+            0.0,
+            std::f32::consts::FRAC_PI_2,
+            std::f32::consts::FRAC_PI_4,
+            0.0,
+            0.0,
+        ];
         let mut q = [0.0; 9];
         m.joints_from_robot_order(&ready, &mut q);
         let mut poses = vec![Pose::IDENTITY; m.bodies.len()];
@@ -657,10 +634,10 @@ mod tests {
     fn unknown_parent_and_meshes_are_rejected() {
         let e = err_of(&EMBEDDED_URDF.replace("<parent link=\"panda_link5\"/>", "<parent link=\"nowhere\"/>"));
         assert!(e.contains("<joint name=\"panda_joint6\">: parent link \"nowhere\" is not defined"), "{e}");
-        let e = err_of(&EMBEDDED_URDF.replace(
-            r#"<geometry><box size="0.06 0.2 0.06"/></geometry>"#,
-            r#"<geometry><mesh filename="hand.stl"/></geometry>"#,
-        ));
+        let e = err_of(
+            &EMBEDDED_URDF
+                .replace(r#"<geometry><box size="0.06 0.2 0.06"/></geometry>"#, r#"<geometry><mesh filename="hand.stl"/></geometry>"#),
+        );
         assert!(e.contains("<link name=\"panda_hand\">: <collision> mesh \"hand.stl\""), "{e}");
     }
 

@@ -115,11 +115,7 @@ impl SceneSnapshot {
             .map(|l| ObjectSnapshot {
                 name: l.name.clone(),
                 pose: (body_poses[l.body] * l.pose_in_body).into(),
-                shapes: l
-                    .shapes
-                    .iter()
-                    .map(|s| ShapeSnapshot { kind: s.geometry.into(), local_pose: s.pose.into() })
-                    .collect(),
+                shapes: l.shapes.iter().map(|s| ShapeSnapshot { kind: s.geometry.into(), local_pose: s.pose.into() }).collect(),
                 colliding: cfg.scene.colliding_links.contains(&l.name),
             })
             .collect();
@@ -127,10 +123,7 @@ impl SceneSnapshot {
         let [cx, cy] = cfg.scene.table_center;
         let [hx, hy] = cfg.scene.table_half_extents;
         let table_half_thickness = crate::world::TABLE_HALF_THICKNESS;
-        let box_shape = |half_extents: [f32; 3]| ShapeSnapshot {
-            kind: ShapeKind::Box { half_extents },
-            local_pose: Pose::IDENTITY.into(),
-        };
+        let box_shape = |half_extents: [f32; 3]| ShapeSnapshot { kind: ShapeKind::Box { half_extents }, local_pose: Pose::IDENTITY.into() };
         Self {
             links,
             cube: ObjectSnapshot { name: "cube".into(), pose: cube.into(), shapes: vec![box_shape([h, h, h])], colliding: true },
@@ -140,12 +133,7 @@ impl SceneSnapshot {
                 shapes: vec![box_shape([hx, hy, table_half_thickness])],
                 colliding: true,
             },
-            goal: ObjectSnapshot {
-                name: "goal".into(),
-                pose: Pose::from_translation(goal).into(),
-                shapes: Vec::new(),
-                colliding: false,
-            },
+            goal: ObjectSnapshot { name: "goal".into(), pose: Pose::from_translation(goal).into(), shapes: Vec::new(), colliding: false },
         }
     }
 }

@@ -119,18 +119,10 @@ impl World {
             if !colliding_links[l] {
                 continue;
             }
-            let friction = if finger_bodies.contains(&link.body) {
-                cfg.scene.pad_friction
-            } else {
-                cfg.scene.table_friction
-            };
+            let friction = if finger_bodies.contains(&link.body) { cfg.scene.pad_friction } else { cfg.scene.table_friction };
             for shape in &link.shapes {
                 let (builder, shape_frame) = collider_for(shape.geometry);
-                let collider = builder
-                    .position(link.pose_in_body * shape.pose * shape_frame)
-                    .density(0.0)
-                    .friction(friction)
-                    .build();
+                let collider = builder.position(link.pose_in_body * shape.pose * shape_frame).density(0.0).friction(friction).build();
                 physics.colliders.insert_with_parent(collider, robot_bodies[link.body], &mut physics.bodies);
             }
         }
@@ -143,26 +135,16 @@ impl World {
             };
             // The joint's free axis is the local X of both joint frames.
             let basis = Pose::from_rotation(GenericJoint::complete_ang_frame(joint.axis));
-            let data = GenericJointBuilder::new(locked)
-                .local_frame1(joint.origin * basis)
-                .local_frame2(basis)
-                .contacts_enabled(false)
-                .build();
+            let data =
+                GenericJointBuilder::new(locked).local_frame1(joint.origin * basis).local_frame2(basis).contacts_enabled(false).build();
             physics
                 .multibody_joints
                 .insert(robot_bodies[joint.parent], robot_bodies[joint.child], data, false)
                 .expect("a validated tree inserts as one multibody");
         }
-        let robot = physics
-            .multibody_joints
-            .rigid_body_link(robot_bodies[0])
-            .expect("the root is part of the multibody")
-            .multibody;
-        let links: Vec<usize> = model
-            .joints
-            .iter()
-            .map(|j| physics.multibody_joints.rigid_body_link(robot_bodies[j.child]).expect("inserted").id)
-            .collect();
+        let robot = physics.multibody_joints.rigid_body_link(robot_bodies[0]).expect("the root is part of the multibody").multibody;
+        let links: Vec<usize> =
+            model.joints.iter().map(|j| physics.multibody_joints.rigid_body_link(robot_bodies[j.child]).expect("inserted").id).collect();
         let mb = physics.multibody_joints.get_multibody_mut(robot).expect("robot multibody");
         mb.set_self_contacts_enabled(false);
         // Resolve the fixed root now (rapier would do it in the first step): 9 DoFs from here on.
@@ -365,10 +347,9 @@ fn collider_for(geometry: crate::robot::Geometry) -> (ColliderBuilder, Pose) {
         Geometry::Box { half_extents: h } => (ColliderBuilder::cuboid(h.x, h.y, h.z), Pose::IDENTITY),
         Geometry::Capsule { radius, half_length } => (ColliderBuilder::capsule_z(half_length, radius), Pose::IDENTITY),
         Geometry::Sphere { radius } => (ColliderBuilder::ball(radius), Pose::IDENTITY),
-        Geometry::Cylinder { radius, half_length } => (
-            ColliderBuilder::cylinder(half_length, radius),
-            Pose::from_rotation(Rotation::from_rotation_x(std::f32::consts::FRAC_PI_2)),
-        ),
+        Geometry::Cylinder { radius, half_length } => {
+            (ColliderBuilder::cylinder(half_length, radius), Pose::from_rotation(Rotation::from_rotation_x(std::f32::consts::FRAC_PI_2)))
+        }
     }
 }
 

@@ -159,7 +159,13 @@ fn joint_limits_are_never_exceeded() {
         if step % 25 == 0 {
             for a in actions.iter_mut() {
                 let u = next();
-                *a = if u < 0.2 { 10.0 } else if u < 0.4 { -10.0 } else { 6.0 * next() - 3.0 };
+                *a = if u < 0.2 {
+                    10.0
+                } else if u < 0.4 {
+                    -10.0
+                } else {
+                    6.0 * next() - 3.0
+                };
             }
         }
         batch.step(&actions);

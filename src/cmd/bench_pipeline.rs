@@ -80,8 +80,7 @@ pub fn run(args: Args) -> anyhow::Result<()> {
 
     let tmp = std::env::temp_dir().join(format!("liftrl-bench-pipeline-{}", std::process::id()));
     let run = RunDir::new(tmp.join("run"));
-    run.create()
-        .with_context(|| format!("cannot create {}", run.root().display()))?;
+    run.create().with_context(|| format!("cannot create {}", run.root().display()))?;
     cfg.save(&run.config())?;
     let result = measure(&args, &cfg, &run);
     if std::env::var_os("LIFTRL_KEEP_BENCH").is_none() {
@@ -106,15 +105,11 @@ fn measure(args: &Args, cfg: &RunConfig, run: &RunDir) -> anyhow::Result<serde_j
         args.warmup + args.seconds
     );
     let pipe = pipeline(args, cfg, run, &stop)?;
-    eprintln!(
-        "bench pipeline: the same envs and model in one process for {:.0} s ...",
-        args.warmup + args.seconds
-    );
+    eprintln!("bench pipeline: the same envs and model in one process for {:.0} s ...", args.warmup + args.seconds);
     let single = single_process(args, cfg)?;
     let efficiency = pipe.env_steps_per_s / single;
     let per_step = |s: f64| 1e6 * s / pipe.env_steps.max(1) as f64;
-    let flat_bytes =
-        ActorCritic::new(cfg.model.clone(), 0)?.flat_len() * std::mem::size_of::<f32>();
+    let flat_bytes = ActorCritic::new(cfg.model.clone(), 0)?.flat_len() * std::mem::size_of::<f32>();
     Ok(serde_json::json!({
         "env_steps_per_s": pipe.env_steps_per_s,
         "single_process_env_steps_per_s": single,
@@ -156,19 +151,9 @@ struct Pipe {
 
 fn pipeline(args: &Args, cfg: &RunConfig, run: &RunDir, stop: &AtomicBool) -> anyhow::Result<Pipe> {
     let learner: Vec<OsString> = vec!["--consume-only".into()];
-    let mut launched = Launched::start(
-        run,
-        cfg,
-        Topology {
-            learner: Some(learner),
-            actor: Vec::new(),
-        },
-    )?;
+    let mut launched = Launched::start(run, cfg, Topology { learner: Some(learner), actor: Vec::new() })?;
     let t0 = Instant::now();
-    let (warm, end) = (
-        Duration::from_secs_f64(args.warmup),
-        Duration::from_secs_f64(args.warmup + args.seconds),
-    );
+    let (warm, end) = (Duration::from_secs_f64(args.warmup), Duration::from_secs_f64(args.warmup + args.seconds));
     // (time, iteration, env steps) at the first metrics after the warm-up and after the end.
     let mut first: Option<(Instant, u64, u64)> = None;
     let last: std::cell::Cell<Option<(Instant, u64, u64)>> = std::cell::Cell::new(None);
@@ -188,31 +173,14 @@ fn pipeline(args: &Args, cfg: &RunConfig, run: &RunDir, stop: &AtomicBool) -> an
     launched.shutdown();
     outcome?;
     let (Some((ta, ia, sa)), Some((tb, ib, sb))) = (first, last.get()) else {
-        bail!(
-            "the pipeline stopped before the measurement ended (see {})",
-            run.logs().display()
-        );
+        bail!("the pipeline stopped before the measurement ended (see {})", run.logs().display());
     };
     let rows = read_rows(&run.metrics())?;
-    let window: Vec<&std::collections::HashMap<String, String>> = rows
-        .iter()
-        .filter(|r| {
-            r.get("iteration")
-                .and_then(|v| v.parse::<u64>().ok())
-                .is_some_and(|i| i > ia && i <= ib)
-        })
-        .collect();
-    let sum = |c: &str| {
-        window
-            .iter()
-            .filter_map(|r| r.get(c)?.parse::<f64>().ok())
-            .sum::<f64>()
-    };
+    let window: Vec<&std::collections::HashMap<String, String>> =
+        rows.iter().filter(|r| r.get("iteration").and_then(|v| v.parse::<u64>().ok()).is_some_and(|i| i > ia && i <= ib)).collect();
+    let sum = |c: &str| window.iter().filter_map(|r| r.get(c)?.parse::<f64>().ok()).sum::<f64>();
     let n = window.len().max(1) as f64;
-    let lag_max = window
-        .iter()
-        .filter_map(|r| r.get("lag/max")?.parse::<f64>().ok())
-        .fold(0.0, f64::max);
+    let lag_max = window.iter().filter_map(|r| r.get("lag/max")?.parse::<f64>().ok()).fold(0.0, f64::max);
     Ok(Pipe {
         env_steps_per_s: (sb - sa) as f64 / (tb - ta).as_secs_f64(),
         env_steps: sb - sa,
@@ -232,18 +200,12 @@ fn pipeline(args: &Args, cfg: &RunConfig, run: &RunDir, stop: &AtomicBool) -> an
 fn single_process(args: &Args, cfg: &RunConfig) -> anyhow::Result<f64> {
     let (w, e, k) = (args.workers, args.envs, cfg.model.chunk_len);
     let threads = std::thread::available_parallelism().map_or(1, |n| n.get());
-    let pool = rayon::ThreadPoolBuilder::new()
-        .num_threads(threads)
-        .build()?;
+    let pool = rayon::ThreadPoolBuilder::new().num_threads(threads).build()?;
     let mut envs = BatchEnv::new(&cfg.env, w * e, cfg.run.seed)?;
     let model = ActorCritic::new(cfg.model.clone(), cfg.run.seed)?;
     let mut ws = InferWorkspace::with_threads(&model, e, cfg.pipeline.actor_threads);
     let mut rng = rand_pcg::Pcg64Mcg::seed_from_u64(cfg.run.seed);
-    let (mut actions, mut logp, mut value) = (
-        vec![0.0f32; w * e * k * ACT_DIM],
-        vec![0.0f32; e],
-        vec![0.0f32; e],
-    );
+    let (mut actions, mut logp, mut value) = (vec![0.0f32; w * e * k * ACT_DIM], vec![0.0f32; e], vec![0.0f32; e]);
     let mut obs = vec![0.0f32; w * e * OBS_DIM];
     pool.install(|| {
         let t0 = Instant::now();
@@ -255,22 +217,10 @@ fn single_process(args: &Args, cfg: &RunConfig) -> anyhow::Result<f64> {
             for s in 0..w {
                 let o = &obs[s * e * OBS_DIM..(s + 1) * e * OBS_DIM];
                 let a = &mut actions[s * e * k * ACT_DIM..(s + 1) * e * k * ACT_DIM];
-                model.act(
-                    &mut ws,
-                    o,
-                    ActMode::Sample(&mut rng),
-                    a,
-                    &mut logp,
-                    &mut value,
-                )?;
+                model.act(&mut ws, o, ActMode::Sample(&mut rng), a, &mut logp, &mut value)?;
             }
             envs.step_chunk(&actions, k, cfg.ppo.gamma);
-            steps += envs
-                .buffers()
-                .steps
-                .iter()
-                .map(|&s| u64::from(s))
-                .sum::<u64>();
+            steps += envs.buffers().steps.iter().map(|&s| u64::from(s)).sum::<u64>();
             match measured {
                 None if t0.elapsed() >= warm => measured = Some((Instant::now(), steps)),
                 Some((tm, s0)) if tm.elapsed().as_secs_f64() >= args.seconds => {
@@ -282,23 +232,12 @@ fn single_process(args: &Args, cfg: &RunConfig) -> anyhow::Result<f64> {
     })
 }
 
-fn read_rows(
-    path: &std::path::Path,
-) -> anyhow::Result<Vec<std::collections::HashMap<String, String>>> {
-    let text =
-        std::fs::read_to_string(path).with_context(|| format!("cannot read {}", path.display()))?;
+fn read_rows(path: &std::path::Path) -> anyhow::Result<Vec<std::collections::HashMap<String, String>>> {
+    let text = std::fs::read_to_string(path).with_context(|| format!("cannot read {}", path.display()))?;
     let mut lines = text.lines();
     let cols: Vec<&str> = lines.next().unwrap_or_default().split(',').collect();
-    Ok(lines
-        .map(|l| {
-            cols.iter()
-                .zip(l.split(','))
-                .map(|(c, v)| (c.to_string(), v.to_string()))
-                .collect()
-        })
-        .collect())
+    Ok(lines.map(|l| cols.iter().zip(l.split(',')).map(|(c, v)| (c.to_string(), v.to_string())).collect()).collect())
 }
-
 
 fn print_table(r: &serde_json::Value) {
     let f = |k: &str| r[k].as_f64().unwrap_or(f64::NAN);
@@ -310,25 +249,15 @@ fn print_table(r: &serde_json::Value) {
         r["envs_per_worker"],
         r["chunk_len"]
     );
-    println!(
-        "single process  {:>10.0} env-steps/s",
-        f("single_process_env_steps_per_s")
-    );
+    println!("single process  {:>10.0} env-steps/s", f("single_process_env_steps_per_s"));
     println!("efficiency      {:>10.3}", f("efficiency"));
     println!(
         "copied payload  {:>10.1} bytes per env step (weights: {} bytes per update)",
         f("payload_bytes_copied_per_env_step"),
         r["weights_bytes_per_update"]
     );
-    println!(
-        "policy lag      {:>10.2} mean, {} max",
-        f("policy_lag_mean"),
-        r["policy_lag_max"]
-    );
+    println!("policy lag      {:>10.2} mean, {} max", f("policy_lag_mean"), r["policy_lag_max"]);
     for stage in ["physics", "waiting", "inference", "transport"] {
-        println!(
-            "  {stage:<12}  {:>8.2} µs per env step",
-            s[stage].as_f64().unwrap_or(f64::NAN)
-        );
+        println!("  {stage:<12}  {:>8.2} µs per env step", s[stage].as_f64().unwrap_or(f64::NAN));
     }
 }

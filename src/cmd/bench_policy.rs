@@ -15,13 +15,8 @@ use std::time::{Duration, Instant};
 
 use anyhow::Context;
 use rand::{Rng, SeedableRng};
-use shared::nn::loss::{
-    gaussian_entropy, gaussian_log_prob, gaussian_log_prob_backward, ppo_clip_loss, value_loss,
-};
-use shared::nn::{
-    ActMode, ActorCritic, AdamW, AdamWConfig, HeadGradBuf, InferWorkspace, ModelConfig,
-    TrainWorkspace,
-};
+use shared::nn::loss::{gaussian_entropy, gaussian_log_prob, gaussian_log_prob_backward, ppo_clip_loss, value_loss};
+use shared::nn::{ActMode, ActorCritic, AdamW, AdamWConfig, HeadGradBuf, InferWorkspace, ModelConfig, TrainWorkspace};
 
 /// Time transformer inference (chunks/s) and a PPO training step (samples/s).
 ///
@@ -92,13 +87,7 @@ fn cpu_seconds() -> Option<f64> {
 
 /// Runs `step` (which handles `units` items) repeatedly for `seconds`, `repeat` times, after a
 /// warm-up; returns the rates of the runs.
-fn measure(
-    what: &str,
-    units: usize,
-    seconds: f64,
-    repeat: usize,
-    mut step: impl FnMut() -> anyhow::Result<()>,
-) -> anyhow::Result<Rate> {
+fn measure(what: &str, units: usize, seconds: f64, repeat: usize, mut step: impl FnMut() -> anyhow::Result<()>) -> anyhow::Result<Rate> {
     let warm = Instant::now();
     while warm.elapsed() < Duration::from_secs_f64((seconds / 4.0).min(0.5)) {
         step()?;
@@ -111,9 +100,7 @@ fn measure(
             n += 1;
         }
         let rate = (n * units) as f64 / t0.elapsed().as_secs_f64();
-        let cpu_rate = c0
-            .zip(cpu_seconds())
-            .map(|(a, b)| (n * units) as f64 / (b - a).max(1e-9));
+        let cpu_rate = c0.zip(cpu_seconds()).map(|(a, b)| (n * units) as f64 / (b - a).max(1e-9));
         eprintln!(
             "  {what} run {}/{repeat}: {rate:.0}/s wall, {}/s CPU ({n} calls)",
             r + 1,
@@ -124,46 +111,24 @@ fn measure(
     }
     let (median_w, min, max) = median(wall);
     let cpu_median = (cpu.len() == repeat).then(|| median(cpu).0);
-    Ok(Rate {
-        median: median_w,
-        min,
-        max,
-        cpu_median,
-    })
+    Ok(Rate { median: median_w, min, max, cpu_median })
 }
 
 /// Core clock in GHz from `/proc/cpuinfo`, when available.
 fn clock_ghz() -> Option<f64> {
     let info = std::fs::read_to_string("/proc/cpuinfo").ok()?;
-    let mhz = info
-        .lines()
-        .find(|l| l.starts_with("cpu MHz"))?
-        .split(':')
-        .nth(1)?
-        .trim()
-        .parse::<f64>()
-        .ok()?;
+    let mhz = info.lines().find(|l| l.starts_with("cpu MHz"))?.split(':').nth(1)?.trim().parse::<f64>().ok()?;
     Some(mhz / 1000.0)
 }
 
-
 /// Runs the command.
 pub fn run(args: Args) -> anyhow::Result<()> {
-    anyhow::ensure!(
-        args.batch > 0 && args.minibatch > 0,
-        "--batch and --minibatch must be positive"
-    );
+    anyhow::ensure!(args.batch > 0 && args.minibatch > 0, "--batch and --minibatch must be positive");
     anyhow::ensure!(args.threads > 0, "--threads must be positive");
-    anyhow::ensure!(
-        args.repeat > 0 && args.seconds > 0.0,
-        "--repeat and --seconds must be positive"
-    );
+    anyhow::ensure!(args.repeat > 0 && args.seconds > 0.0, "--repeat and --seconds must be positive");
     let cfg = ModelConfig::preset(&args.preset, args.chunk_len).context("invalid model options")?;
     let mut model = ActorCritic::new(cfg, 0)?;
-    let pool = rayon::ThreadPoolBuilder::new()
-        .num_threads(args.threads)
-        .build()
-        .context("building the thread pool")?;
+    let pool = rayon::ThreadPoolBuilder::new().num_threads(args.threads).build().context("building the thread pool")?;
     let (k, a) = (args.chunk_len, shared::layout::ACT_DIM);
     let obs_dim = shared::layout::OBS_DIM;
     let flops = model.flops();
@@ -180,11 +145,7 @@ pub fn run(args: Args) -> anyhow::Result<()> {
 
     let mut rng = rand::rngs::StdRng::seed_from_u64(1);
     // Synthetic inputs (unit variance): only the shapes matter for timing.
-    let mut uniform = |n: usize, scale: f32| -> Vec<f32> {
-        (0..n)
-            .map(|_| scale * rng.random_range(-1.7f32..1.7))
-            .collect()
-    };
+    let mut uniform = |n: usize, scale: f32| -> Vec<f32> { (0..n).map(|_| scale * rng.random_range(-1.7f32..1.7)).collect() };
     // Observations of the right scale for a normaliser that has seen them.
     let warm_obs = uniform(1024 * obs_dim, 1.0);
     model.obs_norm_mut().update(&warm_obs);
@@ -200,14 +161,7 @@ pub fn run(args: Args) -> anyhow::Result<()> {
         eprintln!("inference (sample + log π + V), batch {b}:");
         let rate = pool.install(|| {
             measure("inference", b, args.seconds, args.repeat, || {
-                model.act(
-                    &mut ws,
-                    &obs,
-                    ActMode::Sample(&mut sample_rng),
-                    &mut act,
-                    &mut logp,
-                    &mut value,
-                )?;
+                model.act(&mut ws, &obs, ActMode::Sample(&mut sample_rng), &mut act, &mut logp, &mut value)?;
                 Ok(())
             })
         })?;
@@ -222,20 +176,10 @@ pub fn run(args: Args) -> anyhow::Result<()> {
         let adv = uniform(b, 1.0);
         let returns = uniform(b, 1.0);
         // Old log-probabilities and values from the model itself, as in a rollout.
-        let (mut actions, mut logp_old, mut v_old) =
-            (vec![0.0; b * k * a], vec![0.0; b], vec![0.0; b]);
+        let (mut actions, mut logp_old, mut v_old) = (vec![0.0; b * k * a], vec![0.0; b], vec![0.0; b]);
         let mut iws = InferWorkspace::with_threads(&model, b, args.threads);
         let mut sample_rng = rand::rngs::StdRng::seed_from_u64(3);
-        pool.install(|| {
-            model.act(
-                &mut iws,
-                &obs,
-                ActMode::Sample(&mut sample_rng),
-                &mut actions,
-                &mut logp_old,
-                &mut v_old,
-            )
-        })?;
+        pool.install(|| model.act(&mut iws, &obs, ActMode::Sample(&mut sample_rng), &mut actions, &mut logp_old, &mut v_old))?;
         let mut ws = TrainWorkspace::with_threads(&model, b, args.threads);
         let mut opt = AdamW::new(model.layout(), AdamWConfig::default());
         let mut d = HeadGradBuf::new(model.config(), b);
@@ -250,14 +194,7 @@ pub fn run(args: Args) -> anyhow::Result<()> {
                 let h = model.forward_train(&mut ws, &obs, &actions, false)?;
                 gaussian_log_prob(h.mu, h.log_std, &actions, &mut logp);
                 ppo_clip_loss(&logp, &logp_old, &adv, 0.2, 1.0, &mut d_logp);
-                gaussian_log_prob_backward(
-                    h.mu,
-                    h.log_std,
-                    &actions,
-                    &d_logp,
-                    &mut d.mu,
-                    &mut d.log_std,
-                );
+                gaussian_log_prob_backward(h.mu, h.log_std, &actions, &d_logp, &mut d.mu, &mut d.log_std);
                 gaussian_entropy(h.log_std, b, -0.006, &mut d.log_std);
                 value_loss(h.value, &returns, Some((&v_old, 0.2)), 1.0, &mut d.value);
                 model.backward(&mut ws, &d.without_q(), &mut grads)?;
@@ -302,17 +239,8 @@ pub fn run(args: Args) -> anyhow::Result<()> {
         println!("{o}");
     } else {
         let peak_all = peak.map(|p| p * args.threads as f64);
-        let pct = |g: f64| {
-            peak_all.map_or(String::new(), |p| {
-                format!(" ({:.0}% of {p:.0} GFLOP/s peak)", 100.0 * g / p)
-            })
-        };
-        println!(
-            "preset {} k={k} ({} params), {} thread(s)",
-            args.preset,
-            model.num_params(),
-            args.threads
-        );
+        let pct = |g: f64| peak_all.map_or(String::new(), |p| format!(" ({:.0}% of {p:.0} GFLOP/s peak)", 100.0 * g / p));
+        println!("preset {} k={k} ({} params), {} thread(s)", args.preset, model.num_params(), args.threads);
         if let Some(r) = &infer {
             let g = gflops(r, flops.infer_per_chunk);
             println!(

@@ -172,8 +172,7 @@ fn measure(plan: &Plan, args: &Args, cfg: &EnvConfig) -> anyhow::Result<Measured
         Some(path) => BatchEnv::with_urdf(cfg, path, plan.envs, args.seed),
         None => BatchEnv::new(cfg, plan.envs, args.seed),
     }?;
-    let mut expert = (plan.policy == Policy::Expert)
-        .then(|| Expert::new(cfg, batch.model(), plan.envs, args.seed, args.noise));
+    let mut expert = (plan.policy == Policy::Expert).then(|| Expert::new(cfg, batch.model(), plan.envs, args.seed, args.noise));
     let mut rng = StdRng::seed_from_u64(args.seed ^ 0xbe_4c4d);
     let mut actions = vec![0.0f32; plan.envs * plan.chunk * ACT_DIM];
 
@@ -243,7 +242,6 @@ fn process_cpu_seconds() -> Option<f64> {
     let ticks: f64 = fields.get(11)?.parse::<f64>().ok()? + fields.get(12)?.parse::<f64>().ok()?;
     Some(ticks / 100.0)
 }
-
 
 /// The report of one run.
 struct Report<'a> {
@@ -333,9 +331,16 @@ impl Report<'_> {
         println!("bench sim: {} envs, {} threads, {:?} policy, chunk {}, {:.1} s", p.envs, p.threads, p.policy, p.chunk, self.m.wall);
         println!("  env-steps/s        {:>10.0}   ({:.0} per thread)", self.env_steps_per_s(), self.env_steps_per_s() / p.threads as f64);
         println!("  physics-steps/s    {:>10.0}", self.env_steps_per_s() * self.cfg.decimation as f64);
-        println!("  µs per env-step    {:>10.2}   (core time; {:.2} per physics step)", self.us_per_env_step(), self.us_per_env_step() / self.cfg.decimation as f64);
+        println!(
+            "  µs per env-step    {:>10.2}   (core time; {:.2} per physics step)",
+            self.us_per_env_step(),
+            self.us_per_env_step() / self.cfg.decimation as f64
+        );
         if let Some(cpu) = self.m.cpu {
-            println!("  env-steps/CPU-s    {:>10.0}   (process CPU time {cpu:.1} s: immune to waiting for a busy core)", self.m.env_steps as f64 / cpu);
+            println!(
+                "  env-steps/CPU-s    {:>10.0}   (process CPU time {cpu:.1} s: immune to waiting for a busy core)",
+                self.m.env_steps as f64 / cpu
+            );
         }
         match e.success_rate() {
             Some(r) => println!(
@@ -351,7 +356,12 @@ impl Report<'_> {
         if e.bad_action + e.bad_state > 0 {
             println!("  resets             bad action {}, bad state {}", e.bad_action, e.bad_state);
         }
-        println!("  time: step {:.2} s wall, policy {:.2} s wall, parallel efficiency {:.0}%", self.m.step.as_secs_f64(), self.m.policy.as_secs_f64(), 100.0 * self.parallel_efficiency());
+        println!(
+            "  time: step {:.2} s wall, policy {:.2} s wall, parallel efficiency {:.0}%",
+            self.m.step.as_secs_f64(),
+            self.m.policy.as_secs_f64(),
+            100.0 * self.parallel_efficiency()
+        );
         let fractions: Vec<String> = self.stage_fractions().iter().map(|(k, v)| format!("{k} {:.1}%", 100.0 * v)).collect();
         println!("  env stages (CPU): {}", fractions.join(", "));
         let fmt = |l: Option<f64>| l.map_or("?".to_owned(), |v| format!("{v:.2}"));
@@ -371,9 +381,7 @@ impl BenchProgress {
     fn new(seconds: f64) -> Self {
         let bar = std::io::stderr().is_terminal().then(|| {
             let b = ProgressBar::with_draw_target(Some((seconds * 10.0) as u64), ProgressDrawTarget::stderr_with_hz(4));
-            b.set_style(
-                ProgressStyle::with_template("bench sim [{bar:30}] {msg}").expect("valid template").progress_chars("=> "),
-            );
+            b.set_style(ProgressStyle::with_template("bench sim [{bar:30}] {msg}").expect("valid template").progress_chars("=> "));
             b
         });
         Self { bar, seconds, last_plain: Instant::now() }
@@ -382,12 +390,8 @@ impl BenchProgress {
     fn update(&mut self, elapsed: f64, env_steps: u64, e: &Episodes) {
         let rate = env_steps as f64 / elapsed.max(1e-9);
         let success = e.success_rate().map_or("-".to_owned(), |r| format!("{:.1}%", 100.0 * r));
-        let line = format!(
-            "{elapsed:.1}/{:.1} s  {:.1}k env-steps/s  episodes {}  success {success}",
-            self.seconds,
-            rate / 1e3,
-            e.finished
-        );
+        let line =
+            format!("{elapsed:.1}/{:.1} s  {:.1}k env-steps/s  episodes {}  success {success}", self.seconds, rate / 1e3, e.finished);
         if let Some(b) = &self.bar {
             b.set_position((elapsed * 10.0) as u64);
             b.set_message(line);

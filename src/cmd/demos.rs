@@ -115,7 +115,8 @@ pub fn run(args: Args) -> anyhow::Result<()> {
         bail!("--out {} is a folder; give a file name", args.out.display());
     }
     let (pool, threads) = pool(args.threads)?;
-    let meta = DemoMeta { expert_noise: args.noise, seed: args.seed, curriculum_switched: true, ..DemoMeta::new(args.horizon, env.clone()) };
+    let meta =
+        DemoMeta { expert_noise: args.noise, seed: args.seed, curriculum_switched: true, ..DemoMeta::new(args.horizon, env.clone()) };
     let mut writer = DemoWriter::create(&args.out, meta)?;
     let mut progress = Progress::new(args.episodes, args.quiet);
     let t0 = Instant::now();

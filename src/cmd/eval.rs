@@ -306,16 +306,16 @@ pub fn run(args: Args) -> anyhow::Result<()> {
     }
     let cfg = RunConfig::resolve("default", None, &args.set)?;
     let model = match &args.checkpoint {
-        Some(p) => Some(
-            checkpoint::load_model(p, None).with_context(|| format!("--checkpoint {}: cannot evaluate it", p.display()))?,
-        ),
+        Some(p) => Some(checkpoint::load_model(p, None).with_context(|| format!("--checkpoint {}: cannot evaluate it", p.display()))?),
         None => None,
     };
     if args.mean_action && model.is_none() {
         bail!("--mean-action applies to a --checkpoint, not to --policy {}", args.policy.as_deref().unwrap_or(""));
     }
     let (policy, name) = match (&model, args.policy.as_deref()) {
-        (Some(m), _) => (EvalPolicy::Model { model: m, mean: args.mean_action }, args.checkpoint.as_ref().expect("set").display().to_string()),
+        (Some(m), _) => {
+            (EvalPolicy::Model { model: m, mean: args.mean_action }, args.checkpoint.as_ref().expect("set").display().to_string())
+        }
         (None, Some("expert")) => (EvalPolicy::Expert, "expert".to_string()),
         _ => (EvalPolicy::Random, "random".to_string()),
     };

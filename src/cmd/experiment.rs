@@ -174,7 +174,13 @@ impl Runner {
             std::fs::create_dir_all(dir.join(sub)).with_context(|| format!("cannot create {}", dir.join(sub).display()))?;
         }
         let env_sets = sets.iter().filter(|s| s.trim_start().starts_with("env.")).cloned().collect();
-        Ok(Self { exe: std::env::current_exe().context("cannot find the liftrl executable")?, dir: dir.to_path_buf(), force, env_sets, done: Vec::new() })
+        Ok(Self {
+            exe: std::env::current_exe().context("cannot find the liftrl executable")?,
+            dir: dir.to_path_buf(),
+            force,
+            env_sets,
+            done: Vec::new(),
+        })
     }
 
     fn path(&self, rel: &str) -> PathBuf {
@@ -209,11 +215,7 @@ impl Runner {
         if !out.status.success() {
             let text = std::fs::read_to_string(&log).unwrap_or_default();
             let tail: Vec<&str> = text.lines().rev().take(8).collect();
-            bail!(
-                "step {name} failed ({}): {command}\n{}",
-                out.status,
-                tail.into_iter().rev().collect::<Vec<_>>().join("\n")
-            );
+            bail!("step {name} failed ({}): {command}\n{}", out.status, tail.into_iter().rev().collect::<Vec<_>>().join("\n"));
         }
         let r = StepRecord {
             name: name.into(),
@@ -231,11 +233,28 @@ impl Runner {
     }
 
     /// `liftrl eval … --json` of a checkpoint (or `--policy expert`).
-    fn eval(&mut self, name: &str, policy: &[String], envs: usize, episodes: usize, mean: bool, seed: u64) -> anyhow::Result<(Eval, StepRecord)> {
+    fn eval(
+        &mut self,
+        name: &str,
+        policy: &[String],
+        envs: usize,
+        episodes: usize,
+        mean: bool,
+        seed: u64,
+    ) -> anyhow::Result<(Eval, StepRecord)> {
         let out = self.path(&format!("steps/{name}.json"));
         let mut a: Vec<String> = vec!["eval".into()];
         a.extend(policy.iter().cloned());
-        a.extend(["--envs".into(), envs.to_string(), "--episodes-per-env".into(), episodes.to_string(), "--seed".into(), seed.to_string(), "--json".into(), "--quiet".into()]);
+        a.extend([
+            "--envs".into(),
+            envs.to_string(),
+            "--episodes-per-env".into(),
+            episodes.to_string(),
+            "--seed".into(),
+            seed.to_string(),
+            "--json".into(),
+            "--quiet".into(),
+        ]);
         if mean {
             a.push("--mean-action".into());
         }
@@ -296,7 +315,8 @@ pub fn run(args: Args) -> anyhow::Result<()> {
     let started = Instant::now();
     let mut sections = Vec::new();
     type Section = fn(&mut Runner, &Args) -> anyhow::Result<String>;
-    let plan: [(Which, &str, Section); 3] = [(Which::Table2, "table2", table2), (Which::Table1, "table1", table1), (Which::Chunks, "chunks", chunks)];
+    let plan: [(Which, &str, Section); 3] =
+        [(Which::Table2, "table2", table2), (Which::Table1, "table1", table1), (Which::Chunks, "chunks", chunks)];
     for (which, name, section) in plan {
         if args.which == which || args.which == Which::All {
             let md = section(&mut r, &args)?;
@@ -417,7 +437,20 @@ fn table2(r: &mut Runner, a: &Args) -> anyhow::Result<String> {
     r.step(
         "pretrain_untrained",
         &[
-            vec!["pretrain".into(), "--algo".into(), "bc".into(), "--demos".into(), demos.display().to_string(), "--steps".into(), "0".into(), "--seed".into(), a.seed.to_string(), "--out".into(), untrained.display().to_string(), "--quiet".into()],
+            vec![
+                "pretrain".into(),
+                "--algo".into(),
+                "bc".into(),
+                "--demos".into(),
+                demos.display().to_string(),
+                "--steps".into(),
+                "0".into(),
+                "--seed".into(),
+                a.seed.to_string(),
+                "--out".into(),
+                untrained.display().to_string(),
+                "--quiet".into(),
+            ],
             sets(a),
         ]
         .concat(),
@@ -470,7 +503,15 @@ fn table2(r: &mut Runner, a: &Args) -> anyhow::Result<String> {
         series.push((format!("{name}, mean action"), csv.series("step", "eval/success_mean"), color, false));
         series.push((format!("{name}, sampled"), csv.series("step", "eval/success_sampled"), color, true));
     }
-    plot(&png, &format!("Offline success during pretraining ({} envs × 1 episode per point)", a.curve_envs), "gradient step", "success rate", &series, None, Some((0.0, 1.0)))?;
+    plot(
+        &png,
+        &format!("Offline success during pretraining ({} envs × 1 episode per point)", a.curve_envs),
+        "gradient step",
+        "success rate",
+        &series,
+        None,
+        Some((0.0, 1.0)),
+    )?;
     let _ = writeln!(md, "![offline curves](table2.png)\n");
     md.push_str(&commands(&r.done[first..]));
     Ok(md)
@@ -542,8 +583,21 @@ fn table1(r: &mut Runner, a: &Args) -> anyhow::Result<String> {
         let last = tail.iter().filter(|v| v.is_finite()).sum::<f64>() / tail.iter().filter(|v| v.is_finite()).count().max(1) as f64;
         let steps = csv.col("env_steps").last().copied().unwrap_or(0.0);
         let fin = r.path(&format!("runs/{name}/checkpoints/final.safetensors"));
-        let (e, _) = r.eval(&format!("eval_{name}_final"), &["--checkpoint".into(), fin.display().to_string()], a.small_eval_envs, 2, false, 2000 + a.seed)?;
-        let peak = csv.series("iteration", "train/success_rate").into_iter().fold((f64::NAN, 0.0), |b, p| if p.1 > b.1 || b.0.is_nan() { (p.0, p.1) } else { b });
+        let (e, _) = r.eval(
+            &format!("eval_{name}_final"),
+            &["--checkpoint".into(), fin.display().to_string()],
+            a.small_eval_envs,
+            2,
+            false,
+            2000 + a.seed,
+        )?;
+        let peak = csv.series("iteration", "train/success_rate").into_iter().fold((f64::NAN, 0.0), |b, p| {
+            if p.1 > b.1 || b.0.is_nan() {
+                (p.0, p.1)
+            } else {
+                b
+            }
+        });
         rows.push(format!(
             "| {label} | {} | {} (iteration {:.0}) | {} | {} | {:.2} M | {:.0} min |",
             hit.map_or(format!("> {}", a.iterations), |i| format!("{i:.0}")),
@@ -559,7 +613,15 @@ fn table1(r: &mut Runner, a: &Args) -> anyhow::Result<String> {
         curves.push((format!("{label}: lift"), csv.series("iteration", "train/lift_rate"), color, true));
     }
     let png = r.path("table1.png");
-    plot(&png, "PPO: training success (solid) and lift rate (dashed), rolling 100 episodes", "PPO iteration", "rate", &curves, Some(a.threshold), Some((0.0, 1.0)))?;
+    plot(
+        &png,
+        "PPO: training success (solid) and lift rate (dashed), rolling 100 episodes",
+        "PPO iteration",
+        "rate",
+        &curves,
+        Some(a.threshold),
+        Some((0.0, 1.0)),
+    )?;
     let mut md = String::new();
     let _ = writeln!(
         md,
@@ -583,7 +645,11 @@ fn table1(r: &mut Runner, a: &Args) -> anyhow::Result<String> {
         md.push('\n');
     }
     if let (Some(s), Some(ar)) = (reached[0], reached[2]) {
-        let _ = writeln!(md, "\nArCHer → PPO reached the threshold in {:.0} % fewer iterations than PPO from scratch (seed 1: 32 %).", 100.0 * (1.0 - ar / s.max(1.0)));
+        let _ = writeln!(
+            md,
+            "\nArCHer → PPO reached the threshold in {:.0} % fewer iterations than PPO from scratch (seed 1: 32 %).",
+            100.0 * (1.0 - ar / s.max(1.0))
+        );
     }
     let _ = writeln!(md, "\n![PPO curves](table1.png)\n");
     md.push_str(&commands(&r.done[first..]));
@@ -603,7 +669,14 @@ fn chunks(r: &mut Runner, a: &Args) -> anyhow::Result<String> {
         let (m, _) = r.eval(&format!("eval_archer_k{k}_mean"), &pol, a.small_eval_envs, 2, true, 3000 + a.seed)?;
         let (s, _) = r.eval(&format!("eval_archer_k{k}_sampled"), &pol, a.small_eval_envs, 2, false, 3000 + a.seed)?;
         let name = format!("chunk_k{k}");
-        let extra = vec!["--set".into(), format!("model.chunk_len={k}"), "--freeze-actor-iters".into(), "0".into(), "--lr-ramp-iters".into(), "0".into()];
+        let extra = vec![
+            "--set".into(),
+            format!("model.chunk_len={k}"),
+            "--freeze-actor-iters".into(),
+            "0".into(),
+            "--lr-ramp-iters".into(),
+            "0".into(),
+        ];
         let (csv, rec) = train(r, &name, &train_args(r, a, &name, a.chunk_iterations, &extra))?;
         let tail = |col: &str| {
             let v = csv.col(col);
@@ -623,8 +696,24 @@ fn chunks(r: &mut Runner, a: &Args) -> anyhow::Result<String> {
         succ.push((format!("k = {k}: lift"), csv.series("iteration", "train/lift_rate"), color, true));
         ret.push((format!("k = {k}"), csv.series("iteration", "train/mean_return"), color, false));
     }
-    plot(&r.path("chunks.png"), "PPO from scratch: success (solid) and lift rate (dashed) by chunk length", "PPO iteration", "rate", &succ, None, Some((0.0, 1.0)))?;
-    plot(&r.path("chunks_return.png"), "PPO from scratch: mean episode return by chunk length", "PPO iteration", "return", &ret, None, None)?;
+    plot(
+        &r.path("chunks.png"),
+        "PPO from scratch: success (solid) and lift rate (dashed) by chunk length",
+        "PPO iteration",
+        "rate",
+        &succ,
+        None,
+        Some((0.0, 1.0)),
+    )?;
+    plot(
+        &r.path("chunks_return.png"),
+        "PPO from scratch: mean episode return by chunk length",
+        "PPO iteration",
+        "return",
+        &ret,
+        None,
+        None,
+    )?;
     let mut md = String::new();
     let _ = writeln!(md, "## Chunk length k (seed 1: k = 4 beats 1 and 8)\n");
     let _ = writeln!(

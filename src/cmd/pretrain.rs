@@ -385,7 +385,8 @@ pub fn run(args: Args) -> anyhow::Result<()> {
             }
             if step.is_multiple_of(args.log_every) || step == args.steps || eval_now {
                 last = acc.means();
-                let ev = |r: &Option<EvalReport>, f: fn(&EvalReport) -> f64| if eval_now { r.as_ref().map_or(f64::NAN, f) } else { f64::NAN };
+                let ev =
+                    |r: &Option<EvalReport>, f: fn(&EvalReport) -> f64| if eval_now { r.as_ref().map_or(f64::NAN, f) } else { f64::NAN };
                 let evals = [
                     ev(&eval_s, |r| r.success_rate),
                     ev(&eval_m, |r| r.success_rate),
@@ -422,12 +423,8 @@ pub fn run(args: Args) -> anyhow::Result<()> {
     );
     if args.json {
         let names = &COLUMNS[2..14];
-        let last_json: serde_json::Map<String, serde_json::Value> = names
-            .iter()
-            .zip(last)
-            .filter(|(_, v)| v.is_finite())
-            .map(|(n, v)| (n.to_string(), serde_json::json!(v)))
-            .collect();
+        let last_json: serde_json::Map<String, serde_json::Value> =
+            names.iter().zip(last).filter(|(_, v)| v.is_finite()).map(|(n, v)| (n.to_string(), serde_json::json!(v))).collect();
         let s = Summary {
             algo: algo_name,
             steps: step,

@@ -50,7 +50,13 @@ pub fn simworker(args: SimworkerArgs) -> anyhow::Result<()> {
         anyhow::bail!("--worker {}: the run has {} workers (0..{})", args.worker, config.pipeline.workers, config.pipeline.workers);
     }
     let stop = stop_flag()?;
-    let opts = simworker::process::WorkerOptions { run, config, worker: args.worker, incarnation: args.common.incarnation, no_learner: args.no_learner };
+    let opts = simworker::process::WorkerOptions {
+        run,
+        config,
+        worker: args.worker,
+        incarnation: args.common.incarnation,
+        no_learner: args.no_learner,
+    };
     simworker::process::run(opts, &stop)?;
     Ok(())
 }

@@ -43,7 +43,8 @@ pub struct Args {
 /// Runs `liftrl serve`.
 pub fn run(args: Args) -> anyhow::Result<()> {
     let stop = stop_flag()?;
-    let model = shared::nn::checkpoint::load_model(&args.checkpoint, None).with_context(|| format!("--checkpoint {}", args.checkpoint.display()))?;
+    let model = shared::nn::checkpoint::load_model(&args.checkpoint, None)
+        .with_context(|| format!("--checkpoint {}", args.checkpoint.display()))?;
     let mut overrides = args.set.clone();
     if let Some(w) = args.workers {
         overrides.push(format!("pipeline.workers={w}"));
@@ -77,9 +78,13 @@ pub fn run(args: Args) -> anyhow::Result<()> {
     );
     let t0 = Instant::now();
     let deadline = args.seconds.map(Duration::from_secs_f64);
-    let outcome = launched.watch(&stop, || deadline.is_some_and(|d| t0.elapsed() >= d), |m| {
-        eprintln!("serve: v{} {}", m.policy_version, describe(m));
-    });
+    let outcome = launched.watch(
+        &stop,
+        || deadline.is_some_and(|d| t0.elapsed() >= d),
+        |m| {
+            eprintln!("serve: v{} {}", m.policy_version, describe(m));
+        },
+    );
     launched.shutdown();
     outcome
 }

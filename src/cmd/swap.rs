@@ -92,7 +92,12 @@ pub fn run(args: Args) -> anyhow::Result<()> {
             let st = *s.user_header();
             if st.last_handled_version == version && (st.accepted > before.accepted || st.refused > before.refused) {
                 if st.last_refused != 0 {
-                    bail!("the actor refused {}: {}; it keeps running policy version {}", args.checkpoint.display(), st.last_refusal.as_str(), st.version);
+                    bail!(
+                        "the actor refused {}: {}; it keeps running policy version {}",
+                        args.checkpoint.display(),
+                        st.last_refusal.as_str(),
+                        st.version
+                    );
                 }
                 println!("swapped: the actor runs {} as policy version {version}", args.checkpoint.display());
                 return Ok(());

@@ -102,10 +102,14 @@ pub fn run(args: Args) -> anyhow::Result<()> {
     );
     let mut progress = Progress::new(cfg.run.iterations, args.quiet);
     let mut recorder = Recorder::new(&run, &cfg);
-    let outcome = launched.watch(&stop, || false, |m| {
-        progress.update(m);
-        recorder.on_iteration(m.iteration);
-    });
+    let outcome = launched.watch(
+        &stop,
+        || false,
+        |m| {
+            progress.update(m);
+            recorder.on_iteration(m.iteration);
+        },
+    );
     progress.finish();
     recorder.finish();
     let stopped_by_user = stop.load(Ordering::Relaxed);
@@ -187,7 +191,6 @@ fn timestamp_name() -> String {
     let year = yoe + era * 400 + i64::from(month <= 2);
     format!("{year:04}-{month:02}-{day:02}_{:02}-{:02}-{:02}", s / 3600, s % 3600 / 60, s % 60)
 }
-
 
 /// Records an evaluation episode every `run.record_every` iterations, in a background thread
 /// of the launcher, from the checkpoint the learner wrote for that iteration. One recording

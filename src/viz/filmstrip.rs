@@ -190,7 +190,15 @@ struct Outline {
     color: RGBColor,
 }
 
-fn draw_view(root: &Area, font: FontFamily, view: &View, origin: (i32, i32), scene: &SceneSnapshot, tcp: [f32; 3], cfg: &EnvConfig) -> anyhow::Result<()> {
+fn draw_view(
+    root: &Area,
+    font: FontFamily,
+    view: &View,
+    origin: (i32, i32),
+    scene: &SceneSnapshot,
+    tcp: [f32; 3],
+    cfg: &EnvConfig,
+) -> anyhow::Result<()> {
     let px = |p: (f32, f32)| view.pixel(origin, p);
     let mut shapes: Vec<Outline> = Vec::new();
     let mut add = |o: &ObjectSnapshot, color: RGBColor| {

@@ -30,7 +30,7 @@ use serde::Serialize;
 use shared::env_config::EnvConfig;
 use shared::layout::{ACT_DIM, OBS_DIM, OBS_GROUPS};
 use simworker::reward::RewardTerms;
-use simworker::snapshot::{ObjectSnapshot, PoseSnapshot, ShapeKind, SceneSnapshot};
+use simworker::snapshot::{ObjectSnapshot, PoseSnapshot, SceneSnapshot, ShapeKind};
 
 use super::episode::Frame;
 use super::geom;

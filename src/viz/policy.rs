@@ -118,8 +118,8 @@ impl Policy {
             PolicySpec::Random => Kind::Random(rng),
             PolicySpec::Expert => Kind::Expert(Box::new(Expert::new(cfg, robot, 1, seed, 0.0))),
             PolicySpec::Checkpoint(path) => {
-                let model = checkpoint::load_model(path, None)
-                    .with_context(|| format!("cannot use policy checkpoint `{}`", path.display()))?;
+                let model =
+                    checkpoint::load_model(path, None).with_context(|| format!("cannot use policy checkpoint `{}`", path.display()))?;
                 let ws = InferWorkspace::with_threads(&model, 1, 1);
                 let k = model.config().chunk_len;
                 Kind::Model(Box::new(ModelPolicy { model, ws, choice, rng, chunk: vec![0.0; k * ACT_DIM], next: k }))
@@ -158,9 +158,7 @@ impl ModelPolicy {
                 ActionChoice::Sample => ActMode::Sample(&mut self.rng),
                 ActionChoice::Mean => ActMode::Mean,
             };
-            self.model
-                .act(&mut self.ws, obs, mode, &mut self.chunk, &mut logp, &mut value)
-                .context("running the policy model")?;
+            self.model.act(&mut self.ws, obs, mode, &mut self.chunk, &mut logp, &mut value).context("running the policy model")?;
             self.next = 0;
         }
         out.copy_from_slice(&self.chunk[self.next * ACT_DIM..(self.next + 1) * ACT_DIM]);

@@ -148,10 +148,7 @@ pub fn read_csv(path: &Path) -> Vec<HashMap<String, String>> {
     let mut lines = text.lines();
     let Some(header) = lines.next() else { return Vec::new() };
     let cols: Vec<&str> = header.split(',').collect();
-    lines
-        .filter(|l| !l.is_empty())
-        .map(|l| cols.iter().zip(l.split(',')).map(|(c, v)| (c.to_string(), v.to_string())).collect())
-        .collect()
+    lines.filter(|l| !l.is_empty()).map(|l| cols.iter().zip(l.split(',')).map(|(c, v)| (c.to_string(), v.to_string())).collect()).collect()
 }
 
 /// Column `col` of every row, parsed.
@@ -164,11 +161,7 @@ pub fn processes(run: &Path) -> HashMap<String, (u32, u32)> {
     let text = std::fs::read_to_string(run.join("processes.json")).unwrap_or_default();
     let v: serde_json::Value = serde_json::from_str(&text).unwrap_or(serde_json::Value::Null);
     v.as_object()
-        .map(|m| {
-            m.iter()
-                .filter_map(|(k, v)| Some((k.clone(), (v["pid"].as_u64()? as u32, v["incarnation"].as_u64()? as u32))))
-                .collect()
-        })
+        .map(|m| m.iter().filter_map(|(k, v)| Some((k.clone(), (v["pid"].as_u64()? as u32, v["incarnation"].as_u64()? as u32)))).collect())
         .unwrap_or_default()
 }
 

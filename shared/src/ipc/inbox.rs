@@ -39,9 +39,7 @@ impl Inbox {
     /// Collects what arrived without blocking.
     pub fn poll(&self) -> Result<InboxEvents, IpcError> {
         let mut ev = InboxEvents::default();
-        self.listener
-            .try_wait(|a| ev.0 |= 1 << (a.id.as_value() & 31))
-            .map_err(|e| IpcError::new("poll inbox", &self.name, e))?;
+        self.listener.try_wait(|a| ev.0 |= 1 << (a.id.as_value() & 31)).map_err(|e| IpcError::new("poll inbox", &self.name, e))?;
         Ok(ev)
     }
 
@@ -76,9 +74,6 @@ impl Doorbell {
     /// Rings with event `id` (one of [`event`]'s constants).
     pub fn ring(&self, id: usize) -> Result<(), IpcError> {
         debug_assert!(id <= event::MAX);
-        self.notifier
-            .notify_with_custom_event_id(EventId::new(id))
-            .map(|_| ())
-            .map_err(|e| IpcError::new("ring inbox", &self.name, e))
+        self.notifier.notify_with_custom_event_id(EventId::new(id)).map(|_| ()).map_err(|e| IpcError::new("ring inbox", &self.name, e))
     }
 }

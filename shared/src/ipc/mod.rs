@@ -34,8 +34,9 @@ pub mod payload;
 mod services;
 
 pub use inbox::{Doorbell, Inbox, InboxEvents};
-pub use services::{stream_publisher, stream_subscriber, Backpressure, fnv1a, 
-    ActionsPort, IpcError, MetricsPort, RunId, RunServices, StatusPort, StepsPort, TransportLimits, WeightsPort,
+pub use services::{
+    fnv1a, stream_publisher, stream_subscriber, ActionsPort, Backpressure, IpcError, MetricsPort, RunId, RunServices, StatusPort,
+    StepsPort, TransportLimits, WeightsPort,
 };
 
 /// The iceoryx2 service type every liftrl process uses (inter-process, single-threaded ports).

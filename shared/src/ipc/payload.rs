@@ -21,10 +21,7 @@ use crate::layout::{ACT_DIM, OBS_DIM};
 /// Wall-clock nanoseconds since the Unix epoch: comparable between processes on one machine,
 /// used to time the transport stage.
 pub fn now_ns() -> u64 {
-    std::time::SystemTime::now()
-        .duration_since(std::time::UNIX_EPOCH)
-        .map(|d| d.as_nanos() as u64)
-        .unwrap_or(0)
+    std::time::SystemTime::now().duration_since(std::time::UNIX_EPOCH).map(|d| d.as_nanos() as u64).unwrap_or(0)
 }
 
 /// Fixed-size, NUL-padded UTF-8 text for headers (a refusal reason, a checkpoint name).

@@ -195,7 +195,11 @@ impl RunServices {
 
     /// A lossless stream service: no history, no overwriting, queues and borrows sized by the
     /// [`TransportLimits`].
-    fn stream<H: core::fmt::Debug + ZeroCopySend>(&self, what: &str, max_publishers: usize) -> Result<PortFactory<Ipc, [f32], H>, IpcError> {
+    fn stream<H: core::fmt::Debug + ZeroCopySend>(
+        &self,
+        what: &str,
+        max_publishers: usize,
+    ) -> Result<PortFactory<Ipc, [f32], H>, IpcError> {
         let (name, full) = self.name(what)?;
         let l = self.limits;
         self.node
@@ -242,10 +246,7 @@ impl RunServices {
         self.latest_only::<IterationMetrics>("metrics")
     }
 
-    fn latest_only<H: core::fmt::Debug + ZeroCopySend>(
-        &self,
-        what: &str,
-    ) -> Result<PortFactory<Ipc, [u8], H>, IpcError> {
+    fn latest_only<H: core::fmt::Debug + ZeroCopySend>(&self, what: &str) -> Result<PortFactory<Ipc, [u8], H>, IpcError> {
         let (name, full) = self.name(what)?;
         self.node
             .service_builder(&name)

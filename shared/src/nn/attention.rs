@@ -253,14 +253,7 @@ mod tests {
         for causal in [false, true] {
             let (n, t, heads, dh) = (16, 4, 2, 3);
             let (c, nn) = (heads * dh, n * t);
-            let d = AttnDims {
-                n,
-                tq: t,
-                tk: t,
-                heads,
-                dh,
-                causal,
-            };
+            let d = AttnDims { n, tq: t, tk: t, heads, dh, causal };
             let mut qkv = randn(3 * c * nn, 1.0, 20);
             let wy = randn(c * nn, 1.0, 21);
             let f = |qkv: &[f32]| {
@@ -282,11 +275,7 @@ mod tests {
                 let (q, kv) = qkv.split_at(c * nn);
                 attention_backward(dq, dk, dv, &wy, nn, q, nn, kv, &kv[c * nn..], nn, &att, d);
             }
-            let what = if causal {
-                "causal self-attention"
-            } else {
-                "self-attention"
-            };
+            let what = if causal { "causal self-attention" } else { "self-attention" };
             check_grad(what, &mut qkv, &g, 1e-2, f);
         }
     }
@@ -298,14 +287,7 @@ mod tests {
         let (n, tq, tk, kv_tokens, heads, dh) = (32, 2, 5, 6, 2, 4);
         let c = heads * dh;
         let (nq, nk) = (n * tq, n * kv_tokens);
-        let d = AttnDims {
-            n,
-            tq,
-            tk,
-            heads,
-            dh,
-            causal: false,
-        };
+        let d = AttnDims { n, tq, tk, heads, dh, causal: false };
         let mut q = randn(c * nq, 1.0, 22);
         let mut kv = randn(2 * c * nk, 1.0, 23);
         let wy = randn(c * nq, 1.0, 24);
@@ -320,20 +302,7 @@ mod tests {
         let (mut dq, mut dkv) = (vec![f32::NAN; q.len()], vec![0.0; kv.len()]);
         {
             let (dk, dv) = dkv.split_at_mut(c * nk);
-            attention_backward(
-                &mut dq,
-                dk,
-                dv,
-                &wy,
-                nq,
-                &q,
-                nq,
-                &kv,
-                &kv[c * nk..],
-                nk,
-                &att,
-                d,
-            );
+            attention_backward(&mut dq, dk, dv, &wy, nq, &q, nq, &kv, &kv[c * nk..], nk, &att, d);
         }
         let (q0, kv0) = (q.clone(), kv.clone());
         check_grad("cross-attention dq", &mut q, &dq, 1e-2, |q| f(q, &kv0));
@@ -347,14 +316,7 @@ mod tests {
     fn causal_probabilities() {
         let (n, t, heads, dh) = (16, 5, 1, 4);
         let (c, nn) = (heads * dh, n * t);
-        let d = AttnDims {
-            n,
-            tq: t,
-            tk: t,
-            heads,
-            dh,
-            causal: true,
-        };
+        let d = AttnDims { n, tq: t, tk: t, heads, dh, causal: true };
         let qkv = randn(3 * c * nn, 1.0, 25);
         let mut y = vec![0.0; c * nn];
         let mut att = vec![0.0; t * t * n];

@@ -228,135 +228,64 @@ pub fn encode(model: &ActorCritic, train: Option<&TrainState>) -> Result<Vec<u8>
     meta.insert("format".to_string(), "pt".to_string());
     meta.insert(KEY_FORMAT.to_string(), FORMAT_VERSION.to_string());
     meta.insert(KEY_KIND.to_string(), KIND.to_string());
-    meta.insert(
-        KEY_CONFIG.to_string(),
-        serde_json::to_string(model.config()).map_err(ser)?,
-    );
+    meta.insert(KEY_CONFIG.to_string(), serde_json::to_string(model.config()).map_err(ser)?);
     let norm = model.obs_norm();
-    let nm = ObsNormMeta {
-        count: norm.count(),
-        frozen: norm.is_frozen(),
-    };
-    meta.insert(
-        KEY_OBS_NORM.to_string(),
-        serde_json::to_string(&nm).map_err(ser)?,
-    );
+    let nm = ObsNormMeta { count: norm.count(), frozen: norm.is_frozen() };
+    meta.insert(KEY_OBS_NORM.to_string(), serde_json::to_string(&nm).map_err(ser)?);
 
     // (name, dtype, shape, bytes)
     let mut tensors: Vec<(String, Dtype, Vec<usize>, Vec<u8>)> = Vec::new();
     let p = model.params();
     for e in model.layout().entries() {
-        tensors.push((
-            e.name.clone(),
-            Dtype::F32,
-            e.shape.clone(),
-            f32_bytes(&p[e.range()]),
-        ));
+        tensors.push((e.name.clone(), Dtype::F32, e.shape.clone(), f32_bytes(&p[e.range()])));
     }
-    tensors.push((
-        "obs_norm.mean".into(),
-        Dtype::F32,
-        vec![OBS_DIM],
-        f32_bytes(norm.mean()),
-    ));
-    tensors.push((
-        "obs_norm.var".into(),
-        Dtype::F32,
-        vec![OBS_DIM],
-        f32_bytes(norm.var()),
-    ));
+    tensors.push(("obs_norm.mean".into(), Dtype::F32, vec![OBS_DIM], f32_bytes(norm.mean())));
+    tensors.push(("obs_norm.var".into(), Dtype::F32, vec![OBS_DIM], f32_bytes(norm.var())));
 
     if let Some(t) = train {
         let optimizer = match &t.optimizer {
             None => None,
             Some(opt) => {
                 if opt.layout() != model.layout() {
-                    return Err(CheckpointErrorKind::TrainState(
-                        "the optimiser belongs to another model layout".into(),
-                    )
-                    .into());
+                    return Err(CheckpointErrorKind::TrainState("the optimiser belongs to another model layout".into()).into());
                 }
                 let (m, v) = opt.moments();
                 let np = model.num_params();
                 tensors.push(("optim.exp_avg".into(), Dtype::F32, vec![np], f32_bytes(m)));
-                tensors.push((
-                    "optim.exp_avg_sq".into(),
-                    Dtype::F32,
-                    vec![np],
-                    f32_bytes(v),
-                ));
-                let steps: Vec<u8> = opt
-                    .steps()
-                    .iter()
-                    .flat_map(|&s| (s as i64).to_le_bytes())
-                    .collect();
-                tensors.push((
-                    "optim.step".into(),
-                    Dtype::I64,
-                    vec![opt.steps().len()],
-                    steps,
-                ));
-                let frozen = model
-                    .layout()
-                    .entries()
-                    .iter()
-                    .zip(opt.frozen())
-                    .filter(|(_, &f)| f)
-                    .map(|(e, _)| e.name.clone())
-                    .collect();
+                tensors.push(("optim.exp_avg_sq".into(), Dtype::F32, vec![np], f32_bytes(v)));
+                let steps: Vec<u8> = opt.steps().iter().flat_map(|&s| (s as i64).to_le_bytes()).collect();
+                tensors.push(("optim.step".into(), Dtype::I64, vec![opt.steps().len()], steps));
+                let frozen = model.layout().entries().iter().zip(opt.frozen()).filter(|(_, &f)| f).map(|(e, _)| e.name.clone()).collect();
                 let lr = ParamGroup::ALL.iter().map(|&g| (g, opt.lr(g))).collect();
-                Some(OptimMeta {
-                    config: opt.config().clone(),
-                    lr,
-                    frozen,
-                })
+                Some(OptimMeta { config: opt.config().clone(), lr, frozen })
             }
         };
         for (name, v) in &t.extra {
-            tensors.push((
-                format!("extra.{name}"),
-                Dtype::F32,
-                vec![v.len()],
-                f32_bytes(v),
-            ));
+            tensors.push((format!("extra.{name}"), Dtype::F32, vec![v.len()], f32_bytes(v)));
         }
-        let tm = TrainMeta {
-            optimizer,
-            counters: t.counters.clone(),
-            rng: t.rng.clone(),
-            extra: t.extra.keys().cloned().collect(),
-        };
-        meta.insert(
-            KEY_TRAIN.to_string(),
-            serde_json::to_string(&tm).map_err(ser)?,
-        );
+        let tm = TrainMeta { optimizer, counters: t.counters.clone(), rng: t.rng.clone(), extra: t.extra.keys().cloned().collect() };
+        meta.insert(KEY_TRAIN.to_string(), serde_json::to_string(&tm).map_err(ser)?);
     }
 
     let views = tensors
         .iter()
         .map(|(name, dt, shape, bytes)| {
-            TensorView::new(*dt, shape.clone(), bytes)
-                .map(|v| (name.clone(), v))
-                .map_err(|e| CheckpointErrorKind::Serialize(e.to_string()))
+            TensorView::new(*dt, shape.clone(), bytes).map(|v| (name.clone(), v)).map_err(|e| CheckpointErrorKind::Serialize(e.to_string()))
         })
         .collect::<std::result::Result<Vec<_>, _>>()?;
-    Ok(safetensors::serialize(views, Some(meta))
-        .map_err(|e| CheckpointErrorKind::Serialize(e.to_string()))?)
+    Ok(safetensors::serialize(views, Some(meta)).map_err(|e| CheckpointErrorKind::Serialize(e.to_string()))?)
 }
 
 /// Saves atomically to `path` (temp file in the same folder, fsync, rename).
 pub fn save(path: &Path, model: &ActorCritic, train: Option<&TrainState>) -> Result<()> {
     let bytes = encode(model, train).map_err(|e| e.at(path))?;
-    crate::fsutil::write_atomic(path, &bytes)
-        .map_err(|e| CheckpointError::from(CheckpointErrorKind::Io(e)).at(path))
+    crate::fsutil::write_atomic(path, &bytes).map_err(|e| CheckpointError::from(CheckpointErrorKind::Io(e)).at(path))
 }
-
 
 /// Loads and validates `path`. With `expect`, the file's config must match it
 /// ([`ModelConfig::first_difference`]).
 pub fn load(path: &Path, expect: Option<&ModelConfig>) -> Result<Checkpoint> {
-    let bytes = std::fs::read(path)
-        .map_err(|e| CheckpointError::from(CheckpointErrorKind::Io(e)).at(path))?;
+    let bytes = std::fs::read(path).map_err(|e| CheckpointError::from(CheckpointErrorKind::Io(e)).at(path))?;
     decode(&bytes, expect).map_err(|e| e.at(path))
 }
 
@@ -367,77 +296,37 @@ pub fn load_model(path: &Path, expect: Option<&ModelConfig>) -> Result<ActorCrit
 
 /// [`load`] from bytes in memory (a checkpoint received over IPC).
 pub fn decode(bytes: &[u8], expect: Option<&ModelConfig>) -> Result<Checkpoint> {
-    let st = SafeTensors::deserialize(bytes).map_err(|e| CheckpointErrorKind::Corrupt {
-        bytes: bytes.len(),
-        reason: e.to_string(),
-    })?;
+    let st = SafeTensors::deserialize(bytes).map_err(|e| CheckpointErrorKind::Corrupt { bytes: bytes.len(), reason: e.to_string() })?;
     let (_, header) =
-        SafeTensors::read_metadata(bytes).map_err(|e| CheckpointErrorKind::Corrupt {
-            bytes: bytes.len(),
-            reason: e.to_string(),
-        })?;
+        SafeTensors::read_metadata(bytes).map_err(|e| CheckpointErrorKind::Corrupt { bytes: bytes.len(), reason: e.to_string() })?;
     let empty = HashMap::new();
     let meta = header.metadata().as_ref().unwrap_or(&empty);
-    let get = |key: &'static str| {
-        meta.get(key).ok_or(CheckpointErrorKind::Metadata {
-            key,
-            reason: "missing (not a liftrl checkpoint?)".into(),
-        })
-    };
+    let get =
+        |key: &'static str| meta.get(key).ok_or(CheckpointErrorKind::Metadata { key, reason: "missing (not a liftrl checkpoint?)".into() });
     let version = get(KEY_FORMAT)?;
     if version.trim() != FORMAT_VERSION.to_string() {
-        return Err(CheckpointErrorKind::FormatVersion {
-            found: version.clone(),
-            supported: FORMAT_VERSION,
-        }
-        .into());
+        return Err(CheckpointErrorKind::FormatVersion { found: version.clone(), supported: FORMAT_VERSION }.into());
     }
     let kind = get(KEY_KIND)?;
     if kind != KIND {
-        return Err(CheckpointErrorKind::Metadata {
-            key: KEY_KIND,
-            reason: format!("{kind:?}, expected {KIND:?}"),
-        }
-        .into());
+        return Err(CheckpointErrorKind::Metadata { key: KEY_KIND, reason: format!("{kind:?}, expected {KIND:?}") }.into());
     }
     let cfg: ModelConfig =
-        serde_json::from_str(get(KEY_CONFIG)?).map_err(|e| CheckpointErrorKind::Metadata {
-            key: KEY_CONFIG,
-            reason: e.to_string(),
-        })?;
-    cfg.validate().map_err(|e| CheckpointErrorKind::Metadata {
-        key: KEY_CONFIG,
-        reason: e.to_string(),
-    })?;
+        serde_json::from_str(get(KEY_CONFIG)?).map_err(|e| CheckpointErrorKind::Metadata { key: KEY_CONFIG, reason: e.to_string() })?;
+    cfg.validate().map_err(|e| CheckpointErrorKind::Metadata { key: KEY_CONFIG, reason: e.to_string() })?;
     if let Some(want) = expect {
         if let Some((field, expected, found)) = want.first_difference(&cfg) {
-            return Err(CheckpointErrorKind::ConfigMismatch {
-                field,
-                expected,
-                found,
-            }
-            .into());
+            return Err(CheckpointErrorKind::ConfigMismatch { field, expected, found }.into());
         }
     }
     let nm: ObsNormMeta =
-        serde_json::from_str(get(KEY_OBS_NORM)?).map_err(|e| CheckpointErrorKind::Metadata {
-            key: KEY_OBS_NORM,
-            reason: e.to_string(),
-        })?;
+        serde_json::from_str(get(KEY_OBS_NORM)?).map_err(|e| CheckpointErrorKind::Metadata { key: KEY_OBS_NORM, reason: e.to_string() })?;
     let tm: Option<TrainMeta> = match meta.get(KEY_TRAIN) {
         None => None,
-        Some(s) => Some(
-            serde_json::from_str(s).map_err(|e| CheckpointErrorKind::Metadata {
-                key: KEY_TRAIN,
-                reason: e.to_string(),
-            })?,
-        ),
+        Some(s) => Some(serde_json::from_str(s).map_err(|e| CheckpointErrorKind::Metadata { key: KEY_TRAIN, reason: e.to_string() })?),
     };
 
-    let mut model = ActorCritic::zeroed(cfg).map_err(|e| CheckpointErrorKind::Metadata {
-        key: KEY_CONFIG,
-        reason: e.to_string(),
-    })?;
+    let mut model = ActorCritic::zeroed(cfg).map_err(|e| CheckpointErrorKind::Metadata { key: KEY_CONFIG, reason: e.to_string() })?;
     let mut known: Vec<String> = Vec::new();
     let layout = model.layout().clone();
     {
@@ -451,18 +340,10 @@ pub fn decode(bytes: &[u8], expect: Option<&ModelConfig>) -> Result<Checkpoint> 
     read_f32(&st, "obs_norm.mean", &[OBS_DIM], &mut mean)?;
     read_f32(&st, "obs_norm.var", &[OBS_DIM], &mut var)?;
     if let Some(i) = var.iter().position(|&v| v < 0.0) {
-        return Err(CheckpointErrorKind::NonFinite {
-            name: "obs_norm.var (negative)".into(),
-            index: i,
-        }
-        .into());
+        return Err(CheckpointErrorKind::NonFinite { name: "obs_norm.var (negative)".into(), index: i }.into());
     }
     if !(nm.count.is_finite() && nm.count >= 0.0) {
-        return Err(CheckpointErrorKind::Metadata {
-            key: KEY_OBS_NORM,
-            reason: format!("count {}", nm.count),
-        }
-        .into());
+        return Err(CheckpointErrorKind::Metadata { key: KEY_OBS_NORM, reason: format!("count {}", nm.count) }.into());
     }
     known.extend(["obs_norm.mean".to_string(), "obs_norm.var".to_string()]);
     model.obs_norm_mut().set_stats(&mean, &var, nm.count);
@@ -480,20 +361,14 @@ pub fn decode(bytes: &[u8], expect: Option<&ModelConfig>) -> Result<Checkpoint> 
                     read_f32(&st, "optim.exp_avg", &[np], &mut m)?;
                     read_f32(&st, "optim.exp_avg_sq", &[np], &mut v)?;
                     let steps = read_i64(&st, "optim.step", nt)?;
-                    known.extend(
-                        ["optim.exp_avg", "optim.exp_avg_sq", "optim.step"].map(String::from),
-                    );
+                    known.extend(["optim.exp_avg", "optim.exp_avg_sq", "optim.step"].map(String::from));
                     let mut frozen = vec![false; nt];
                     for name in &om.frozen {
                         let i = layout
                             .entries()
                             .iter()
                             .position(|e| &e.name == name)
-                            .ok_or_else(|| {
-                                CheckpointErrorKind::TrainState(format!(
-                                    "frozen tensor `{name}` is not in the layout"
-                                ))
-                            })?;
+                            .ok_or_else(|| CheckpointErrorKind::TrainState(format!("frozen tensor `{name}` is not in the layout")))?;
                         frozen[i] = true;
                     }
                     let mut lr = [om.config.lr; 3];
@@ -508,95 +383,55 @@ pub fn decode(bytes: &[u8], expect: Option<&ModelConfig>) -> Result<Checkpoint> 
             let mut extra = BTreeMap::new();
             for name in tm.extra {
                 let full = format!("extra.{name}");
-                let t = st
-                    .tensor(&full)
-                    .map_err(|_| CheckpointErrorKind::MissingTensor { name: full.clone() })?;
+                let t = st.tensor(&full).map_err(|_| CheckpointErrorKind::MissingTensor { name: full.clone() })?;
                 let n = t.shape().iter().product::<usize>();
                 let mut buf = vec![0.0; n];
                 read_f32(&st, &full, &[n], &mut buf)?;
                 known.push(full);
                 extra.insert(name, buf);
             }
-            Some(TrainState {
-                optimizer,
-                counters: tm.counters,
-                rng: tm.rng,
-                extra,
-            })
+            Some(TrainState { optimizer, counters: tm.counters, rng: tm.rng, extra })
         }
     };
     let mut names = st.names();
     names.sort();
     if let Some(name) = names.into_iter().find(|n| !known.iter().any(|k| k == n)) {
-        return Err(CheckpointErrorKind::UnexpectedTensor {
-            name: name.to_string(),
-        }
-        .into());
+        return Err(CheckpointErrorKind::UnexpectedTensor { name: name.to_string() }.into());
     }
     Ok(Checkpoint { model, train })
 }
 
 /// Copies tensor `name` (F32, shape `shape`) into `dst`, checking everything.
 fn read_f32(st: &SafeTensors<'_>, name: &str, shape: &[usize], dst: &mut [f32]) -> Result<()> {
-    let t = st
-        .tensor(name)
-        .map_err(|_| CheckpointErrorKind::MissingTensor { name: name.into() })?;
+    let t = st.tensor(name).map_err(|_| CheckpointErrorKind::MissingTensor { name: name.into() })?;
     if t.dtype() != Dtype::F32 {
-        return Err(CheckpointErrorKind::Dtype {
-            name: name.into(),
-            expected: "F32".into(),
-            found: format!("{:?}", t.dtype()),
-        }
-        .into());
+        return Err(CheckpointErrorKind::Dtype { name: name.into(), expected: "F32".into(), found: format!("{:?}", t.dtype()) }.into());
     }
     if t.shape() != shape {
-        return Err(CheckpointErrorKind::Shape {
-            name: name.into(),
-            expected: shape.to_vec(),
-            found: t.shape().to_vec(),
-        }
-        .into());
+        return Err(CheckpointErrorKind::Shape { name: name.into(), expected: shape.to_vec(), found: t.shape().to_vec() }.into());
     }
     for (i, (d, b)) in dst.iter_mut().zip(t.data().chunks_exact(4)).enumerate() {
         *d = f32::from_le_bytes([b[0], b[1], b[2], b[3]]);
         if !d.is_finite() {
-            return Err(CheckpointErrorKind::NonFinite {
-                name: name.into(),
-                index: i,
-            }
-            .into());
+            return Err(CheckpointErrorKind::NonFinite { name: name.into(), index: i }.into());
         }
     }
     Ok(())
 }
 
 fn read_i64(st: &SafeTensors<'_>, name: &str, n: usize) -> Result<Vec<u64>> {
-    let t = st
-        .tensor(name)
-        .map_err(|_| CheckpointErrorKind::MissingTensor { name: name.into() })?;
+    let t = st.tensor(name).map_err(|_| CheckpointErrorKind::MissingTensor { name: name.into() })?;
     if t.dtype() != Dtype::I64 {
-        return Err(CheckpointErrorKind::Dtype {
-            name: name.into(),
-            expected: "I64".into(),
-            found: format!("{:?}", t.dtype()),
-        }
-        .into());
+        return Err(CheckpointErrorKind::Dtype { name: name.into(), expected: "I64".into(), found: format!("{:?}", t.dtype()) }.into());
     }
     if t.shape() != [n] {
-        return Err(CheckpointErrorKind::Shape {
-            name: name.into(),
-            expected: vec![n],
-            found: t.shape().to_vec(),
-        }
-        .into());
+        return Err(CheckpointErrorKind::Shape { name: name.into(), expected: vec![n], found: t.shape().to_vec() }.into());
     }
     t.data()
         .chunks_exact(8)
         .map(|b| {
             let v = i64::from_le_bytes(b.try_into().expect("chunks of 8"));
-            u64::try_from(v).map_err(|_| {
-                CheckpointErrorKind::TrainState(format!("negative step count in `{name}`")).into()
-            })
+            u64::try_from(v).map_err(|_| CheckpointErrorKind::TrainState(format!("negative step count in `{name}`")).into())
         })
         .collect()
 }

@@ -114,13 +114,7 @@ impl ModelConfig {
     pub fn preset(name: &str, chunk_len: usize) -> Result<Self, ConfigError> {
         let mut cfg = match name {
             "small" => Self::default(),
-            "base" => Self {
-                preset: "base".into(),
-                d_model: 128,
-                d_ff: 256,
-                head_hidden: 128,
-                ..Self::default()
-            },
+            "base" => Self { preset: "base".into(), d_model: 128, d_ff: 256, head_hidden: 128, ..Self::default() },
             other => return Err(ConfigError::UnknownPreset(other.into())),
         };
         cfg.chunk_len = chunk_len;
@@ -135,16 +129,8 @@ impl ModelConfig {
 
     /// Checks every field; the model constructors call this.
     pub fn validate(&self) -> Result<(), ConfigError> {
-        fn bad(
-            field: &'static str,
-            value: impl ToString,
-            expected: impl Into<String>,
-        ) -> ConfigError {
-            ConfigError::Invalid {
-                field,
-                value: value.to_string(),
-                expected: expected.into(),
-            }
+        fn bad(field: &'static str, value: impl ToString, expected: impl Into<String>) -> ConfigError {
+            ConfigError::Invalid { field, value: value.to_string(), expected: expected.into() }
         }
         for (field, v) in [
             ("d_model", self.d_model),
@@ -159,62 +145,34 @@ impl ModelConfig {
             }
         }
         if !self.d_model.is_multiple_of(self.n_heads) {
-            return Err(bad(
-                "n_heads",
-                self.n_heads,
-                format!("must divide d_model = {}", self.d_model),
-            ));
+            return Err(bad("n_heads", self.n_heads, format!("must divide d_model = {}", self.d_model)));
         }
         if !(1..=MAX_CHUNK_LEN).contains(&self.chunk_len) {
-            return Err(bad(
-                "chunk_len",
-                self.chunk_len,
-                format!("expected 1..={MAX_CHUNK_LEN}"),
-            ));
+            return Err(bad("chunk_len", self.chunk_len, format!("expected 1..={MAX_CHUNK_LEN}")));
         }
         if self.obs_dim != OBS_DIM {
-            return Err(bad(
-                "obs_dim",
-                self.obs_dim,
-                format!("the observation layout has {OBS_DIM} floats"),
-            ));
+            return Err(bad("obs_dim", self.obs_dim, format!("the observation layout has {OBS_DIM} floats")));
         }
         if self.act_dim != ACT_DIM {
-            return Err(bad(
-                "act_dim",
-                self.act_dim,
-                format!("the action layout has {ACT_DIM} floats"),
-            ));
+            return Err(bad("act_dim", self.act_dim, format!("the action layout has {ACT_DIM} floats")));
         }
-        if !(self.log_std_min.is_finite()
-            && self.log_std_max.is_finite()
-            && self.log_std_min < self.log_std_max)
-        {
+        if !(self.log_std_min.is_finite() && self.log_std_max.is_finite() && self.log_std_min < self.log_std_max) {
             return Err(bad(
                 "log_std_max",
                 self.log_std_max,
-                format!(
-                    "expected finite bounds with log_std_min ({}) < log_std_max",
-                    self.log_std_min
-                ),
+                format!("expected finite bounds with log_std_min ({}) < log_std_max", self.log_std_min),
             ));
         }
         if !(self.init_log_std > self.log_std_min && self.init_log_std < self.log_std_max) {
             return Err(bad(
                 "init_log_std",
                 self.init_log_std,
-                format!(
-                    "expected strictly inside ({}, {})",
-                    self.log_std_min, self.log_std_max
-                ),
+                format!("expected strictly inside ({}, {})", self.log_std_min, self.log_std_max),
             ));
         }
-        for (field, v) in [
-            ("init_std", self.init_std),
-            ("ln_eps", self.ln_eps),
-            ("obs_norm_eps", self.obs_norm_eps),
-            ("obs_clip", self.obs_clip),
-        ] {
+        for (field, v) in
+            [("init_std", self.init_std), ("ln_eps", self.ln_eps), ("obs_norm_eps", self.obs_norm_eps), ("obs_clip", self.obs_clip)]
+        {
             if !(v.is_finite() && v > 0.0) {
                 return Err(bad(field, v, "expected a finite positive number"));
             }
@@ -224,9 +182,7 @@ impl ModelConfig {
 
     /// The architecture fields (everything but `preset`) as a JSON object with sorted keys.
     fn arch_json(&self) -> serde_json::Map<String, serde_json::Value> {
-        let serde_json::Value::Object(mut m) =
-            serde_json::to_value(self).expect("ModelConfig serialises")
-        else {
+        let serde_json::Value::Object(mut m) = serde_json::to_value(self).expect("ModelConfig serialises") else {
             unreachable!("a struct serialises to a JSON object")
         };
         m.remove("preset");
@@ -254,9 +210,7 @@ impl ModelConfig {
 
 /// FNV-1a, 64 bit: stable across builds and processes (std's hasher is not).
 fn fnv1a(bytes: &[u8]) -> u64 {
-    bytes.iter().fold(0xcbf2_9ce4_8422_2325, |h, &b| {
-        (h ^ b as u64).wrapping_mul(0x0000_0100_0000_01b3)
-    })
+    bytes.iter().fold(0xcbf2_9ce4_8422_2325, |h, &b| (h ^ b as u64).wrapping_mul(0x0000_0100_0000_01b3))
 }
 
 #[cfg(test)]
@@ -268,55 +222,25 @@ mod tests {
     fn documented_defaults() {
         let c = ModelConfig::default();
         assert_eq!(
-            (
-                c.preset.as_str(),
-                c.d_model,
-                c.n_heads,
-                c.d_ff,
-                c.enc_layers,
-                c.dec_layers,
-                c.chunk_len
-            ),
+            (c.preset.as_str(), c.d_model, c.n_heads, c.d_ff, c.enc_layers, c.dec_layers, c.chunk_len),
             ("small", 64, 4, 128, 2, 2, 4)
         );
         assert_eq!((c.obs_dim, c.act_dim, c.head_hidden), (36, 8, 64));
-        assert_eq!(
-            (c.log_std_min, c.log_std_max, c.init_log_std),
-            (-5.0, 1.0, 0.0)
-        );
-        assert_eq!(
-            (c.init_std, c.ln_eps, c.obs_norm_eps, c.obs_clip),
-            (0.02, 1e-5, 1e-2, 10.0)
-        );
+        assert_eq!((c.log_std_min, c.log_std_max, c.init_log_std), (-5.0, 1.0, 0.0));
+        assert_eq!((c.init_std, c.ln_eps, c.obs_norm_eps, c.obs_clip), (0.02, 1e-5, 1e-2, 10.0));
         c.validate().unwrap();
         let b = ModelConfig::preset("base", 8).unwrap();
-        assert_eq!(
-            (b.d_model, b.d_ff, b.n_heads, b.head_hidden, b.chunk_len),
-            (128, 256, 4, 128, 8)
-        );
+        assert_eq!((b.d_model, b.d_ff, b.n_heads, b.head_hidden, b.chunk_len), (128, 256, 4, 128, 8));
     }
 
     #[test]
     fn invalid_configs_name_the_field() {
-        let e = ModelConfig {
-            n_heads: 5,
-            ..Default::default()
-        }
-        .validate()
-        .unwrap_err();
+        let e = ModelConfig { n_heads: 5, ..Default::default() }.validate().unwrap_err();
         assert!(e.to_string().contains("n_heads = 5"), "{e}");
         let e = ModelConfig::preset("small", 0).unwrap_err();
         assert!(e.to_string().contains("chunk_len = 0"), "{e}");
-        assert!(matches!(
-            ModelConfig::preset("huge", 4),
-            Err(ConfigError::UnknownPreset(_))
-        ));
-        let e = ModelConfig {
-            init_log_std: 2.0,
-            ..Default::default()
-        }
-        .validate()
-        .unwrap_err();
+        assert!(matches!(ModelConfig::preset("huge", 4), Err(ConfigError::UnknownPreset(_))));
+        let e = ModelConfig { init_log_std: 2.0, ..Default::default() }.validate().unwrap_err();
         assert!(e.to_string().contains("init_log_std"), "{e}");
     }
 
@@ -331,20 +255,11 @@ mod tests {
     #[test]
     fn fingerprint_ignores_the_label_only() {
         let a = ModelConfig::default();
-        let b = ModelConfig {
-            preset: "custom".into(),
-            ..a.clone()
-        };
+        let b = ModelConfig { preset: "custom".into(), ..a.clone() };
         assert_eq!(a.fingerprint(), b.fingerprint());
         assert_eq!(a.first_difference(&b), None);
-        let c = ModelConfig {
-            chunk_len: 8,
-            ..a.clone()
-        };
+        let c = ModelConfig { chunk_len: 8, ..a.clone() };
         assert_ne!(a.fingerprint(), c.fingerprint());
-        assert_eq!(
-            a.first_difference(&c),
-            Some(("chunk_len".into(), "4".into(), "8".into()))
-        );
+        assert_eq!(a.first_difference(&c), Some(("chunk_len".into(), "4".into(), "8".into())));
     }
 }

@@ -62,9 +62,7 @@ impl InferShard {
             enc_out: vec![0.0; c * ne],
             hid: vec![0.0; d.hh * cap],
             ckv: (0..d.dec_layers).map(|_| vec![0.0; 2 * c * ne]).collect(),
-            cache: (0..d.dec_layers)
-                .map(|_| vec![0.0; 2 * c * d.k * cap])
-                .collect(),
+            cache: (0..d.dec_layers).map(|_| vec![0.0; 2 * c * d.k * cap]).collect(),
             xt: vec![0.0; c * cap],
             ht: vec![0.0; c * cap],
             qt: vec![0.0; c * cap],
@@ -89,47 +87,26 @@ impl InferShard {
         for (g, grp) in OBS_GROUPS.iter().enumerate() {
             let x = sm(&self.xn[grp.offset..], np, grp.len, OBS_DIM);
             net.embed[g].forward(p, &mut self.x[g * np..], ne, x, false);
-            add_bias(
-                &mut self.x[g * np..],
-                ne,
-                &p[net.type_embed + g * c..][..c],
-                np,
-            );
+            add_bias(&mut self.x[g * np..], ne, &p[net.type_embed + g * c..][..c], np);
         }
-        let dims = AttnDims {
-            n: np,
-            tq: E,
-            tk: E,
-            heads: d.h,
-            dh: d.dh,
-            causal: false,
-        };
+        let dims = AttnDims { n: np, tq: E, tk: E, heads: d.h, dh: d.dh, causal: false };
         let x = &mut self.x[..c * ne];
         for blk in &net.enc {
-            blk.ln1
-                .forward(p, &mut self.h, x, &mut self.mean, &mut self.rstd, ne);
-            blk.qkv
-                .forward(p, &mut self.wide, ne, fm(&self.h, ne, c, ne), false);
+            blk.ln1.forward(p, &mut self.h, x, &mut self.mean, &mut self.rstd, ne);
+            blk.qkv.forward(p, &mut self.wide, ne, fm(&self.h, ne, c, ne), false);
             let (q, kv) = self.wide[..3 * c * ne].split_at(c * ne);
             let (k, v) = kv.split_at(c * ne);
             attention_forward(&mut self.y, ne, q, ne, k, v, ne, &mut [], dims);
             blk.out.forward(p, x, ne, fm(&self.y, ne, c, ne), true);
-            blk.ln2
-                .forward(p, &mut self.h, x, &mut self.mean, &mut self.rstd, ne);
-            blk.fc1
-                .forward(p, &mut self.wide, ne, fm(&self.h, ne, c, ne), false);
+            blk.ln2.forward(p, &mut self.h, x, &mut self.mean, &mut self.rstd, ne);
+            blk.fc1.forward(p, &mut self.wide, ne, fm(&self.h, ne, c, ne), false);
             gelu_inplace(&mut self.wide[..f * ne]);
             blk.fc2.forward(p, x, ne, fm(&self.wide, ne, f, ne), true);
         }
-        net.enc_ln
-            .forward(p, &mut self.enc_out, x, &mut self.mean, &mut self.rstd, ne);
-        net.v
-            .fc1
-            .forward(p, &mut self.hid, np, fm(&self.enc_out, np, c, ne), false);
+        net.enc_ln.forward(p, &mut self.enc_out, x, &mut self.mean, &mut self.rstd, ne);
+        net.v.fc1.forward(p, &mut self.hid, np, fm(&self.enc_out, np, c, ne), false);
         gelu_inplace(&mut self.hid[..hh * np]);
-        net.v
-            .fc2
-            .forward(p, &mut self.v_out, np, fm(&self.hid, np, hh, np), false);
+        net.v.fc2.forward(p, &mut self.v_out, np, fm(&self.hid, np, hh, np), false);
         np
     }
 
@@ -139,90 +116,45 @@ impl InferShard {
         let (p, net, d) = (m.params(), m.net(), m.dims());
         let (c, f, k, a, ne) = (d.c, d.f, d.k, d.a, E * np);
         for (blk, ckv) in net.dec.iter().zip(&mut self.ckv) {
-            blk.ckv
-                .forward(p, ckv, ne, fm(&self.enc_out, ne, c, ne), false);
+            blk.ckv.forward(p, ckv, ne, fm(&self.enc_out, ne, c, ne), false);
         }
         for (fi, &s) in p[net.start..net.start + c].iter().enumerate() {
             self.xt[fi * np..(fi + 1) * np].fill(s);
         }
         self.logp[..np].fill(0.0);
         self.actions[n * k * a..np * k * a].fill(0.0);
-        let cross = AttnDims {
-            n: np,
-            tq: 1,
-            tk: E,
-            heads: d.h,
-            dh: d.dh,
-            causal: false,
-        };
+        let cross = AttnDims { n: np, tq: 1, tk: E, heads: d.h, dh: d.dh, causal: false };
         let kn = k * np; // feature stride of the KV cache
         for t in 0..k {
             let xt = &mut self.xt[..c * np];
-            let selfd = AttnDims {
-                n: np,
-                tq: 1,
-                tk: t + 1,
-                heads: d.h,
-                dh: d.dh,
-                causal: false,
-            };
+            let selfd = AttnDims { n: np, tq: 1, tk: t + 1, heads: d.h, dh: d.dh, causal: false };
             for ((blk, ckv), cache) in net.dec.iter().zip(&self.ckv).zip(&mut self.cache) {
                 // Self-attention over the cached steps 0..=t.
-                blk.ln1
-                    .forward(p, &mut self.ht, xt, &mut self.mean, &mut self.rstd, np);
-                blk.qkv
-                    .forward(p, &mut self.wide, np, fm(&self.ht, np, c, np), false);
+                blk.ln1.forward(p, &mut self.ht, xt, &mut self.mean, &mut self.rstd, np);
+                blk.qkv.forward(p, &mut self.wide, np, fm(&self.ht, np, c, np), false);
                 for e in 0..2 * c {
                     let src = &self.wide[(c + e) * np..(c + e + 1) * np];
                     cache[e * kn + t * np..e * kn + (t + 1) * np].copy_from_slice(src);
                 }
                 let (ck, cv) = cache.split_at(c * kn);
-                attention_forward(
-                    &mut self.yt,
-                    np,
-                    &self.wide[..c * np],
-                    np,
-                    ck,
-                    cv,
-                    kn,
-                    &mut [],
-                    selfd,
-                );
+                attention_forward(&mut self.yt, np, &self.wide[..c * np], np, ck, cv, kn, &mut [], selfd);
                 blk.out.forward(p, xt, np, fm(&self.yt, np, c, np), true);
                 // Cross-attention to the encoder output.
-                blk.ln2
-                    .forward(p, &mut self.ht, xt, &mut self.mean, &mut self.rstd, np);
-                blk.cq
-                    .forward(p, &mut self.qt, np, fm(&self.ht, np, c, np), false);
+                blk.ln2.forward(p, &mut self.ht, xt, &mut self.mean, &mut self.rstd, np);
+                blk.cq.forward(p, &mut self.qt, np, fm(&self.ht, np, c, np), false);
                 let (ek, ev) = ckv[..2 * c * ne].split_at(c * ne);
                 attention_forward(&mut self.yt, np, &self.qt, np, ek, ev, ne, &mut [], cross);
                 blk.cout.forward(p, xt, np, fm(&self.yt, np, c, np), true);
                 // Feed-forward.
-                blk.ln3
-                    .forward(p, &mut self.ht, xt, &mut self.mean, &mut self.rstd, np);
-                blk.fc1
-                    .forward(p, &mut self.wide, np, fm(&self.ht, np, c, np), false);
+                blk.ln3.forward(p, &mut self.ht, xt, &mut self.mean, &mut self.rstd, np);
+                blk.fc1.forward(p, &mut self.wide, np, fm(&self.ht, np, c, np), false);
                 gelu_inplace(&mut self.wide[..f * np]);
                 blk.fc2.forward(p, xt, np, fm(&self.wide, np, f, np), true);
             }
-            net.dec_ln
-                .forward(p, &mut self.ht, xt, &mut self.mean, &mut self.rstd, np);
-            net.pi
-                .forward(p, &mut self.pi, np, fm(&self.ht, np, c, np), false);
+            net.dec_ln.forward(p, &mut self.ht, xt, &mut self.mean, &mut self.rstd, np);
+            net.pi.forward(p, &mut self.pi, np, fm(&self.ht, np, c, np), false);
             let (lo, span) = (d.log_std_min, d.log_std_max - d.log_std_min);
-            sample_step(
-                &self.pi,
-                np,
-                n,
-                a,
-                k,
-                t,
-                lo,
-                span,
-                noise,
-                &mut self.actions,
-                &mut self.logp,
-            );
+            sample_step(&self.pi, np, n, a, k, t, lo, span, noise, &mut self.actions, &mut self.logp);
             if t + 1 < k {
                 // Next token: W_act·a_{t+1} + pos_embed[t].
                 let acts = sm(&self.actions[t * a..], np, a, k * a);
@@ -285,14 +217,8 @@ impl InferWorkspace {
     /// the current rayon pool (use `ThreadPool::install` to bound it). The first call on each
     /// pool thread also lets faer allocate its thread-local matmul packing buffer, once.
     pub fn with_threads(model: &ActorCritic, batch: usize, threads: usize) -> Self {
-        let mut ws = Self {
-            fingerprint: model.fingerprint(),
-            threads: threads.max(1),
-            micro_cap: 0,
-            shards: Vec::new(),
-            cap: 0,
-            noise: Vec::new(),
-        };
+        let mut ws =
+            Self { fingerprint: model.fingerprint(), threads: threads.max(1), micro_cap: 0, shards: Vec::new(), cap: 0, noise: Vec::new() };
         ws.reserve(model, batch);
         ws
     }
@@ -314,20 +240,14 @@ impl InferWorkspace {
         let d = model.dims();
         self.micro_cap = shard_size(batch, self.threads).min(MICRO_BATCH);
         let count = batch.div_ceil(self.micro_cap).max(self.threads);
-        self.shards = (0..count)
-            .map(|_| InferShard::new(&d, self.micro_cap))
-            .collect();
+        self.shards = (0..count).map(|_| InferShard::new(&d, self.micro_cap)).collect();
         self.cap = batch;
         self.noise = vec![0.0; batch * d.k * d.a];
     }
 
     /// Runs `job(shard, first sample, samples)` over the micro-shards of a batch of `b`, the
     /// runs of different threads in parallel; returns the micro-shard size used.
-    fn for_shards(
-        &mut self,
-        b: usize,
-        job: impl Fn(&mut InferShard, usize, usize) + Sync + Send,
-    ) -> usize {
+    fn for_shards(&mut self, b: usize, job: impl Fn(&mut InferShard, usize, usize) + Sync + Send) -> usize {
         let micro = shard_size(b, self.threads).min(self.micro_cap);
         let count = b.div_ceil(micro);
         let per_thread = count.div_ceil(self.threads).max(1);
@@ -336,20 +256,12 @@ impl InferWorkspace {
             job(s, lo, (b - lo).min(micro));
         };
         if count <= per_thread {
-            self.shards[..count]
-                .iter_mut()
-                .enumerate()
-                .for_each(|(j, s)| run(j, s));
+            self.shards[..count].iter_mut().enumerate().for_each(|(j, s)| run(j, s));
         } else {
             self.shards[..count]
                 .par_chunks_mut(per_thread)
                 .enumerate()
-                .for_each(|(ti, chunk)| {
-                    chunk
-                        .iter_mut()
-                        .enumerate()
-                        .for_each(|(jj, s)| run(ti * per_thread + jj, s))
-                });
+                .for_each(|(ti, chunk)| chunk.iter_mut().enumerate().for_each(|(jj, s)| run(ti * per_thread + jj, s)));
         }
         micro
     }
@@ -394,16 +306,7 @@ impl ActorCritic {
         let noise = std::mem::take(&mut ws.noise);
         let per = ws.for_shards(b, |s, lo, n| {
             let np = s.encode(self, &obs[lo * OBS_DIM..(lo + n) * OBS_DIM]);
-            s.decode(
-                self,
-                n,
-                np,
-                if sample {
-                    &noise[lo * ka..(lo + n) * ka]
-                } else {
-                    &[]
-                },
-            );
+            s.decode(self, n, np, if sample { &noise[lo * ka..(lo + n) * ka] } else { &[] });
         });
         ws.noise = noise;
         for (i, s) in ws.shards.iter().enumerate().take(b.div_ceil(per)) {
@@ -417,12 +320,7 @@ impl ActorCritic {
 
     /// V(s) only (encoder and V head, no decoder): bootstrap values, and ArCHer's
     /// `V_target(s')` on a target model. `obs [B, 36]` raw, `value [B]`.
-    pub fn value(
-        &self,
-        ws: &mut InferWorkspace,
-        obs: &[f32],
-        value: &mut [f32],
-    ) -> Result<(), NnError> {
+    pub fn value(&self, ws: &mut InferWorkspace, obs: &[f32], value: &mut [f32]) -> Result<(), NnError> {
         if ws.fingerprint != self.fingerprint() {
             return Err(NnError::WorkspaceMismatch);
         }

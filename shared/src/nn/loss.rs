@@ -58,14 +58,7 @@ pub fn gaussian_log_prob(mu: &[f32], log_std: &[f32], actions: &[f32], logp: &mu
 
 /// Backward of [`gaussian_log_prob`]: with `z = (a−μ)/σ`, adds `d_logp·z/σ` to `d_mu` and
 /// `d_logp·(z² − 1)` to `d_log_std`.
-pub fn gaussian_log_prob_backward(
-    mu: &[f32],
-    log_std: &[f32],
-    actions: &[f32],
-    d_logp: &[f32],
-    d_mu: &mut [f32],
-    d_log_std: &mut [f32],
-) {
+pub fn gaussian_log_prob_backward(mu: &[f32], log_std: &[f32], actions: &[f32], d_logp: &[f32], d_mu: &mut [f32], d_log_std: &mut [f32]) {
     let d = mu.len() / d_logp.len().max(1);
     for (b, &g) in d_logp.iter().enumerate() {
         for j in b * d..(b + 1) * d {
@@ -109,14 +102,7 @@ pub struct PpoStats {
 /// PPO's clipped surrogate on chunk log-probabilities, `r = exp(logp − logp_old)`. Adds
 /// `coef · dL/dlogp` into `d_logp`: `−r·A/B` where the unclipped term is the minimum (or `r`
 /// is inside the clip range), 0 where clipping holds it constant.
-pub fn ppo_clip_loss(
-    logp: &[f32],
-    logp_old: &[f32],
-    adv: &[f32],
-    clip: f32,
-    coef: f32,
-    d_logp: &mut [f32],
-) -> PpoStats {
+pub fn ppo_clip_loss(logp: &[f32], logp_old: &[f32], adv: &[f32], clip: f32, coef: f32, d_logp: &mut [f32]) -> PpoStats {
     let b = logp.len();
     if b == 0 {
         return PpoStats::default();
@@ -139,24 +125,13 @@ pub fn ppo_clip_loss(
         }
     }
     let bf = b as f64;
-    PpoStats {
-        loss: (loss / bf) as f32,
-        clip_frac: clipped as f32 / b as f32,
-        approx_kl: (kl / bf) as f32,
-        ratio_mean: (rs / bf) as f32,
-    }
+    PpoStats { loss: (loss / bf) as f32, clip_frac: clipped as f32 / b as f32, approx_kl: (kl / bf) as f32, ratio_mean: (rs / bf) as f32 }
 }
 
 /// Value regression `mean((v − R)²)` (rsl_rl's, no ½), or with `clipped = Some((v_old, ε))`
 /// the clipped form `mean(max((v − R)², (v_old + clip(v − v_old, ±ε) − R)²))`. Adds
 /// `coef · dL/dv` into `d_v`.
-pub fn value_loss(
-    v: &[f32],
-    returns: &[f32],
-    clipped: Option<(&[f32], f32)>,
-    coef: f32,
-    d_v: &mut [f32],
-) -> f32 {
+pub fn value_loss(v: &[f32], returns: &[f32], clipped: Option<(&[f32], f32)>, coef: f32, d_v: &mut [f32]) -> f32 {
     let b = v.len();
     if b == 0 {
         return 0.0;
@@ -207,13 +182,7 @@ pub fn mse(pred: &[f32], target: &[f32], coef: f32, d_pred: &mut [f32]) -> f32 {
 
 /// IQL's expectile regression `mean(|τ − 1(u < 0)|·u²)` with `u = target − pred` (V toward
 /// Q_target, τ ∈ (0, 1), 0.7–0.9 in DESIGN §6). Adds `coef · dL/dpred`.
-pub fn expectile_loss(
-    pred: &[f32],
-    target: &[f32],
-    tau: f32,
-    coef: f32,
-    d_pred: &mut [f32],
-) -> f32 {
+pub fn expectile_loss(pred: &[f32], target: &[f32], tau: f32, coef: f32, d_pred: &mut [f32]) -> f32 {
     let n = pred.len();
     if n == 0 {
         return 0.0;
@@ -243,14 +212,7 @@ pub struct AwrStats {
 /// Advantage-weighted regression: `−mean(w·logp)` with `w = min(exp(β·adv), max_weight)`
 /// treated as a constant (ArCHer's actor, `adv = Q − V` from the critics). Adds
 /// `coef · dL/dlogp = −coef·w/B` into `d_logp`.
-pub fn awr_loss(
-    logp: &[f32],
-    adv: &[f32],
-    beta: f32,
-    max_weight: f32,
-    coef: f32,
-    d_logp: &mut [f32],
-) -> AwrStats {
+pub fn awr_loss(logp: &[f32], adv: &[f32], beta: f32, max_weight: f32, coef: f32, d_logp: &mut [f32]) -> AwrStats {
     let b = logp.len();
     if b == 0 {
         return AwrStats::default();
@@ -267,11 +229,7 @@ pub fn awr_loss(
         ws += w as f64;
         d_logp[i] -= coef * w * inv_b;
     }
-    AwrStats {
-        loss: (loss / b as f64) as f32,
-        weight_mean: (ws / b as f64) as f32,
-        clip_frac: clipped as f32 / b as f32,
-    }
+    AwrStats { loss: (loss / b as f64) as f32, weight_mean: (ws / b as f64) as f32, clip_frac: clipped as f32 / b as f32 }
 }
 
 #[cfg(test)]
@@ -299,10 +257,7 @@ mod tests {
         let f = |mu: &[f32], ls: &[f32]| {
             let mut lp = vec![0.0; b];
             gaussian_log_prob(mu, ls, &a, &mut lp);
-            lp.iter()
-                .zip(&w)
-                .map(|(&l, &w)| l as f64 * w as f64)
-                .sum::<f64>()
+            lp.iter().zip(&w).map(|(&l, &w)| l as f64 * w as f64).sum::<f64>()
         };
         let (mut dmu, mut dls) = (vec![0.0; b * d], vec![0.0; b * d]);
         gaussian_log_prob_backward(&mu, &ls, &a, &w, &mut dmu, &mut dls);
@@ -316,15 +271,9 @@ mod tests {
         let mut ls = randn(2 * 3, 0.5, 44);
         let mut d = vec![0.0; 6];
         let h = gaussian_entropy(&ls, 2, 1.0, &mut d);
-        let exact: f64 = ls
-            .iter()
-            .map(|&l| l as f64 + 0.5 * (1.0 + (2.0 * std::f64::consts::PI).ln()))
-            .sum::<f64>()
-            / 2.0;
+        let exact: f64 = ls.iter().map(|&l| l as f64 + 0.5 * (1.0 + (2.0 * std::f64::consts::PI).ln())).sum::<f64>() / 2.0;
         assert!((h as f64 - exact).abs() < 1e-5);
-        check_grad("entropy", &mut ls, &d, 1e-2, |l| {
-            gaussian_entropy(l, 2, 1.0, &mut [0.0; 6]) as f64
-        });
+        check_grad("entropy", &mut ls, &d, 1e-2, |l| gaussian_entropy(l, 2, 1.0, &mut [0.0; 6]) as f64);
     }
 
     #[test]
@@ -332,27 +281,13 @@ mod tests {
         let b = 8;
         let old = randn(b, 1.0, 45);
         // Ratios spread over both sides of the clip range, none within 1e-2 of a kink.
-        let mut lp: Vec<f32> = old
-            .iter()
-            .enumerate()
-            .map(|(i, &o)| o + [-0.5, -0.1, 0.05, 0.4][i % 4])
-            .collect();
-        let adv: Vec<f32> = (0..b)
-            .map(|i| {
-                if i % 3 == 0 {
-                    -1.3
-                } else {
-                    0.7 + i as f32 * 0.1
-                }
-            })
-            .collect();
+        let mut lp: Vec<f32> = old.iter().enumerate().map(|(i, &o)| o + [-0.5, -0.1, 0.05, 0.4][i % 4]).collect();
+        let adv: Vec<f32> = (0..b).map(|i| if i % 3 == 0 { -1.3 } else { 0.7 + i as f32 * 0.1 }).collect();
         let mut d = vec![0.0; b];
         let st = ppo_clip_loss(&lp, &old, &adv, 0.2, 1.0, &mut d);
         assert_eq!(st.clip_frac, 0.5);
         assert!(st.approx_kl > 0.0);
-        check_grad("ppo surrogate", &mut lp, &d, 1e-3, |l| {
-            ppo_clip_loss(l, &old, &adv, 0.2, 1.0, &mut [0.0; 8]).loss as f64
-        });
+        check_grad("ppo surrogate", &mut lp, &d, 1e-3, |l| ppo_clip_loss(l, &old, &adv, 0.2, 1.0, &mut [0.0; 8]).loss as f64);
     }
 
     #[test]
@@ -360,21 +295,13 @@ mod tests {
         let b = 6;
         let ret = randn(b, 1.0, 46);
         let old = randn(b, 1.0, 47);
-        let mut v: Vec<f32> = old
-            .iter()
-            .enumerate()
-            .map(|(i, &o)| o + [-0.5, -0.1, 0.05, 0.4, 0.7, -0.3][i])
-            .collect();
+        let mut v: Vec<f32> = old.iter().enumerate().map(|(i, &o)| o + [-0.5, -0.1, 0.05, 0.4, 0.7, -0.3][i]).collect();
         let mut d = vec![0.0; b];
         value_loss(&v, &ret, None, 0.5, &mut d);
-        check_grad("value loss", &mut v, &d, 1e-2, |v| {
-            0.5 * value_loss(v, &ret, None, 1.0, &mut [0.0; 6]) as f64
-        });
+        check_grad("value loss", &mut v, &d, 1e-2, |v| 0.5 * value_loss(v, &ret, None, 1.0, &mut [0.0; 6]) as f64);
         let mut d = vec![0.0; b];
         value_loss(&v, &ret, Some((&old, 0.2)), 1.0, &mut d);
-        check_grad("clipped value loss", &mut v, &d, 1e-3, |v| {
-            value_loss(v, &ret, Some((&old, 0.2)), 1.0, &mut [0.0; 6]) as f64
-        });
+        check_grad("clipped value loss", &mut v, &d, 1e-3, |v| value_loss(v, &ret, Some((&old, 0.2)), 1.0, &mut [0.0; 6]) as f64);
     }
 
     #[test]
@@ -384,14 +311,10 @@ mod tests {
         let mut p = randn(n, 1.0, 49);
         let mut d = vec![0.0; n];
         mse(&p, &t, 1.0, &mut d);
-        check_grad("mse", &mut p, &d, 1e-2, |p| {
-            mse(p, &t, 1.0, &mut [0.0; 7]) as f64
-        });
+        check_grad("mse", &mut p, &d, 1e-2, |p| mse(p, &t, 1.0, &mut [0.0; 7]) as f64);
         let mut d = vec![0.0; n];
         expectile_loss(&p, &t, 0.8, 1.0, &mut d);
-        check_grad("expectile", &mut p, &d, 1e-2, |p| {
-            expectile_loss(p, &t, 0.8, 1.0, &mut [0.0; 7]) as f64
-        });
+        check_grad("expectile", &mut p, &d, 1e-2, |p| expectile_loss(p, &t, 0.8, 1.0, &mut [0.0; 7]) as f64);
         // Asymmetry: under-prediction costs τ, over-prediction 1 − τ.
         assert!((expectile_loss(&[0.0], &[1.0], 0.8, 1.0, &mut [0.0]) - 0.8).abs() < 1e-6);
         assert!((expectile_loss(&[1.0], &[0.0], 0.8, 1.0, &mut [0.0]) - 0.2).abs() < 1e-6);
@@ -400,8 +323,6 @@ mod tests {
         let mut d = vec![0.0; n];
         let st = awr_loss(&lp, &adv, 1.0, 30.0, 1.0, &mut d);
         assert!((st.clip_frac - 1.0 / 7.0).abs() < 1e-6, "exp(5) > 30 only");
-        check_grad("awr", &mut lp, &d, 1e-2, |l| {
-            awr_loss(l, &adv, 1.0, 30.0, 1.0, &mut [0.0; 7]).loss as f64
-        });
+        check_grad("awr", &mut lp, &d, 1e-2, |l| awr_loss(l, &adv, 1.0, 30.0, 1.0, &mut [0.0; 7]).loss as f64);
     }
 }

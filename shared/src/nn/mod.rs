@@ -91,14 +91,10 @@ mod tests;
 #[cfg(test)]
 mod testutil;
 
-pub use checkpoint::{
-    Checkpoint, CheckpointError, CheckpointErrorKind, TrainState, FORMAT_VERSION,
-};
+pub use checkpoint::{Checkpoint, CheckpointError, CheckpointErrorKind, TrainState, FORMAT_VERSION};
 pub use config::{ConfigError, ModelConfig, ENC_TOKENS, MAX_CHUNK_LEN};
 pub use infer::InferWorkspace;
-pub use model::{
-    ActMode, ActorCritic, FlopCount, HeadGradBuf, HeadGrads, Heads, NnError, WeightsError,
-};
+pub use model::{ActMode, ActorCritic, FlopCount, HeadGradBuf, HeadGrads, Heads, NnError, WeightsError};
 pub use norm::ObsNorm;
 pub use optim::{polyak_update, AdamW, AdamWConfig, OptimError, StepStats};
 pub use params::{Init, ParamEntry, ParamGroup, ParamLayout};

@@ -21,9 +21,7 @@ pub(crate) fn sigmoid(x: f32) -> f32 {
 /// Samples per shard when `b` samples are split over `shards`: a multiple of the attention
 /// kernels' lane count, so every shard is padded at most once.
 pub(crate) fn shard_size(b: usize, shards: usize) -> usize {
-    b.div_ceil(shards.max(1))
-        .next_multiple_of(super::attention::LANES)
-        .max(super::attention::LANES)
+    b.div_ceil(shards.max(1)).next_multiple_of(super::attention::LANES).max(super::attention::LANES)
 }
 
 /// Sizes the passes use, copied out of the config.
@@ -68,19 +66,11 @@ pub enum NnError {
 }
 
 impl NnError {
-    pub(crate) fn check_len(
-        what: &'static str,
-        expected: usize,
-        found: usize,
-    ) -> Result<(), NnError> {
+    pub(crate) fn check_len(what: &'static str, expected: usize, found: usize) -> Result<(), NnError> {
         if expected == found {
             Ok(())
         } else {
-            Err(NnError::Shape {
-                what,
-                expected,
-                found,
-            })
+            Err(NnError::Shape { what, expected, found })
         }
     }
 }
@@ -169,39 +159,21 @@ impl HeadGradBuf {
     /// Zeroed buffers for a batch of `batch` samples of `cfg`'s model.
     pub fn new(cfg: &ModelConfig, batch: usize) -> Self {
         let ka = batch * cfg.chunk_len * cfg.act_dim;
-        Self {
-            mu: vec![0.0; ka],
-            log_std: vec![0.0; ka],
-            value: vec![0.0; batch],
-            q: vec![0.0; batch],
-        }
+        Self { mu: vec![0.0; ka], log_std: vec![0.0; ka], value: vec![0.0; batch], q: vec![0.0; batch] }
     }
     /// Sets every gradient to zero.
     pub fn zero(&mut self) {
-        for v in [
-            &mut self.mu,
-            &mut self.log_std,
-            &mut self.value,
-            &mut self.q,
-        ] {
+        for v in [&mut self.mu, &mut self.log_std, &mut self.value, &mut self.q] {
             v.fill(0.0);
         }
     }
     /// All four heads, for a forward that computed Q.
     pub fn all(&self) -> HeadGrads<'_> {
-        HeadGrads {
-            mu: &self.mu,
-            log_std: &self.log_std,
-            value: &self.value,
-            q: &self.q,
-        }
+        HeadGrads { mu: &self.mu, log_std: &self.log_std, value: &self.value, q: &self.q }
     }
     /// μ, log σ and V (PPO, BC, AWR): Q's backward is skipped.
     pub fn without_q(&self) -> HeadGrads<'_> {
-        HeadGrads {
-            q: &[],
-            ..self.all()
-        }
+        HeadGrads { q: &[], ..self.all() }
     }
 }
 
@@ -237,11 +209,7 @@ impl ActorCritic {
     /// makes it reproducible.
     pub fn new(cfg: ModelConfig, seed: u64) -> Result<Self, ConfigError> {
         let mut m = Self::zeroed(cfg)?;
-        m.layout.init(
-            &mut m.params,
-            &mut rand_pcg::Pcg64::seed_from_u64(seed),
-            |_| true,
-        );
+        m.layout.init(&mut m.params, &mut rand_pcg::Pcg64::seed_from_u64(seed), |_| true);
         Ok(m)
     }
 
@@ -252,22 +220,14 @@ impl ActorCritic {
         let params = vec![0.0; layout.len()];
         let obs_norm = ObsNorm::new(OBS_DIM, cfg.obs_norm_eps, cfg.obs_clip);
         let fingerprint = cfg.fingerprint();
-        Ok(Self {
-            cfg,
-            layout,
-            net,
-            params,
-            obs_norm,
-            fingerprint,
-        })
+        Ok(Self { cfg, layout, net, params, obs_norm, fingerprint })
     }
 
     /// Re-initialises the tensors of one group (e.g. the V head after BC pretraining, DESIGN
     /// §6), leaving every other tensor untouched.
     pub fn reinit(&mut self, group: ParamGroup, seed: u64) {
         let mut rng = rand_pcg::Pcg64::seed_from_u64(seed);
-        self.layout
-            .init(&mut self.params, &mut rng, |e| e.group == group);
+        self.layout.init(&mut self.params, &mut rng, |e| e.group == group);
     }
 
     /// The architecture.
@@ -344,10 +304,7 @@ impl ActorCritic {
     /// Writes the flat weights buffer (see [`flat_len`](Self::flat_len)) into `dst`.
     pub fn write_flat(&self, dst: &mut [f32]) -> Result<(), WeightsError> {
         if dst.len() != self.flat_len() {
-            return Err(WeightsError::Length {
-                expected: self.flat_len(),
-                found: dst.len(),
-            });
+            return Err(WeightsError::Length { expected: self.flat_len(), found: dst.len() });
         }
         let (p, rest) = dst.split_at_mut(self.params.len());
         p.copy_from_slice(&self.params);
@@ -365,45 +322,29 @@ impl ActorCritic {
         let np = self.params.len();
         self.params.copy_from_slice(&src[..np]);
         let count = self.obs_norm.count();
-        self.obs_norm
-            .set_stats(&src[np..np + OBS_DIM], &src[np + OBS_DIM..], count);
+        self.obs_norm.set_stats(&src[np..np + OBS_DIM], &src[np + OBS_DIM..], count);
         Ok(())
     }
 
     /// The checks of [`load_flat`](Self::load_flat), without loading.
     pub fn check_flat(&self, fingerprint: u64, src: &[f32]) -> Result<(), WeightsError> {
         if fingerprint != self.fingerprint {
-            return Err(WeightsError::Fingerprint {
-                expected: self.fingerprint,
-                found: fingerprint,
-            });
+            return Err(WeightsError::Fingerprint { expected: self.fingerprint, found: fingerprint });
         }
         if src.len() != self.flat_len() {
-            return Err(WeightsError::Length {
-                expected: self.flat_len(),
-                found: src.len(),
-            });
+            return Err(WeightsError::Length { expected: self.flat_len(), found: src.len() });
         }
         if let Some(i) = src.iter().position(|v| !v.is_finite()) {
             let np = self.params.len();
             let (tensor, index) = if i < np {
-                let e = self
-                    .layout
-                    .entries()
-                    .iter()
-                    .find(|e| e.range().contains(&i))
-                    .expect("layout tiles the slab");
+                let e = self.layout.entries().iter().find(|e| e.range().contains(&i)).expect("layout tiles the slab");
                 (e.name.clone(), i - e.offset)
             } else if i < np + OBS_DIM {
                 ("obs_norm.mean".into(), i - np)
             } else {
                 ("obs_norm.var".into(), i - np - OBS_DIM)
             };
-            return Err(WeightsError::NonFinite {
-                tensor,
-                index,
-                value: src[i],
-            });
+            return Err(WeightsError::NonFinite { tensor, index, value: src[i] });
         }
         Ok(())
     }
@@ -418,15 +359,7 @@ impl ActorCritic {
         let (c, f, a, k, hh) = (d.c, d.f, d.a, d.k, d.hh);
         let e = ENC_TOKENS;
         let attn = |tq: usize, tk: usize, causal: bool| {
-            super::attention::AttnDims {
-                n: 1,
-                tq,
-                tk,
-                heads: d.h,
-                dh: d.dh,
-                causal,
-            }
-            .macs_per_sample()
+            super::attention::AttnDims { n: 1, tq, tk, heads: d.h, dh: d.dh, causal }.macs_per_sample()
         };
         let obs_embed: usize = OBS_GROUPS.iter().map(|g| g.len * c).sum();
         let enc_block = e * (3 * c * c + c * c + 2 * c * f);
@@ -434,9 +367,7 @@ impl ActorCritic {
         let enc_lin = obs_embed + d.enc_layers * enc_block + head;
         let enc_attn = d.enc_layers * attn(e, e, false);
         // Decoder over t tokens (self, cross q/out, feed-forward) plus cross K/V on the encoder.
-        let dec_lin = |t: usize| {
-            d.dec_layers * (t * (3 * c * c + c * c + 2 * c * c + 2 * c * f) + e * 2 * c * c)
-        };
+        let dec_lin = |t: usize| d.dec_layers * (t * (3 * c * c + c * c + 2 * c * c + 2 * c * f) + e * 2 * c * c);
         let dec_attn = |t: usize| d.dec_layers * (attn(t, t, true) + attn(t, e, false));
         // Inference: k single-token steps, k−1 action embeddings, the μ|log σ head per step.
         let infer = enc_lin + enc_attn + dec_lin(k) + dec_attn(k) + (k - 1) * a * c + k * 2 * a * c;

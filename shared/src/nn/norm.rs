@@ -23,15 +23,7 @@ pub struct ObsNorm {
 impl ObsNorm {
     /// Identity statistics (mean 0, var 1, count 0) for `dim` features.
     pub fn new(dim: usize, eps: f32, clip: f32) -> Self {
-        let mut n = Self {
-            mean: vec![0.0; dim],
-            var: vec![1.0; dim],
-            count: 0.0,
-            scale: vec![0.0; dim],
-            eps,
-            clip,
-            frozen: false,
-        };
+        let mut n = Self { mean: vec![0.0; dim], var: vec![1.0; dim], count: 0.0, scale: vec![0.0; dim], eps, clip, frozen: false };
         n.refresh();
         n
     }
@@ -127,11 +119,7 @@ mod tests {
     #[test]
     fn batched_updates_match_the_whole_data_moments() {
         let d = 3;
-        let data: Vec<f32> = randn(300 * d, 2.0, 30)
-            .iter()
-            .enumerate()
-            .map(|(i, v)| v + (i % d) as f32)
-            .collect();
+        let data: Vec<f32> = randn(300 * d, 2.0, 30).iter().enumerate().map(|(i, v)| v + (i % d) as f32).collect();
         let mut n = ObsNorm::new(d, 1e-2, 10.0);
         for chunk in data.chunks(17 * d) {
             n.update(chunk);

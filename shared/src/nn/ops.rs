@@ -64,14 +64,7 @@ pub fn linear_forward(
 ) {
     let (n, inp) = (x.nrows(), x.ncols());
     let beta = if accum { Accum::Add } else { Accum::Replace };
-    matmul(
-        fm_mut(y, n, out, ldy),
-        beta,
-        x,
-        MatRef::from_row_major_slice(w, out, inp).transpose(),
-        1.0f32,
-        Par::Seq,
-    );
+    matmul(fm_mut(y, n, out, ldy), beta, x, MatRef::from_row_major_slice(w, out, inp).transpose(), 1.0f32, Par::Seq);
     if let Some(b) = b {
         add_bias(y, ldy, b, n);
     }
@@ -116,24 +109,10 @@ pub fn linear_backward(
     if let Some((dx, lddx, accum)) = dx {
         let beta = if accum { Accum::Add } else { Accum::Replace };
         // dX(N×in) = dY(N×out) · W(out×in)
-        matmul(
-            fm_mut(dx, n, inp, lddx),
-            beta,
-            dyv,
-            MatRef::from_row_major_slice(w, out, inp),
-            1.0f32,
-            Par::Seq,
-        );
+        matmul(fm_mut(dx, n, inp, lddx), beta, dyv, MatRef::from_row_major_slice(w, out, inp), 1.0f32, Par::Seq);
     }
     // dW(out×in) += dYᵀ(out×N) · X(N×in)
-    matmul(
-        MatMut::from_row_major_slice_mut(dw, out, inp),
-        Accum::Add,
-        dyv.transpose(),
-        x,
-        1.0f32,
-        Par::Seq,
-    );
+    matmul(MatMut::from_row_major_slice_mut(dw, out, inp), Accum::Add, dyv.transpose(), x, 1.0f32, Par::Seq);
     if let Some(db) = db {
         bias_grad(db, dy, ldy, n);
     }
@@ -265,11 +244,7 @@ pub(crate) fn tanh_fast(x: f32) -> f32 {
     const CLAMP: f32 = 7.905_311;
     let xc = x.clamp(-CLAMP, CLAMP);
     let x2 = xc * xc;
-    let p = ((((((-2.760_768_5e-16f32 * x2 + 2.000_188e-13) * x2 - 8.604_672e-11) * x2
-        + 5.122_297e-8)
-        * x2
-        + 1.485_722_4e-5)
-        * x2
+    let p = ((((((-2.760_768_5e-16f32 * x2 + 2.000_188e-13) * x2 - 8.604_672e-11) * x2 + 5.122_297e-8) * x2 + 1.485_722_4e-5) * x2
         + 6.372_619_3e-4)
         * x2
         + 4.893_524_6e-3)
@@ -325,10 +300,7 @@ simd_fn! {
 
 /// Two disjoint mutable ranges of one slice.
 pub(crate) fn two_mut(s: &mut [f32], a: Range<usize>, b: Range<usize>) -> (&mut [f32], &mut [f32]) {
-    assert!(
-        a.end <= b.start || b.end <= a.start,
-        "overlapping ranges {a:?} and {b:?}"
-    );
+    assert!(a.end <= b.start || b.end <= a.start, "overlapping ranges {a:?} and {b:?}");
     if a.start < b.start {
         let (lo, hi) = s.split_at_mut(b.start);
         (&mut lo[a], &mut hi[..b.end - b.start])
@@ -363,15 +335,7 @@ impl Linear {
     }
 
     /// [`linear_backward`], accumulating this layer's gradients into `g` (same layout as `p`).
-    pub fn backward(
-        &self,
-        p: &[f32],
-        g: &mut [f32],
-        dx: Option<(&mut [f32], usize, bool)>,
-        dy: &[f32],
-        ldy: usize,
-        x: MatRef<'_, f32>,
-    ) {
+    pub fn backward(&self, p: &[f32], g: &mut [f32], dx: Option<(&mut [f32], usize, bool)>, dy: &[f32], ldy: usize, x: MatRef<'_, f32>) {
         let w = &p[self.w_range()];
         match self.b_range() {
             Some(br) => {
@@ -394,27 +358,9 @@ pub(crate) struct LayerNorm {
 
 impl LayerNorm {
     /// [`layernorm_forward`] over the `n` rows of a feature-major `[dim, n]` buffer.
-    pub fn forward(
-        &self,
-        p: &[f32],
-        y: &mut [f32],
-        x: &[f32],
-        mean: &mut [f32],
-        rstd: &mut [f32],
-        n: usize,
-    ) {
+    pub fn forward(&self, p: &[f32], y: &mut [f32], x: &[f32], mean: &mut [f32], rstd: &mut [f32], n: usize) {
         let c = self.dim;
-        layernorm_forward(
-            y,
-            x,
-            &p[self.w..self.w + c],
-            &p[self.b..self.b + c],
-            mean,
-            rstd,
-            n,
-            c,
-            self.eps,
-        );
+        layernorm_forward(y, x, &p[self.w..self.w + c], &p[self.b..self.b + c], mean, rstd, n, c, self.eps);
     }
 
     /// [`layernorm_backward`], accumulating into `dx` and into this layer's gradients in `g`.
@@ -433,19 +379,7 @@ impl LayerNorm {
     ) {
         let c = self.dim;
         let (dw, db) = two_mut(g, self.w..self.w + c, self.b..self.b + c);
-        layernorm_backward(
-            dx,
-            dw,
-            db,
-            dy,
-            x,
-            &p[self.w..self.w + c],
-            mean,
-            rstd,
-            scratch,
-            n,
-            c,
-        );
+        layernorm_backward(dx, dw, db, dy, x, &p[self.w..self.w + c], mean, rstd, scratch, n, c);
     }
 }
 
@@ -479,9 +413,7 @@ mod tests {
         let f = |x: &[f32], w: &[f32], b: &[f32]| {
             let mut y = vec![0.0; out * ldy];
             linear_forward(&mut y, ldy, fm(x, n, inp, ldx), w, Some(b), out, false);
-            (0..out)
-                .map(|o| project(&wy[o * ldy..o * ldy + n], &y[o * ldy..o * ldy + n]))
-                .sum::<f64>()
+            (0..out).map(|o| project(&wy[o * ldy..o * ldy + n], &y[o * ldy..o * ldy + n])).sum::<f64>()
         };
         let mut dy = vec![0.0; out * ldy];
         for o in 0..out {
@@ -489,16 +421,7 @@ mod tests {
         }
         let mut dx = vec![0.0; inp * ldx];
         let (mut dw, mut db) = (vec![0.0; out * inp], vec![0.0; out]);
-        linear_backward(
-            Some((&mut dx, ldx, false)),
-            &mut dw,
-            Some(&mut db),
-            &dy,
-            ldy,
-            fm(&x, n, inp, ldx),
-            &w,
-            out,
-        );
+        linear_backward(Some((&mut dx, ldx, false)), &mut dw, Some(&mut db), &dy, ldy, fm(&x, n, inp, ldx), &w, out);
         let (w0, b0, x0) = (w.clone(), b.clone(), x.clone());
         check_grad("linear dx", &mut x, &dx, 1e-2, |x| f(x, &w0, &b0));
         check_grad("linear dw", &mut w, &dw, 1e-2, |w| f(&x0, w, &b0));
@@ -516,10 +439,7 @@ mod tests {
         linear_forward(&mut y, n, sm(&x[3..], n, inp, 9), &w, None, out, true);
         for r in 0..n {
             for o in 0..out {
-                let want: f32 = 1.0
-                    + (0..inp)
-                        .map(|i| w[o * inp + i] * x[r * 9 + 3 + i])
-                        .sum::<f32>();
+                let want: f32 = 1.0 + (0..inp).map(|i| w[o * inp + i] * x[r * 9 + 3 + i]).sum::<f32>();
                 assert!((y[o * n + r] - want).abs() < 1e-5);
             }
         }
@@ -551,19 +471,7 @@ mod tests {
         assert!((y[5 * n + 3] as f64 - want).abs() < 1e-5);
         let (mut dx, mut dw, mut db) = (vec![0.0; c * n], vec![0.0; c], vec![0.0; c]);
         let mut scratch = vec![0.0; 2 * n];
-        layernorm_backward(
-            &mut dx,
-            &mut dw,
-            &mut db,
-            &wy,
-            &x,
-            &w,
-            &m,
-            &s,
-            &mut scratch,
-            n,
-            c,
-        );
+        layernorm_backward(&mut dx, &mut dw, &mut db, &wy, &x, &w, &m, &s, &mut scratch, n, c);
         let (w0, b0, x0) = (w.clone(), b.clone(), x.clone());
         check_grad("layernorm dx", &mut x, &dx, 1e-2, |x| f(x, &w0, &b0));
         check_grad("layernorm dw", &mut w, &dw, 1e-2, |w| f(&x0, w, &b0));
@@ -588,10 +496,7 @@ mod tests {
         let mut z = [-3.0f32, -1.0, 0.5, 2.0];
         let (mut y, mut g) = ([0.0f32; 4], z);
         gelu_forward(&mut y, &mut g);
-        for (a, b) in y
-            .iter()
-            .zip([-0.003_637_392_f32, -0.158_808_01, 0.345_714, 1.954_597_7])
-        {
+        for (a, b) in y.iter().zip([-0.003_637_392_f32, -0.158_808_01, 0.345_714, 1.954_597_7]) {
             assert!((a - b).abs() < 1e-5, "{a} vs {b}");
         }
         gelu_inplace(&mut z);

@@ -34,14 +34,7 @@ pub struct AdamWConfig {
 
 impl Default for AdamWConfig {
     fn default() -> Self {
-        Self {
-            lr: 1e-4,
-            beta1: 0.9,
-            beta2: 0.999,
-            eps: 1e-8,
-            weight_decay: 0.0,
-            max_grad_norm: Some(1.0),
-        }
+        Self { lr: 1e-4, beta1: 0.9, beta2: 0.999, eps: 1e-8, weight_decay: 0.0, max_grad_norm: Some(1.0) }
     }
 }
 
@@ -93,15 +86,7 @@ impl AdamW {
     pub fn new(layout: &ParamLayout, cfg: AdamWConfig) -> Self {
         let n = layout.len();
         let t = layout.entries().len();
-        Self {
-            lr: [cfg.lr; 3],
-            cfg,
-            layout: layout.clone(),
-            frozen: vec![false; t],
-            steps: vec![0; t],
-            m: vec![0.0; n],
-            v: vec![0.0; n],
-        }
+        Self { lr: [cfg.lr; 3], cfg, layout: layout.clone(), frozen: vec![false; t], steps: vec![0; t], m: vec![0.0; n], v: vec![0.0; n] }
     }
 
     /// Hyper-parameters.
@@ -163,14 +148,7 @@ impl AdamW {
 
     /// Restores saved state; lengths are the caller's to validate (the checkpoint loader
     /// does).
-    pub(crate) fn restore(
-        &mut self,
-        lr: [f32; 3],
-        frozen: Vec<bool>,
-        steps: Vec<u64>,
-        m: Vec<f32>,
-        v: Vec<f32>,
-    ) {
+    pub(crate) fn restore(&mut self, lr: [f32; 3], frozen: Vec<bool>, steps: Vec<u64>, m: Vec<f32>, v: Vec<f32>) {
         (self.lr, self.frozen, self.steps, self.m, self.v) = (lr, frozen, steps, m, v);
     }
 
@@ -181,11 +159,7 @@ impl AdamW {
         let n = self.layout.len();
         for (what, len) in [("params", params.len()), ("grads", grads.len())] {
             if len != n {
-                return Err(OptimError::Length {
-                    what,
-                    expected: n,
-                    found: len,
-                });
+                return Err(OptimError::Length { what, expected: n, found: len });
             }
         }
         let mut sq = 0.0f64;
@@ -195,9 +169,7 @@ impl AdamW {
             }
             let s = sum_sq(&grads[e.range()]);
             if !s.is_finite() {
-                return Err(OptimError::NonFiniteGradient {
-                    tensor: e.name.clone(),
-                });
+                return Err(OptimError::NonFiniteGradient { tensor: e.name.clone() });
             }
             sq += s;
         }
@@ -222,26 +194,13 @@ impl AdamW {
                 step: (lr as f64 / bc1) as f32,
                 inv_sqrt_bc2: (1.0 / bc2.sqrt()) as f32,
                 eps: self.cfg.eps,
-                decay: if e.decay {
-                    1.0 - lr * self.cfg.weight_decay
-                } else {
-                    1.0
-                },
+                decay: if e.decay { 1.0 - lr * self.cfg.weight_decay } else { 1.0 },
                 scale: clip_scale,
             };
             let r = e.range();
-            adamw_update(
-                &mut params[r.clone()],
-                &mut grads[r.clone()],
-                &mut self.m[r.clone()],
-                &mut self.v[r],
-                k,
-            );
+            adamw_update(&mut params[r.clone()], &mut grads[r.clone()], &mut self.m[r.clone()], &mut self.v[r], k);
         }
-        Ok(StepStats {
-            grad_norm,
-            clip_scale,
-        })
+        Ok(StepStats { grad_norm, clip_scale })
     }
 }
 
@@ -293,29 +252,14 @@ mod tests {
     #[test]
     fn documented_defaults() {
         let c = AdamWConfig::default();
-        assert_eq!(
-            (
-                c.lr,
-                c.beta1,
-                c.beta2,
-                c.eps,
-                c.weight_decay,
-                c.max_grad_norm
-            ),
-            (1e-4, 0.9, 0.999, 1e-8, 0.0, Some(1.0))
-        );
+        assert_eq!((c.lr, c.beta1, c.beta2, c.eps, c.weight_decay, c.max_grad_norm), (1e-4, 0.9, 0.999, 1e-8, 0.0, Some(1.0)));
     }
 
     /// Two steps against PyTorch's AdamW formulas evaluated in f64 by hand.
     #[test]
     fn matches_torch_adamw_formulas() {
         let (layout, _) = ParamLayout::build(&ModelConfig::default());
-        let cfg = AdamWConfig {
-            lr: 1e-2,
-            weight_decay: 0.1,
-            max_grad_norm: None,
-            ..Default::default()
-        };
+        let cfg = AdamWConfig { lr: 1e-2, weight_decay: 0.1, max_grad_norm: None, ..Default::default() };
         let mut opt = AdamW::new(&layout, cfg.clone());
         let n = layout.len();
         let mut p: Vec<f32> = (0..n).map(|i| ((i % 13) as f32 - 6.0) * 0.01).collect();
@@ -341,35 +285,21 @@ mod tests {
             }
         }
         for j in 0..n {
-            assert!(
-                (p[j] as f64 - reference[j].0).abs() < 1e-6,
-                "element {j}: {} vs {}",
-                p[j],
-                reference[j].0
-            );
+            assert!((p[j] as f64 - reference[j].0).abs() < 1e-6, "element {j}: {} vs {}", p[j], reference[j].0);
         }
     }
 
     #[test]
     fn clipping_freezing_and_nan_refusal() {
         let (layout, _) = ParamLayout::build(&ModelConfig::default());
-        let mut opt = AdamW::new(
-            &layout,
-            AdamWConfig {
-                max_grad_norm: Some(0.5),
-                ..Default::default()
-            },
-        );
+        let mut opt = AdamW::new(&layout, AdamWConfig { max_grad_norm: Some(0.5), ..Default::default() });
         opt.freeze_all_except(&[ParamGroup::Value]);
         let n = layout.len();
         let mut p = vec![0.5f32; n];
         let mut g = vec![1.0f32; n];
         let st = opt.step(&mut p, &mut g).unwrap();
         let value_floats: usize = layout.group(ParamGroup::Value).map(|e| e.len()).sum();
-        assert!(
-            (st.grad_norm - (value_floats as f32).sqrt()).abs() < 1e-2,
-            "only trainable tensors count"
-        );
+        assert!((st.grad_norm - (value_floats as f32).sqrt()).abs() < 1e-2, "only trainable tensors count");
         assert!(st.clip_scale < 1.0);
         for e in layout.entries() {
             let changed = p[e.range()].iter().any(|&x| x != 0.5);
@@ -390,30 +320,17 @@ mod tests {
     #[test]
     fn per_group_learning_rates_and_polyak() {
         let (layout, _) = ParamLayout::build(&ModelConfig::default());
-        let mut opt = AdamW::new(
-            &layout,
-            AdamWConfig {
-                max_grad_norm: None,
-                ..Default::default()
-            },
-        );
+        let mut opt = AdamW::new(&layout, AdamWConfig { max_grad_norm: None, ..Default::default() });
         opt.set_lr(ParamGroup::Policy, 0.0);
         opt.set_lr(ParamGroup::Q, 1e-3);
-        assert_eq!(
-            (opt.lr(ParamGroup::Value), opt.lr(ParamGroup::Q)),
-            (1e-4, 1e-3)
-        );
+        assert_eq!((opt.lr(ParamGroup::Value), opt.lr(ParamGroup::Q)), (1e-4, 1e-3));
         let n = layout.len();
         let mut p = vec![0.0f32; n];
         opt.step(&mut p, &mut vec![1.0; n]).unwrap();
         // First Adam step moves each parameter by −lr (m̂/sqrt(v̂) = 1).
         for e in layout.entries() {
             let want = -opt.lr(e.group);
-            assert!(
-                p[e.range()].iter().all(|&x| (x - want).abs() < 1e-7),
-                "{}",
-                e.name
-            );
+            assert!(p[e.range()].iter().all(|&x| (x - want).abs() < 1e-7), "{}", e.name);
         }
         let mut t = vec![1.0f32, 2.0];
         polyak_update(&mut t, &[3.0, 2.0], 0.25);

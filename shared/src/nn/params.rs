@@ -129,17 +129,8 @@ impl ParamLayout {
 
     /// The layout and the handles of `cfg` (which must be valid).
     pub(crate) fn build(cfg: &ModelConfig) -> (ParamLayout, Net) {
-        let mut b = Builder {
-            entries: Vec::new(),
-            total: 0,
-        };
-        let (c, f, a, k, hh) = (
-            cfg.d_model,
-            cfg.d_ff,
-            cfg.act_dim,
-            cfg.chunk_len,
-            cfg.head_hidden,
-        );
+        let mut b = Builder { entries: Vec::new(), total: 0 };
+        let (c, f, a, k, hh) = (cfg.d_model, cfg.d_ff, cfg.act_dim, cfg.chunk_len, cfg.head_hidden);
         let std = cfg.init_std;
         let resid_std = std / ((2 * (cfg.enc_layers + cfg.dec_layers)) as f32).sqrt();
         let ln = |b: &mut Builder, name: &str, g: ParamGroup| LayerNorm {
@@ -148,42 +139,23 @@ impl ParamLayout {
             dim: c,
             eps: cfg.ln_eps,
         };
-        let lin =
-            |b: &mut Builder, name: &str, inp: usize, out: usize, std: f32, g: ParamGroup| Linear {
-                w: b.add(
-                    format!("{name}.weight"),
-                    vec![out, inp],
-                    g,
-                    true,
-                    Init::Normal(std),
-                ),
-                b: Some(b.add(format!("{name}.bias"), vec![out], g, false, Init::Zeros)),
-                inp,
-                out,
-            };
+        let lin = |b: &mut Builder, name: &str, inp: usize, out: usize, std: f32, g: ParamGroup| Linear {
+            w: b.add(format!("{name}.weight"), vec![out, inp], g, true, Init::Normal(std)),
+            b: Some(b.add(format!("{name}.bias"), vec![out], g, false, Init::Zeros)),
+            inp,
+            out,
+        };
         let pol = ParamGroup::Policy;
 
         // Encoder: one bias-free embedding per observation group; the type embedding plays the
         // role of their biases.
         let embed = OBS_GROUPS.map(|g| Linear {
-            w: b.add(
-                format!("enc.embed.{}.weight", g.name),
-                vec![c, g.len],
-                pol,
-                true,
-                Init::Normal(1.0 / (g.len as f32).sqrt()),
-            ),
+            w: b.add(format!("enc.embed.{}.weight", g.name), vec![c, g.len], pol, true, Init::Normal(1.0 / (g.len as f32).sqrt())),
             b: None,
             inp: g.len,
             out: c,
         });
-        let type_embed = b.add(
-            "enc.type_embed".into(),
-            vec![ENC_TOKENS, c],
-            pol,
-            false,
-            Init::Normal(std),
-        );
+        let type_embed = b.add("enc.type_embed".into(), vec![ENC_TOKENS, c], pol, false, Init::Normal(std));
         let enc = (0..cfg.enc_layers)
             .map(|l| EncBlock {
                 ln1: ln(&mut b, &format!("enc.{l}.ln1"), pol),
@@ -200,61 +172,21 @@ impl ParamLayout {
         // a learned position embedding (one per action position).
         let start = b.add("dec.start".into(), vec![c], pol, false, Init::Normal(std));
         let act_embed = Linear {
-            w: b.add(
-                "dec.act_embed.weight".into(),
-                vec![c, a],
-                pol,
-                true,
-                Init::Normal(1.0 / (a as f32).sqrt()),
-            ),
+            w: b.add("dec.act_embed.weight".into(), vec![c, a], pol, true, Init::Normal(1.0 / (a as f32).sqrt())),
             b: None,
             inp: a,
             out: c,
         };
-        let pos_embed = b.add(
-            "dec.pos_embed".into(),
-            vec![k, c],
-            pol,
-            false,
-            Init::Normal(std),
-        );
+        let pos_embed = b.add("dec.pos_embed".into(), vec![k, c], pol, false, Init::Normal(std));
         let dec = (0..cfg.dec_layers)
             .map(|l| DecBlock {
                 ln1: ln(&mut b, &format!("dec.{l}.ln1"), pol),
-                qkv: lin(
-                    &mut b,
-                    &format!("dec.{l}.self_attn.qkv"),
-                    c,
-                    3 * c,
-                    std,
-                    pol,
-                ),
-                out: lin(
-                    &mut b,
-                    &format!("dec.{l}.self_attn.out"),
-                    c,
-                    c,
-                    resid_std,
-                    pol,
-                ),
+                qkv: lin(&mut b, &format!("dec.{l}.self_attn.qkv"), c, 3 * c, std, pol),
+                out: lin(&mut b, &format!("dec.{l}.self_attn.out"), c, c, resid_std, pol),
                 ln2: ln(&mut b, &format!("dec.{l}.ln2"), pol),
                 cq: lin(&mut b, &format!("dec.{l}.cross_attn.q"), c, c, std, pol),
-                ckv: lin(
-                    &mut b,
-                    &format!("dec.{l}.cross_attn.kv"),
-                    c,
-                    2 * c,
-                    std,
-                    pol,
-                ),
-                cout: lin(
-                    &mut b,
-                    &format!("dec.{l}.cross_attn.out"),
-                    c,
-                    c,
-                    resid_std,
-                    pol,
-                ),
+                ckv: lin(&mut b, &format!("dec.{l}.cross_attn.kv"), c, 2 * c, std, pol),
+                cout: lin(&mut b, &format!("dec.{l}.cross_attn.out"), c, c, resid_std, pol),
                 ln3: ln(&mut b, &format!("dec.{l}.ln3"), pol),
                 fc1: lin(&mut b, &format!("dec.{l}.ff.fc1"), c, f, std, pol),
                 fc2: lin(&mut b, &format!("dec.{l}.ff.fc2"), f, c, resid_std, pol),
@@ -268,34 +200,11 @@ impl ParamLayout {
             let u = (cfg.init_log_std - cfg.log_std_min) / (cfg.log_std_max - cfg.log_std_min);
             (u / (1.0 - u)).ln() // logit: sigmoid(init_raw) = u
         };
-        let mu_w = b.add(
-            "head.mu.weight".into(),
-            vec![a, c],
-            pol,
-            true,
-            Init::Normal(std),
-        );
-        b.add(
-            "head.log_std.weight".into(),
-            vec![a, c],
-            pol,
-            true,
-            Init::Normal(std),
-        );
+        let mu_w = b.add("head.mu.weight".into(), vec![a, c], pol, true, Init::Normal(std));
+        b.add("head.log_std.weight".into(), vec![a, c], pol, true, Init::Normal(std));
         let mu_b = b.add("head.mu.bias".into(), vec![a], pol, false, Init::Zeros);
-        b.add(
-            "head.log_std.bias".into(),
-            vec![a],
-            pol,
-            false,
-            Init::Const(init_raw),
-        );
-        let pi = Linear {
-            w: mu_w,
-            b: Some(mu_b),
-            inp: c,
-            out: 2 * a,
-        };
+        b.add("head.log_std.bias".into(), vec![a], pol, false, Init::Const(init_raw));
+        let pi = Linear { w: mu_w, b: Some(mu_b), inp: c, out: 2 * a };
 
         let mlp = |b: &mut Builder, name: &str, g: ParamGroup| Mlp {
             fc1: lin(b, &format!("{name}.fc1"), c, hh, 1.0 / (c as f32).sqrt(), g),
@@ -304,24 +213,8 @@ impl ParamLayout {
         let v = mlp(&mut b, "head.v", ParamGroup::Value);
         let q = mlp(&mut b, "head.q", ParamGroup::Q);
 
-        let layout = ParamLayout {
-            entries: b.entries,
-            total: b.total,
-        };
-        let net = Net {
-            embed,
-            type_embed,
-            enc,
-            enc_ln,
-            start,
-            act_embed,
-            pos_embed,
-            dec,
-            dec_ln,
-            pi,
-            v,
-            q,
-        };
+        let layout = ParamLayout { entries: b.entries, total: b.total };
+        let net = Net { embed, type_embed, enc, enc_ln, start, act_embed, pos_embed, dec, dec_ln, pi, v, q };
         (layout, net)
     }
 }
@@ -332,23 +225,9 @@ struct Builder {
 }
 
 impl Builder {
-    fn add(
-        &mut self,
-        name: String,
-        shape: Vec<usize>,
-        group: ParamGroup,
-        decay: bool,
-        init: Init,
-    ) -> usize {
+    fn add(&mut self, name: String, shape: Vec<usize>, group: ParamGroup, decay: bool, init: Init) -> usize {
         let offset = self.total;
-        let e = ParamEntry {
-            name,
-            shape,
-            offset,
-            group,
-            decay,
-            init,
-        };
+        let e = ParamEntry { name, shape, offset, group, decay, init };
         self.total += e.len();
         self.entries.push(e);
         offset
@@ -417,32 +296,18 @@ mod tests {
         let mut next = 0;
         let mut names = std::collections::HashSet::new();
         for e in layout.entries() {
-            assert_eq!(
-                e.offset, next,
-                "{} does not start where the previous tensor ended",
-                e.name
-            );
+            assert_eq!(e.offset, next, "{} does not start where the previous tensor ended", e.name);
             assert!(names.insert(e.name.clone()), "duplicate name {}", e.name);
             next += e.len();
         }
         assert_eq!(next, layout.len());
         // The μ | log σ head: two tensors, one contiguous [2A, C] matrix and one [2A] vector.
-        let (mw, sw) = (
-            layout.get("head.mu.weight").unwrap(),
-            layout.get("head.log_std.weight").unwrap(),
-        );
+        let (mw, sw) = (layout.get("head.mu.weight").unwrap(), layout.get("head.log_std.weight").unwrap());
         assert_eq!(mw.range().end, sw.offset);
-        let (mb, sb) = (
-            layout.get("head.mu.bias").unwrap(),
-            layout.get("head.log_std.bias").unwrap(),
-        );
+        let (mb, sb) = (layout.get("head.mu.bias").unwrap(), layout.get("head.log_std.bias").unwrap());
         assert_eq!(mb.range().end, sb.offset);
-        assert!(layout
-            .group(ParamGroup::Value)
-            .all(|e| e.name.starts_with("head.v.")));
-        assert!(layout
-            .group(ParamGroup::Q)
-            .all(|e| e.name.starts_with("head.q.")));
+        assert!(layout.group(ParamGroup::Value).all(|e| e.name.starts_with("head.v.")));
+        assert!(layout.group(ParamGroup::Q).all(|e| e.name.starts_with("head.q.")));
     }
 
     /// The small preset's parameter count, pinned (README and bench report it).

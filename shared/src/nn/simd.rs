@@ -30,8 +30,7 @@ pub(crate) fn level() -> Level {
         {
             return Level::V4;
         }
-        if std::arch::is_x86_feature_detected!("avx2") && std::arch::is_x86_feature_detected!("fma")
-        {
+        if std::arch::is_x86_feature_detected!("avx2") && std::arch::is_x86_feature_detected!("fma") {
             return Level::V3;
         }
     }
@@ -137,11 +136,7 @@ pub(crate) fn exp_fast(x: f32) -> f32 {
     let x = x.clamp(-87.0, 88.0);
     let n = (x * LOG2E + ROUND) - ROUND;
     let r = x - n * LN2_HI - n * LN2_LO;
-    let p = ((((1.987_569_1e-4f32 * r + 1.398_199_9e-3) * r + 8.333_452e-3) * r + 4.166_579_6e-2)
-        * r
-        + 1.666_666_5e-1)
-        * r
-        + 0.5;
+    let p = ((((1.987_569_1e-4f32 * r + 1.398_199_9e-3) * r + 8.333_452e-3) * r + 4.166_579_6e-2) * r + 1.666_666_5e-1) * r + 0.5;
     let e = r * r * p + r + 1.0;
     e * f32::from_bits(((n as i32 + 127) as u32) << 23)
 }
@@ -183,15 +178,8 @@ mod tests {
             let b: Vec<f32> = (0..n).map(|i| ((i * 13 % 7) as f32 - 3.0) * 0.7).collect();
             let exact: f64 = a.iter().zip(&b).map(|(&x, &y)| x as f64 * y as f64).sum();
             let d = dot(&a, &b);
-            assert!(
-                (d as f64 - exact).abs() <= 1e-5 * (1.0 + exact.abs()),
-                "n={n}: {d} vs {exact}"
-            );
-            assert_eq!(
-                dispatched_dot(&a, &b).to_bits(),
-                d.to_bits(),
-                "levels disagree at n={n}"
-            );
+            assert!((d as f64 - exact).abs() <= 1e-5 * (1.0 + exact.abs()), "n={n}: {d} vs {exact}");
+            assert_eq!(dispatched_dot(&a, &b).to_bits(), d.to_bits(), "levels disagree at n={n}");
             let s: f64 = a.iter().map(|&x| x as f64).sum();
             assert!((sum(&a) as f64 - s).abs() <= 1e-5 * (1.0 + s.abs()));
         }

@@ -8,9 +8,7 @@ use std::sync::atomic::{AtomicUsize, Ordering};
 use rand::SeedableRng;
 
 use super::checkpoint::{self, CheckpointErrorKind};
-use super::loss::{
-    gaussian_entropy, gaussian_log_prob, gaussian_log_prob_backward, mse, ppo_clip_loss, value_loss,
-};
+use super::loss::{gaussian_entropy, gaussian_log_prob, gaussian_log_prob_backward, mse, ppo_clip_loss, value_loss};
 use super::testutil::{check_grad, project, randn};
 use super::*;
 
@@ -82,25 +80,14 @@ fn tiny(k: usize) -> ModelConfig {
 /// Observations with a trained normaliser, so normalisation is exercised.
 fn model_with_norm(cfg: ModelConfig, seed: u64, b: usize) -> (ActorCritic, Vec<f32>) {
     let mut m = ActorCritic::new(cfg, seed).unwrap();
-    let warm: Vec<f32> = randn(64 * 36, 2.0, seed + 100)
-        .iter()
-        .map(|v| v + 0.5)
-        .collect();
+    let warm: Vec<f32> = randn(64 * 36, 2.0, seed + 100).iter().map(|v| v + 0.5).collect();
     m.obs_norm_mut().update(&warm);
-    let obs: Vec<f32> = randn(b * 36, 2.0, seed + 200)
-        .iter()
-        .map(|v| v + 0.5)
-        .collect();
+    let obs: Vec<f32> = randn(b * 36, 2.0, seed + 200).iter().map(|v| v + 0.5).collect();
     (m, obs)
 }
 
 fn heads_owned(h: &Heads<'_>) -> (Vec<f32>, Vec<f32>, Vec<f32>, Vec<f32>) {
-    (
-        h.mu.to_vec(),
-        h.log_std.to_vec(),
-        h.value.to_vec(),
-        h.q.to_vec(),
-    )
+    (h.mu.to_vec(), h.log_std.to_vec(), h.value.to_vec(), h.q.to_vec())
 }
 
 // ---------------------------------------------------------------------------------------------
@@ -127,21 +114,12 @@ fn whole_model_gradient_matches_finite_differences() {
         };
         objective(&model, &mut ws);
         let mut grads = vec![0.0; model.num_params()];
-        let d = HeadGrads {
-            mu: &w_mu,
-            log_std: &w_ls,
-            value: &w_v,
-            q: &w_q,
-        };
+        let d = HeadGrads { mu: &w_mu, log_std: &w_ls, value: &w_v, q: &w_q };
         model.backward(&mut ws, &d, &mut grads).unwrap();
         let layout = model.layout().clone();
         for e in layout.entries() {
             if !with_q && e.group == ParamGroup::Q {
-                assert!(
-                    grads[e.range()].iter().all(|&g| g == 0.0),
-                    "{} has a gradient without Q",
-                    e.name
-                );
+                assert!(grads[e.range()].iter().all(|&g| g == 0.0), "{} has a gradient without Q", e.name);
                 continue;
             }
             let mut x = model.params()[e.range()].to_vec();
@@ -165,16 +143,7 @@ fn backward_accumulates_and_skips_absent_heads() {
     let dv = randn(b, 1.0, 9);
     model.forward_train(&mut ws, &obs, &actions, false).unwrap();
     let mut g1 = vec![0.0; model.num_params()];
-    model
-        .backward(
-            &mut ws,
-            &HeadGrads {
-                value: &dv,
-                ..Default::default()
-            },
-            &mut g1,
-        )
-        .unwrap();
+    model.backward(&mut ws, &HeadGrads { value: &dv, ..Default::default() }, &mut g1).unwrap();
     // Only the encoder, its embeddings and the V head see a value-only loss.
     for e in model.layout().entries() {
         let touched = g1[e.range()].iter().any(|&g| g != 0.0);
@@ -182,29 +151,11 @@ fn backward_accumulates_and_skips_absent_heads() {
         assert_eq!(touched, expect, "{}", e.name);
     }
     let mut g2 = g1.clone();
-    model
-        .backward(
-            &mut ws,
-            &HeadGrads {
-                value: &dv,
-                ..Default::default()
-            },
-            &mut g2,
-        )
-        .unwrap();
+    model.backward(&mut ws, &HeadGrads { value: &dv, ..Default::default() }, &mut g2).unwrap();
     for (a, b) in g1.iter().zip(&g2) {
         assert!((2.0 * a - b).abs() <= 1e-6 * a.abs().max(1.0));
     }
-    let err = model
-        .backward(
-            &mut ws,
-            &HeadGrads {
-                q: &dv,
-                ..Default::default()
-            },
-            &mut g2,
-        )
-        .unwrap_err();
+    let err = model.backward(&mut ws, &HeadGrads { q: &dv, ..Default::default() }, &mut g2).unwrap_err();
     assert_eq!(err, NnError::NoQ);
 }
 
@@ -220,27 +171,19 @@ fn causal_mask_hides_future_actions() {
     let (model, obs) = model_with_norm(ModelConfig::preset("small", k).unwrap(), 11, b);
     let actions = randn(b * k * 8, 1.0, 12);
     let mut ws = TrainWorkspace::new(&model, b);
-    let (mu1, ls1, v1, q1) =
-        heads_owned(&model.forward_train(&mut ws, &obs, &actions, true).unwrap());
+    let (mu1, ls1, v1, q1) = heads_owned(&model.forward_train(&mut ws, &obs, &actions, true).unwrap());
     let mut changed = actions.clone();
     for s in 0..b {
         for j in 0..8 {
             changed[(s * k + 2) * 8 + j] += 0.7; // a₃ of every sample
         }
     }
-    let (mu2, ls2, v2, q2) =
-        heads_owned(&model.forward_train(&mut ws, &obs, &changed, true).unwrap());
+    let (mu2, ls2, v2, q2) = heads_owned(&model.forward_train(&mut ws, &obs, &changed, true).unwrap());
     for s in 0..b {
         for i in 0..k {
             let r = (s * k + i) * 8..(s * k + i + 1) * 8;
             let same = mu1[r.clone()] == mu2[r.clone()] && ls1[r.clone()] == ls2[r.clone()];
-            assert_eq!(
-                same,
-                i < 3,
-                "sample {s}: distribution of a{} {}",
-                i + 1,
-                if same { "unchanged" } else { "changed" }
-            );
+            assert_eq!(same, i < 3, "sample {s}: distribution of a{} {}", i + 1, if same { "unchanged" } else { "changed" });
         }
         assert_ne!(q1[s], q2[s], "Q must see a₃");
     }
@@ -258,31 +201,15 @@ fn sampling_agrees_with_teacher_forcing() {
         let mut tws = TrainWorkspace::new(&model, b);
         let (mut act, mut logp, mut v) = (vec![0.0; b * k * 8], vec![0.0; b], vec![0.0; b]);
         let mut rng = rand_pcg::Pcg64::seed_from_u64(14);
-        model
-            .act(
-                &mut iws,
-                &obs,
-                ActMode::Sample(&mut rng),
-                &mut act,
-                &mut logp,
-                &mut v,
-            )
-            .unwrap();
+        model.act(&mut iws, &obs, ActMode::Sample(&mut rng), &mut act, &mut logp, &mut v).unwrap();
         let h = model.forward_train(&mut tws, &obs, &act, false).unwrap();
         let mut lp = vec![0.0; b];
         gaussian_log_prob(h.mu, h.log_std, &act, &mut lp);
         for s in 0..b {
-            assert!(
-                (lp[s] - logp[s]).abs() < 1e-3,
-                "k={k}: log π {} vs teacher-forced {}",
-                logp[s],
-                lp[s]
-            );
+            assert!((lp[s] - logp[s]).abs() < 1e-3, "k={k}: log π {} vs teacher-forced {}", logp[s], lp[s]);
             assert!((h.value[s] - v[s]).abs() < 1e-5);
         }
-        model
-            .act(&mut iws, &obs, ActMode::Mean, &mut act, &mut logp, &mut v)
-            .unwrap();
+        model.act(&mut iws, &obs, ActMode::Mean, &mut act, &mut logp, &mut v).unwrap();
         let h = model.forward_train(&mut tws, &obs, &act, false).unwrap();
         for (a, m) in act.iter().zip(h.mu) {
             assert!((a - m).abs() < 1e-5, "k={k}: mean action {a} vs μ {m}");
@@ -300,25 +227,18 @@ fn sampling_agrees_with_teacher_forcing() {
 fn micro_shards_and_threads_agree_with_small_batches() {
     let (b, k) = (300, 4);
     let (model, obs) = model_with_norm(ModelConfig::preset("small", k).unwrap(), 15, b);
-    let pool = rayon::ThreadPoolBuilder::new()
-        .num_threads(3)
-        .build()
-        .unwrap();
+    let pool = rayon::ThreadPoolBuilder::new().num_threads(3).build().unwrap();
     let close = |a: &[f32], b: &[f32], what: &str| {
         assert_eq!(a.len(), b.len());
         for (i, (x, y)) in a.iter().zip(b).enumerate() {
-            assert!(
-                (x - y).abs() <= 1e-4 * x.abs().max(1.0),
-                "{what}[{i}]: {x} vs {y}"
-            );
+            assert!((x - y).abs() <= 1e-4 * x.abs().max(1.0), "{what}[{i}]: {x} vs {y}");
         }
     };
     let act = |threads: usize, obs: &[f32]| {
         let n = obs.len() / 36;
         let mut ws = InferWorkspace::with_threads(&model, n, threads);
         let (mut a, mut l, mut v) = (vec![0.0; n * k * 8], vec![0.0; n], vec![0.0; n]);
-        pool.install(|| model.act(&mut ws, obs, ActMode::Mean, &mut a, &mut l, &mut v))
-            .unwrap();
+        pool.install(|| model.act(&mut ws, obs, ActMode::Mean, &mut a, &mut l, &mut v)).unwrap();
         (a, l, v)
     };
     let (a1, l1, v1) = act(1, &obs);
@@ -334,17 +254,7 @@ fn micro_shards_and_threads_agree_with_small_batches() {
         let mut ws = InferWorkspace::with_threads(&model, b, threads);
         let (mut a, mut l, mut v) = (vec![0.0; b * k * 8], vec![0.0; b], vec![0.0; b]);
         let mut rng = rand_pcg::Pcg64::seed_from_u64(16);
-        pool.install(|| {
-            model.act(
-                &mut ws,
-                &obs,
-                ActMode::Sample(&mut rng),
-                &mut a,
-                &mut l,
-                &mut v,
-            )
-        })
-        .unwrap();
+        pool.install(|| model.act(&mut ws, &obs, ActMode::Sample(&mut rng), &mut a, &mut l, &mut v)).unwrap();
         a
     };
     close(&sample(1), &sample(3), "sampled actions");
@@ -355,20 +265,9 @@ fn micro_shards_and_threads_agree_with_small_batches() {
     let grad = |threads: usize, lo: usize, hi: usize| {
         let mut ws = TrainWorkspace::with_threads(&model, hi - lo, threads);
         let mut g = vec![0.0; model.num_params()];
-        let d = HeadGrads {
-            mu: &dmu[lo * k * 8..hi * k * 8],
-            value: &dv[lo..hi],
-            ..Default::default()
-        };
+        let d = HeadGrads { mu: &dmu[lo * k * 8..hi * k * 8], value: &dv[lo..hi], ..Default::default() };
         pool.install(|| {
-            let h = model
-                .forward_train(
-                    &mut ws,
-                    &obs[lo * 36..hi * 36],
-                    &actions[lo * k * 8..hi * k * 8],
-                    false,
-                )
-                .unwrap();
+            let h = model.forward_train(&mut ws, &obs[lo * 36..hi * 36], &actions[lo * k * 8..hi * k * 8], false).unwrap();
             let mu = h.mu.to_vec();
             model.backward(&mut ws, &d, &mut g).unwrap();
             (g, mu)
@@ -380,11 +279,7 @@ fn micro_shards_and_threads_agree_with_small_batches() {
     close(&g1, &g3, "gradients, 1 vs 3 threads");
     let (mut halves, _) = grad(1, 0, 150);
     let (second, mu_second) = grad(1, 150, b);
-    close(
-        &mu1[150 * k * 8..],
-        &mu_second,
-        "μ of the second half alone",
-    );
+    close(&mu1[150 * k * 8..], &mu_second, "μ of the second half alone");
     for (h, s) in halves.iter_mut().zip(&second) {
         *h += s;
     }
@@ -400,13 +295,7 @@ fn micro_shards_and_threads_agree_with_small_batches() {
 #[test]
 fn tiny_model_fits_a_synthetic_target() {
     let (b, k) = (32, 2);
-    let cfg = ModelConfig {
-        d_model: 32,
-        d_ff: 64,
-        head_hidden: 32,
-        chunk_len: k,
-        ..ModelConfig::default()
-    };
+    let cfg = ModelConfig { d_model: 32, d_ff: 64, head_hidden: 32, chunk_len: k, ..ModelConfig::default() };
     let (mut model, obs) = model_with_norm(cfg, 21, b);
     // Targets: smooth functions of the observation.
     let mut target = vec![0.0; b * k * 8];
@@ -420,14 +309,7 @@ fn tiny_model_fits_a_synthetic_target() {
         }
         v_target[s] = o[18] - 0.5 * o[19] + 0.25 * o[20];
     }
-    let mut opt = AdamW::new(
-        model.layout(),
-        AdamWConfig {
-            lr: 3e-3,
-            max_grad_norm: Some(1.0),
-            ..Default::default()
-        },
-    );
+    let mut opt = AdamW::new(model.layout(), AdamWConfig { lr: 3e-3, max_grad_norm: Some(1.0), ..Default::default() });
     let mut ws = TrainWorkspace::new(&model, b);
     let mut d = HeadGradBuf::new(model.config(), b);
     let mut grads = vec![0.0; model.num_params()];
@@ -448,12 +330,7 @@ fn tiny_model_fits_a_synthetic_target() {
     }
     eprintln!("400 AdamW steps: BC loss {} → {}, value loss {} → {}", first.0, last.0, first.1, last.1);
     assert!(last.0 * 10.0 <= first.0, "BC loss {} → {}", first.0, last.0);
-    assert!(
-        last.1 * 10.0 <= first.1,
-        "value loss {} → {}",
-        first.1,
-        last.1
-    );
+    assert!(last.1 * 10.0 <= first.1, "value loss {} → {}", first.1, last.1);
 }
 
 /// With everything but the V head frozen, PPO-style steps change V and leave the actor's
@@ -465,41 +342,16 @@ fn freeze_keeps_the_actor_bit_identical() {
     let mut iws = InferWorkspace::new(&model, b);
     let mut tws = TrainWorkspace::new(&model, b);
     let (mut act, mut logp_old, mut v0) = (vec![0.0; b * k * 8], vec![0.0; b], vec![0.0; b]);
-    let snapshot =
-        |m: &ActorCritic, iws: &mut InferWorkspace, tws: &mut TrainWorkspace, act: &[f32]| {
-            let (mut a, mut l, mut v) = (vec![0.0; b * k * 8], vec![0.0; b], vec![0.0; b]);
-            m.act(
-                iws,
-                &obs,
-                ActMode::Sample(&mut rand_pcg::Pcg64::seed_from_u64(5)),
-                &mut a,
-                &mut l,
-                &mut v,
-            )
-            .unwrap();
-            let h = m.forward_train(tws, &obs, act, false).unwrap();
-            (a, l, h.mu.to_vec(), h.log_std.to_vec(), v)
-        };
+    let snapshot = |m: &ActorCritic, iws: &mut InferWorkspace, tws: &mut TrainWorkspace, act: &[f32]| {
+        let (mut a, mut l, mut v) = (vec![0.0; b * k * 8], vec![0.0; b], vec![0.0; b]);
+        m.act(iws, &obs, ActMode::Sample(&mut rand_pcg::Pcg64::seed_from_u64(5)), &mut a, &mut l, &mut v).unwrap();
+        let h = m.forward_train(tws, &obs, act, false).unwrap();
+        (a, l, h.mu.to_vec(), h.log_std.to_vec(), v)
+    };
     let mut rng = rand_pcg::Pcg64::seed_from_u64(24);
-    model
-        .act(
-            &mut iws,
-            &obs,
-            ActMode::Sample(&mut rng),
-            &mut act,
-            &mut logp_old,
-            &mut v0,
-        )
-        .unwrap();
+    model.act(&mut iws, &obs, ActMode::Sample(&mut rng), &mut act, &mut logp_old, &mut v0).unwrap();
     let before = snapshot(&model, &mut iws, &mut tws, &act);
-    let mut opt = AdamW::new(
-        model.layout(),
-        AdamWConfig {
-            lr: 1e-2,
-            weight_decay: 0.1,
-            ..Default::default()
-        },
-    );
+    let mut opt = AdamW::new(model.layout(), AdamWConfig { lr: 1e-2, weight_decay: 0.1, ..Default::default() });
     opt.freeze_all_except(&[ParamGroup::Value]);
     let adv = randn(b, 1.0, 25);
     let returns = randn(b, 1.0, 26);
@@ -516,9 +368,7 @@ fn freeze_keeps_the_actor_bit_identical() {
         gaussian_log_prob_backward(h.mu, h.log_std, &act, &d_logp, &mut d.mu, &mut d.log_std);
         gaussian_entropy(h.log_std, b, -0.006, &mut d.log_std);
         value_loss(h.value, &returns, None, 1.0, &mut d.value);
-        model
-            .backward(&mut tws, &d.without_q(), &mut grads)
-            .unwrap();
+        model.backward(&mut tws, &d.without_q(), &mut grads).unwrap();
         opt.step(model.params_mut(), &mut grads).unwrap();
     }
     let after = snapshot(&model, &mut iws, &mut tws, &act);
@@ -538,12 +388,7 @@ fn reinit_touches_one_group() {
     for e in m.layout().entries() {
         let changed = m.params()[e.range()] != before[e.range()];
         let is_weight = e.name.ends_with("weight");
-        assert_eq!(
-            changed,
-            e.group == ParamGroup::Value && is_weight,
-            "{}",
-            e.name
-        );
+        assert_eq!(changed, e.group == ParamGroup::Value && is_weight, "{}", e.name);
     }
 }
 
@@ -570,26 +415,12 @@ fn trained_fixture() -> (ActorCritic, TrainState, Vec<f32>) {
     for _ in 0..3 {
         let mut g = vec![0.0; model.num_params()];
         model.forward_train(&mut ws, &obs, &actions, true).unwrap();
-        model
-            .backward(
-                &mut ws,
-                &HeadGrads {
-                    value: &dq,
-                    q: &dq,
-                    ..Default::default()
-                },
-                &mut g,
-            )
-            .unwrap();
+        model.backward(&mut ws, &HeadGrads { value: &dq, q: &dq, ..Default::default() }, &mut g).unwrap();
         opt.step(model.params_mut(), &mut g).unwrap();
     }
     let train = TrainState {
         optimizer: Some(opt),
-        counters: [
-            ("iteration".to_string(), 3u64),
-            ("env_steps".to_string(), 123_456_789_012),
-        ]
-        .into(),
+        counters: [("iteration".to_string(), 3u64), ("env_steps".to_string(), 123_456_789_012)].into(),
         rng: Some(rand_pcg::Pcg64::seed_from_u64(34)),
         extra: [("target_params".to_string(), model.params().to_vec())].into(),
     };
@@ -611,24 +442,10 @@ fn outputs(m: &ActorCritic, obs: &[f32]) -> Outputs {
     let k = m.config().chunk_len;
     let mut iws = InferWorkspace::new(m, b);
     let (mut a, mut l, mut v) = (vec![0.0; b * k * 8], vec![0.0; b], vec![0.0; b]);
-    m.act(
-        &mut iws,
-        obs,
-        ActMode::Sample(&mut rand_pcg::Pcg64::seed_from_u64(9)),
-        &mut a,
-        &mut l,
-        &mut v,
-    )
-    .unwrap();
+    m.act(&mut iws, obs, ActMode::Sample(&mut rand_pcg::Pcg64::seed_from_u64(9)), &mut a, &mut l, &mut v).unwrap();
     let mut tws = TrainWorkspace::new(m, b);
     let h = m.forward_train(&mut tws, obs, &a, true).unwrap();
-    Outputs {
-        actions: a,
-        logp: l,
-        value: v,
-        mu: h.mu.to_vec(),
-        q: h.q.to_vec(),
-    }
+    Outputs { actions: a, logp: l, value: v, mu: h.mu.to_vec(), q: h.q.to_vec() }
 }
 
 /// save → load gives bit-identical outputs and the same training state.
@@ -652,39 +469,22 @@ fn save_load_round_trip_is_bit_identical() {
     assert!(ck.train.is_none());
     assert_eq!(outputs(&ck.model, &obs), outputs(&model, &obs));
     // No temp file left behind.
-    let left: Vec<_> = std::fs::read_dir(path.parent().unwrap())
-        .unwrap()
-        .map(|e| e.unwrap().file_name())
-        .collect();
+    let left: Vec<_> = std::fs::read_dir(path.parent().unwrap()).unwrap().map(|e| e.unwrap().file_name()).collect();
     assert_eq!(left.len(), 1, "{left:?}");
 }
 
 /// Rewrites a checkpoint's tensors and metadata (for crafting bad files).
 fn rewrite(
     bytes: &[u8],
-    edit: impl FnOnce(
-        &mut Vec<(String, safetensors::Dtype, Vec<usize>, Vec<u8>)>,
-        &mut std::collections::HashMap<String, String>,
-    ),
+    edit: impl FnOnce(&mut Vec<(String, safetensors::Dtype, Vec<usize>, Vec<u8>)>, &mut std::collections::HashMap<String, String>),
 ) -> Vec<u8> {
     let st = safetensors::SafeTensors::deserialize(bytes).unwrap();
     let (_, header) = safetensors::SafeTensors::read_metadata(bytes).unwrap();
     let mut meta = header.metadata().clone().unwrap();
-    let mut tensors: Vec<_> = st
-        .tensors()
-        .into_iter()
-        .map(|(n, t)| (n, t.dtype(), t.shape().to_vec(), t.data().to_vec()))
-        .collect();
+    let mut tensors: Vec<_> = st.tensors().into_iter().map(|(n, t)| (n, t.dtype(), t.shape().to_vec(), t.data().to_vec())).collect();
     edit(&mut tensors, &mut meta);
-    let views: Vec<_> = tensors
-        .iter()
-        .map(|(n, d, s, b)| {
-            (
-                n.clone(),
-                safetensors::tensor::TensorView::new(*d, s.clone(), b).unwrap(),
-            )
-        })
-        .collect();
+    let views: Vec<_> =
+        tensors.iter().map(|(n, d, s, b)| (n.clone(), safetensors::tensor::TensorView::new(*d, s.clone(), b).unwrap())).collect();
     safetensors::serialize(views, Some(meta)).unwrap()
 }
 
@@ -702,47 +502,29 @@ fn bad_checkpoints_are_refused_clearly() {
     let e = checkpoint::load(&path, None).unwrap_err();
     assert!(matches!(e.kind, CheckpointErrorKind::Corrupt { .. }), "{e}");
     let msg = e.to_string();
-    assert!(
-        msg.contains("truncated.safetensors") && msg.contains("truncated or corrupt"),
-        "{msg}"
-    );
+    assert!(msg.contains("truncated.safetensors") && msg.contains("truncated or corrupt"), "{msg}");
     let e = checkpoint::decode(&bytes[..5], None).unwrap_err();
     assert!(matches!(e.kind, CheckpointErrorKind::Corrupt { .. }), "{e}");
 
     // Wrong shape: qkv weight of a d_model = 32 model.
     let bad = rewrite(&bytes, |t, _| {
-        let e = t
-            .iter_mut()
-            .find(|e| e.0 == "enc.0.attn.qkv.weight")
-            .unwrap();
+        let e = t.iter_mut().find(|e| e.0 == "enc.0.attn.qkv.weight").unwrap();
         e.2 = vec![96, 32];
         e.3.truncate(96 * 32 * 4);
     });
     let e = checkpoint::decode(&bad, None).unwrap_err();
     let msg = e.to_string();
-    assert!(
-        msg.contains("enc.0.attn.qkv.weight")
-            && msg.contains("[96, 32]")
-            && msg.contains("[192, 64]"),
-        "{msg}"
-    );
+    assert!(msg.contains("enc.0.attn.qkv.weight") && msg.contains("[96, 32]") && msg.contains("[192, 64]"), "{msg}");
 
     // Wrong config: k = 4 in the file, the running model has k = 8.
     let k8 = ModelConfig::preset("small", 8).unwrap();
     let e = checkpoint::decode(&bytes, Some(&k8)).unwrap_err();
     let msg = e.to_string();
-    assert!(
-        msg.contains("chunk_len") && msg.contains("is 4 in the file but 8"),
-        "{msg}"
-    );
+    assert!(msg.contains("chunk_len") && msg.contains("is 4 in the file but 8"), "{msg}");
     let mut running = ActorCritic::new(k8, 3).unwrap();
     let snapshot = running.params().to_vec();
     assert!(running.load_checkpoint_bytes(&bytes).is_err());
-    assert_eq!(
-        running.params(),
-        &snapshot[..],
-        "a refused swap must not touch the model"
-    );
+    assert_eq!(running.params(), &snapshot[..], "a refused swap must not touch the model");
 
     // Unknown config key, wrong format version, missing and unexpected tensors, wrong dtype,
     // NaN.
@@ -750,52 +532,26 @@ fn bad_checkpoints_are_refused_clearly() {
         let c = m["liftrl.model_config"].replace("\"d_model\"", "\"d_modle\"");
         m.insert("liftrl.model_config".into(), c);
     });
-    assert!(checkpoint::decode(&bad, None)
-        .unwrap_err()
-        .to_string()
-        .contains("d_modle"));
+    assert!(checkpoint::decode(&bad, None).unwrap_err().to_string().contains("d_modle"));
     let bad = rewrite(&bytes, |_, m| {
         m.insert("liftrl.format_version".into(), "99".into());
     });
-    assert!(matches!(
-        checkpoint::decode(&bad, None).unwrap_err().kind,
-        CheckpointErrorKind::FormatVersion { .. }
-    ));
+    assert!(matches!(checkpoint::decode(&bad, None).unwrap_err().kind, CheckpointErrorKind::FormatVersion { .. }));
     let bad = rewrite(&bytes, |t, _| t.retain(|e| e.0 != "head.q.fc2.bias"));
-    assert!(checkpoint::decode(&bad, None)
-        .unwrap_err()
-        .to_string()
-        .contains("`head.q.fc2.bias` is missing"));
-    let bad = rewrite(&bytes, |t, _| {
-        t.push((
-            "enc.9.ln1.weight".into(),
-            safetensors::Dtype::F32,
-            vec![1],
-            vec![0; 4],
-        ))
-    });
-    assert!(checkpoint::decode(&bad, None)
-        .unwrap_err()
-        .to_string()
-        .contains("unexpected tensor `enc.9.ln1.weight`"));
+    assert!(checkpoint::decode(&bad, None).unwrap_err().to_string().contains("`head.q.fc2.bias` is missing"));
+    let bad = rewrite(&bytes, |t, _| t.push(("enc.9.ln1.weight".into(), safetensors::Dtype::F32, vec![1], vec![0; 4])));
+    assert!(checkpoint::decode(&bad, None).unwrap_err().to_string().contains("unexpected tensor `enc.9.ln1.weight`"));
     let bad = rewrite(&bytes, |t, _| {
         let e = t.iter_mut().find(|e| e.0 == "dec.start").unwrap();
         e.1 = safetensors::Dtype::I32;
     });
-    assert!(matches!(
-        checkpoint::decode(&bad, None).unwrap_err().kind,
-        CheckpointErrorKind::Dtype { .. }
-    ));
+    assert!(matches!(checkpoint::decode(&bad, None).unwrap_err().kind, CheckpointErrorKind::Dtype { .. }));
     let bad = rewrite(&bytes, |t, _| {
         let e = t.iter_mut().find(|e| e.0 == "dec.start").unwrap();
         e.3[4..8].copy_from_slice(&f32::NAN.to_le_bytes());
     });
     let e = checkpoint::decode(&bad, None).unwrap_err();
-    assert!(
-        e.to_string()
-            .contains("`dec.start` has a non-finite value at element 1"),
-        "{e}"
-    );
+    assert!(e.to_string().contains("`dec.start` has a non-finite value at element 1"), "{e}");
 }
 
 /// Flat weights round-trip bit-identically; a wrong fingerprint, length or a NaN is refused and
@@ -807,26 +563,14 @@ fn flat_weights_hot_swap() {
     source.write_flat(&mut flat).unwrap();
     let mut actor = ActorCritic::new(source.config().clone(), 99).unwrap();
     let before = actor.params().to_vec();
-    let e = actor
-        .load_flat(source.fingerprint() ^ 1, &flat)
-        .unwrap_err();
+    let e = actor.load_flat(source.fingerprint() ^ 1, &flat).unwrap_err();
     assert!(matches!(e, WeightsError::Fingerprint { .. }), "{e}");
-    assert!(matches!(
-        actor
-            .load_flat(source.fingerprint(), &flat[1..])
-            .unwrap_err(),
-        WeightsError::Length { .. }
-    ));
+    assert!(matches!(actor.load_flat(source.fingerprint(), &flat[1..]).unwrap_err(), WeightsError::Length { .. }));
     let mut poisoned = flat.clone();
     let off = actor.layout().get("dec.0.ff.fc2.bias").unwrap().offset;
     poisoned[off + 3] = f32::INFINITY;
-    let e = actor
-        .load_flat(source.fingerprint(), &poisoned)
-        .unwrap_err();
-    assert!(
-        e.to_string().contains("`dec.0.ff.fc2.bias` at element 3"),
-        "{e}"
-    );
+    let e = actor.load_flat(source.fingerprint(), &poisoned).unwrap_err();
+    assert!(e.to_string().contains("`dec.0.ff.fc2.bias` at element 3"), "{e}");
     assert_eq!(actor.params(), &before[..]);
     let allocs = count_allocations(|| actor.load_flat(source.fingerprint(), &flat).unwrap());
     assert_eq!(allocs, 0, "load_flat allocates");
@@ -847,82 +591,30 @@ fn no_allocation_after_warm_up() {
     let mut rng = rand_pcg::Pcg64::seed_from_u64(42);
     // 1 thread.
     let mut ws = InferWorkspace::new(&model, b);
-    model
-        .act(
-            &mut ws,
-            &obs,
-            ActMode::Sample(&mut rng),
-            &mut a,
-            &mut l,
-            &mut v,
-        )
-        .unwrap();
+    model.act(&mut ws, &obs, ActMode::Sample(&mut rng), &mut a, &mut l, &mut v).unwrap();
     let n = count_allocations(|| {
         for _ in 0..3 {
-            model
-                .act(
-                    &mut ws,
-                    &obs,
-                    ActMode::Sample(&mut rng),
-                    &mut a,
-                    &mut l,
-                    &mut v,
-                )
-                .unwrap();
-            model
-                .act(
-                    &mut ws,
-                    &obs[..10 * 36],
-                    ActMode::Mean,
-                    &mut a[..10 * k * 8],
-                    &mut l[..10],
-                    &mut v[..10],
-                )
-                .unwrap();
+            model.act(&mut ws, &obs, ActMode::Sample(&mut rng), &mut a, &mut l, &mut v).unwrap();
+            model.act(&mut ws, &obs[..10 * 36], ActMode::Mean, &mut a[..10 * k * 8], &mut l[..10], &mut v[..10]).unwrap();
             model.value(&mut ws, &obs, &mut v).unwrap();
         }
     });
     assert_eq!(n, 0, "1-thread inference allocated {n} times");
     // 2 threads, on a pool whose workers count their allocations too.
-    let pool = rayon::ThreadPoolBuilder::new()
-        .num_threads(2)
-        .start_handler(|_| ARMED.with(|a| a.set(true)))
-        .build()
-        .unwrap();
+    let pool = rayon::ThreadPoolBuilder::new().num_threads(2).start_handler(|_| ARMED.with(|a| a.set(true))).build().unwrap();
     let mut ws2 = InferWorkspace::with_threads(&model, b, 2);
-    pool.install(|| {
-        model.act(
-            &mut ws2,
-            &obs,
-            ActMode::Sample(&mut rng),
-            &mut a,
-            &mut l,
-            &mut v,
-        )
-    })
-    .unwrap();
+    pool.install(|| model.act(&mut ws2, &obs, ActMode::Sample(&mut rng), &mut a, &mut l, &mut v)).unwrap();
     // faer's matmul allocates a thread-local packing buffer on a thread's first product; which
     // worker runs which shard is up to rayon, so warm every worker explicitly.
     pool.broadcast(|_| {
         let mut ws = InferWorkspace::new(&model, 1);
         let (mut a, mut l, mut v) = (vec![0.0; k * 8], [0.0], [0.0]);
-        model
-            .act(&mut ws, &obs[..36], ActMode::Mean, &mut a, &mut l, &mut v)
-            .unwrap();
+        model.act(&mut ws, &obs[..36], ActMode::Mean, &mut a, &mut l, &mut v).unwrap();
     });
     let n = count_allocations(|| {
         pool.install(|| {
             for _ in 0..3 {
-                model
-                    .act(
-                        &mut ws2,
-                        &obs,
-                        ActMode::Sample(&mut rng),
-                        &mut a,
-                        &mut l,
-                        &mut v,
-                    )
-                    .unwrap();
+                model.act(&mut ws2, &obs, ActMode::Sample(&mut rng), &mut a, &mut l, &mut v).unwrap();
             }
         })
     });
@@ -947,9 +639,7 @@ fn no_allocation_after_warm_up() {
         gaussian_log_prob_backward(h.mu, h.log_std, &a, &d_logp, &mut d.mu, &mut d.log_std);
         gaussian_entropy(h.log_std, b, -0.006, &mut d.log_std);
         value_loss(h.value, &adv, Some((&v, 0.2)), 1.0, &mut d.value);
-        model
-            .backward(&mut tws, &d.without_q(), &mut grads)
-            .unwrap();
+        model.backward(&mut tws, &d.without_q(), &mut grads).unwrap();
         opt.step(model.params_mut(), &mut grads).unwrap();
     };
     step(&mut model);
@@ -963,9 +653,7 @@ fn no_allocation_after_warm_up() {
 #[test]
 #[ignore = "writes files for the numpy cross-check"]
 fn dump_reference() {
-    let dir = std::path::PathBuf::from(
-        std::env::var("LIFTRL_REF_DIR").unwrap_or_else(|_| "/tmp/liftrl-ref".into()),
-    );
+    let dir = std::path::PathBuf::from(std::env::var("LIFTRL_REF_DIR").unwrap_or_else(|_| "/tmp/liftrl-ref".into()));
     std::fs::create_dir_all(&dir).unwrap();
     let (b, k) = (5, 4);
     let (model, obs) = model_with_norm(ModelConfig::preset("small", k).unwrap(), 77, b);
@@ -977,9 +665,7 @@ fn dump_reference() {
     gaussian_log_prob(h.mu, h.log_std, &actions, &mut lp);
     let mut iws = InferWorkspace::new(&model, b);
     let (mut a, mut l, mut v) = (vec![0.0; b * k * 8], vec![0.0; b], vec![0.0; b]);
-    model
-        .act(&mut iws, &obs, ActMode::Mean, &mut a, &mut l, &mut v)
-        .unwrap();
+    model.act(&mut iws, &obs, ActMode::Mean, &mut a, &mut l, &mut v).unwrap();
     let j = serde_json::json!({
         "obs": obs, "actions": actions, "mu": h.mu, "log_std": h.log_std, "value": h.value,
         "q": h.q, "logp": lp, "mean_actions": a,

@@ -6,9 +6,7 @@ use rand_distr::{Distribution, StandardNormal};
 /// `n` standard-normal floats times `scale`, from `seed`.
 pub(crate) fn randn(n: usize, scale: f32, seed: u64) -> Vec<f32> {
     let mut rng = rand_pcg::Pcg64::seed_from_u64(seed);
-    (0..n)
-        .map(|_| scale * Distribution::<f32>::sample(&StandardNormal, &mut rng))
-        .collect()
+    (0..n).map(|_| scale * Distribution::<f32>::sample(&StandardNormal, &mut rng)).collect()
 }
 
 /// `Σ w·y` in f64: a random linear functional of an op's output. Its gradient with respect to
@@ -27,13 +25,7 @@ pub(crate) fn project(w: &[f32], y: &[f32]) -> f64 {
 /// truncation error `h²·f'''/6` is ~`2e-5` for these smooth ops at O(1) inputs. Mismatches from
 /// a wrong backward are O(1) relative. We accept `|g − fd| ≤ 2e-3 · max(|fd|) + 2e-2 · |fd|`,
 /// two orders above the noise and two below a real bug.
-pub(crate) fn check_grad(
-    what: &str,
-    x: &mut [f32],
-    analytic: &[f32],
-    h: f32,
-    mut f: impl FnMut(&[f32]) -> f64,
-) {
+pub(crate) fn check_grad(what: &str, x: &mut [f32], analytic: &[f32], h: f32, mut f: impl FnMut(&[f32]) -> f64) {
     assert_eq!(x.len(), analytic.len(), "{what}: gradient length");
     let mut fd = vec![0.0f64; x.len()];
     for i in 0..x.len() {
@@ -46,10 +38,7 @@ pub(crate) fn check_grad(
         fd[i] = (fp - fm) / (2.0 * h as f64);
     }
     let scale = fd.iter().fold(0.0f64, |m, v| m.max(v.abs()));
-    assert!(
-        scale > 0.0,
-        "{what}: all finite differences are zero; the check proves nothing"
-    );
+    assert!(scale > 0.0, "{what}: all finite differences are zero; the check proves nothing");
     let mut worst = (0usize, 0.0f64);
     for i in 0..x.len() {
         let err = (analytic[i] as f64 - fd[i]).abs();

@@ -30,10 +30,7 @@ struct LnStats {
 
 impl LnStats {
     fn new(rows: usize) -> Self {
-        Self {
-            mean: vec![0.0; rows],
-            rstd: vec![0.0; rows],
-        }
+        Self { mean: vec![0.0; rows], rstd: vec![0.0; rows] }
     }
 }
 
@@ -220,49 +217,20 @@ impl TrainShard {
             net.embed[g].forward(p, &mut x0[g * np..], ne, x, false);
             add_bias(&mut x0[g * np..], ne, &p[net.type_embed + g * c..][..c], np);
         }
-        let dims = AttnDims {
-            n: np,
-            tq: E,
-            tk: E,
-            heads: d.h,
-            dh: d.dh,
-            causal: false,
-        };
+        let dims = AttnDims { n: np, tq: E, tk: E, heads: d.h, dh: d.dh, causal: false };
         for (l, blk) in net.enc.iter().enumerate() {
             let (xs, rest) = self.enc_x.split_at_mut(l + 1);
             let (xin, xout) = (&xs[l][..c * ne], &mut rest[0][..c * ne]);
             let (sa, ff) = (&mut self.enc_sa[l], &mut self.enc_ff[l]);
             self_forward(p, sa, &blk.ln1, &blk.qkv, &blk.out, xin, ne, c, dims);
-            ff_forward(
-                p,
-                ff,
-                &blk.ln2,
-                &blk.fc1,
-                &blk.fc2,
-                &sa.x_mid[..c * ne],
-                xout,
-                ne,
-                c,
-                f,
-            );
+            ff_forward(p, ff, &blk.ln2, &blk.fc1, &blk.fc2, &sa.x_mid[..c * ne], xout, ne, c, f);
         }
         let x_last = &self.enc_x[d.enc_layers][..c * ne];
-        net.enc_ln.forward(
-            p,
-            &mut self.enc_out,
-            x_last,
-            &mut self.enc_lnf.mean,
-            &mut self.enc_lnf.rstd,
-            ne,
-        );
+        net.enc_ln.forward(p, &mut self.enc_out, x_last, &mut self.enc_lnf.mean, &mut self.enc_lnf.rstd, ne);
         // V(s) from encoder token 0 (the first np rows).
-        net.v
-            .fc1
-            .forward(p, &mut self.v_grad, np, fm(&self.enc_out, np, c, ne), false);
+        net.v.fc1.forward(p, &mut self.v_grad, np, fm(&self.enc_out, np, c, ne), false);
         gelu_forward(&mut self.v_act[..hh * np], &mut self.v_grad[..hh * np]);
-        net.v
-            .fc2
-            .forward(p, &mut self.v_out, np, fm(&self.v_act, np, hh, np), false);
+        net.v.fc2.forward(p, &mut self.v_out, np, fm(&self.v_act, np, hh, np), false);
         self.value[..n].copy_from_slice(&self.v_out[..n]);
     }
 
@@ -278,93 +246,34 @@ impl TrainShard {
         for i in 1..t {
             let acts = sm(&self.actions[(i - 1) * a..], np, a, k * a);
             net.act_embed.forward(p, &mut x0[i * np..], nt, acts, false);
-            add_bias(
-                &mut x0[i * np..],
-                nt,
-                &p[net.pos_embed + (i - 1) * c..][..c],
-                np,
-            );
+            add_bias(&mut x0[i * np..], nt, &p[net.pos_embed + (i - 1) * c..][..c], np);
         }
-        let self_dims = AttnDims {
-            n: np,
-            tq: t,
-            tk: t,
-            heads: d.h,
-            dh: d.dh,
-            causal: true,
-        };
-        let cross_dims = AttnDims {
-            n: np,
-            tq: t,
-            tk: E,
-            heads: d.h,
-            dh: d.dh,
-            causal: false,
-        };
+        let self_dims = AttnDims { n: np, tq: t, tk: t, heads: d.h, dh: d.dh, causal: true };
+        let cross_dims = AttnDims { n: np, tq: t, tk: E, heads: d.h, dh: d.dh, causal: false };
         for (l, blk) in net.dec.iter().enumerate() {
             let (xs, rest) = self.dec_x.split_at_mut(l + 1);
             let (xin, xout) = (&xs[l][..c * nt], &mut rest[0][..c * nt]);
-            let (sa, ca, ff) = (
-                &mut self.dec_sa[l],
-                &mut self.dec_ca[l],
-                &mut self.dec_ff[l],
-            );
+            let (sa, ca, ff) = (&mut self.dec_sa[l], &mut self.dec_ca[l], &mut self.dec_ff[l]);
             self_forward(p, sa, &blk.ln1, &blk.qkv, &blk.out, xin, nt, c, self_dims);
             // Cross-attention: queries from the decoder, keys/values from the encoder output.
             let x_mid1 = &sa.x_mid[..c * nt];
-            blk.ln2
-                .forward(p, &mut ca.h, x_mid1, &mut ca.ln.mean, &mut ca.ln.rstd, nt);
-            blk.cq
-                .forward(p, &mut ca.q, nt, fm(&ca.h, nt, c, nt), false);
-            blk.ckv
-                .forward(p, &mut ca.kv, ne, fm(&self.enc_out, ne, c, ne), false);
+            blk.ln2.forward(p, &mut ca.h, x_mid1, &mut ca.ln.mean, &mut ca.ln.rstd, nt);
+            blk.cq.forward(p, &mut ca.q, nt, fm(&ca.h, nt, c, nt), false);
+            blk.ckv.forward(p, &mut ca.kv, ne, fm(&self.enc_out, ne, c, ne), false);
             let (ck, cv) = ca.kv[..2 * c * ne].split_at(c * ne);
-            attention_forward(
-                &mut ca.y,
-                nt,
-                &ca.q,
-                nt,
-                ck,
-                cv,
-                ne,
-                &mut ca.att,
-                cross_dims,
-            );
+            attention_forward(&mut ca.y, nt, &ca.q, nt, ck, cv, ne, &mut ca.att, cross_dims);
             ca.x_mid[..c * nt].copy_from_slice(x_mid1);
-            blk.cout
-                .forward(p, &mut ca.x_mid, nt, fm(&ca.y, nt, c, nt), true);
-            ff_forward(
-                p,
-                ff,
-                &blk.ln3,
-                &blk.fc1,
-                &blk.fc2,
-                &ca.x_mid[..c * nt],
-                xout,
-                nt,
-                c,
-                f,
-            );
+            blk.cout.forward(p, &mut ca.x_mid, nt, fm(&ca.y, nt, c, nt), true);
+            ff_forward(p, ff, &blk.ln3, &blk.fc1, &blk.fc2, &ca.x_mid[..c * nt], xout, nt, c, f);
         }
         let x_last = &self.dec_x[d.dec_layers][..c * nt];
-        net.dec_ln.forward(
-            p,
-            &mut self.dec_out,
-            x_last,
-            &mut self.dec_lnf.mean,
-            &mut self.dec_lnf.rstd,
-            nt,
-        );
+        net.dec_ln.forward(p, &mut self.dec_out, x_last, &mut self.dec_lnf.mean, &mut self.dec_lnf.rstd, nt);
         // Policy head on every token (the one after a_k, if present, is ignored).
-        net.pi
-            .forward(p, &mut self.pi, nt, fm(&self.dec_out, nt, c, nt), false);
+        net.pi.forward(p, &mut self.pi, nt, fm(&self.dec_out, nt, c, nt), false);
         let (lo, span) = (d.log_std_min, d.log_std_max - d.log_std_min);
         for i in 0..k {
             for j in 0..a {
-                let (mu_row, ls_row) = (
-                    &self.pi[j * nt + i * np..][..n],
-                    &self.pi[(a + j) * nt + i * np..][..n],
-                );
+                let (mu_row, ls_row) = (&self.pi[j * nt + i * np..][..n], &self.pi[(a + j) * nt + i * np..][..n]);
                 for b in 0..n {
                     self.mu[(b * k + i) * a + j] = mu_row[b];
                     self.log_std[(b * k + i) * a + j] = lo + span * sigmoid(ls_row[b]);
@@ -373,17 +282,9 @@ impl TrainShard {
         }
         if self.with_q {
             // Q(s, a₁..a_k) from the token after a_k (rows k·np ..).
-            net.q.fc1.forward(
-                p,
-                &mut self.q_grad,
-                np,
-                fm(&self.dec_out[k * np..], np, c, nt),
-                false,
-            );
+            net.q.fc1.forward(p, &mut self.q_grad, np, fm(&self.dec_out[k * np..], np, c, nt), false);
             gelu_forward(&mut self.q_act[..hh * np], &mut self.q_grad[..hh * np]);
-            net.q
-                .fc2
-                .forward(p, &mut self.q_out, np, fm(&self.q_act, np, hh, np), false);
+            net.q.fc2.forward(p, &mut self.q_out, np, fm(&self.q_act, np, hh, np), false);
             self.q[..n].copy_from_slice(&self.q_out[..n]);
         }
     }
@@ -424,140 +325,41 @@ impl TrainShard {
                     }
                 }
                 let x = fm(&self.dec_out, nt, c, nt);
-                net.pi.backward(
-                    p,
-                    g,
-                    Some((&mut self.d_h[..], nt, true)),
-                    &self.d_pi[..2 * a * nt],
-                    nt,
-                    x,
-                );
+                net.pi.backward(p, g, Some((&mut self.d_h[..], nt, true)), &self.d_pi[..2 * a * nt], nt, x);
             }
             if q {
                 self.d_scalar[..n].copy_from_slice(dh.q);
                 self.d_scalar[n..np].fill(0.0);
                 let d_hid = &mut self.d_hid[..hh * np];
-                net.q.fc2.backward(
-                    p,
-                    g,
-                    Some((&mut *d_hid, np, false)),
-                    &self.d_scalar,
-                    np,
-                    fm(&self.q_act, np, hh, np),
-                );
+                net.q.fc2.backward(p, g, Some((&mut *d_hid, np, false)), &self.d_scalar, np, fm(&self.q_act, np, hh, np));
                 gelu_backward(d_hid, &self.q_grad[..hh * np]);
                 let x = fm(&self.dec_out[k * np..], np, c, nt);
-                net.q.fc1.backward(
-                    p,
-                    g,
-                    Some((&mut self.d_h[k * np..], nt, true)),
-                    d_hid,
-                    np,
-                    x,
-                );
+                net.q.fc1.backward(p, g, Some((&mut self.d_h[k * np..], nt, true)), d_hid, np, x);
             }
             // ---- decoder, in reverse; d_x = dL/d residual stream
             let d_x = &mut self.d_x[..c * nt];
             d_x.fill(0.0);
             let x_last = &self.dec_x[d.dec_layers][..c * nt];
             let lnf = &self.dec_lnf;
-            net.dec_ln.backward(
-                p,
-                g,
-                d_x,
-                &self.d_h[..c * nt],
-                x_last,
-                &lnf.mean,
-                &lnf.rstd,
-                &mut self.ln_scratch,
-                nt,
-            );
-            let self_dims = AttnDims {
-                n: np,
-                tq: t,
-                tk: t,
-                heads: d.h,
-                dh: d.dh,
-                causal: true,
-            };
-            let cross_dims = AttnDims {
-                n: np,
-                tq: t,
-                tk: E,
-                heads: d.h,
-                dh: d.dh,
-                causal: false,
-            };
+            net.dec_ln.backward(p, g, d_x, &self.d_h[..c * nt], x_last, &lnf.mean, &lnf.rstd, &mut self.ln_scratch, nt);
+            let self_dims = AttnDims { n: np, tq: t, tk: t, heads: d.h, dh: d.dh, causal: true };
+            let cross_dims = AttnDims { n: np, tq: t, tk: E, heads: d.h, dh: d.dh, causal: false };
             for (l, blk) in net.dec.iter().enumerate().rev() {
                 let (sa, ca, ff) = (&self.dec_sa[l], &self.dec_ca[l], &self.dec_ff[l]);
-                let (d_h, d_wide, d_y) = (
-                    &mut self.d_h[..c * nt],
-                    &mut self.d_wide[..],
-                    &mut self.d_y[..c * nt],
-                );
+                let (d_h, d_wide, d_y) = (&mut self.d_h[..c * nt], &mut self.d_wide[..], &mut self.d_y[..c * nt]);
                 let scratch = &mut self.ln_scratch;
-                ff_backward(
-                    p, g, ff, &blk.ln3, &blk.fc1, &blk.fc2, &ca.x_mid, d_x, d_h, d_wide, scratch,
-                    nt, c, f,
-                );
+                ff_backward(p, g, ff, &blk.ln3, &blk.fc1, &blk.fc2, &ca.x_mid, d_x, d_h, d_wide, scratch, nt, c, f);
                 // Cross-attention.
-                blk.cout.backward(
-                    p,
-                    g,
-                    Some((&mut *d_y, nt, false)),
-                    d_x,
-                    nt,
-                    fm(&ca.y, nt, c, nt),
-                );
+                blk.cout.backward(p, g, Some((&mut *d_y, nt, false)), d_x, nt, fm(&ca.y, nt, c, nt));
                 let (dk, dv) = self.d_ckv[..2 * c * ne].split_at_mut(c * ne);
                 let (ck, cv) = ca.kv[..2 * c * ne].split_at(c * ne);
-                attention_backward(
-                    &mut self.d_cq,
-                    dk,
-                    dv,
-                    d_y,
-                    nt,
-                    &ca.q,
-                    nt,
-                    ck,
-                    cv,
-                    ne,
-                    &ca.att,
-                    cross_dims,
-                );
-                blk.cq.backward(
-                    p,
-                    g,
-                    Some((&mut *d_h, nt, false)),
-                    &self.d_cq,
-                    nt,
-                    fm(&ca.h, nt, c, nt),
-                );
+                attention_backward(&mut self.d_cq, dk, dv, d_y, nt, &ca.q, nt, ck, cv, ne, &ca.att, cross_dims);
+                blk.cq.backward(p, g, Some((&mut *d_h, nt, false)), &self.d_cq, nt, fm(&ca.h, nt, c, nt));
                 let x = fm(&self.enc_out, ne, c, ne);
-                blk.ckv.backward(
-                    p,
-                    g,
-                    Some((&mut self.d_enc_out[..], ne, true)),
-                    &self.d_ckv,
-                    ne,
-                    x,
-                );
-                blk.ln2.backward(
-                    p,
-                    g,
-                    d_x,
-                    d_h,
-                    &sa.x_mid[..c * nt],
-                    &ca.ln.mean,
-                    &ca.ln.rstd,
-                    scratch,
-                    nt,
-                );
+                blk.ckv.backward(p, g, Some((&mut self.d_enc_out[..], ne, true)), &self.d_ckv, ne, x);
+                blk.ln2.backward(p, g, d_x, d_h, &sa.x_mid[..c * nt], &ca.ln.mean, &ca.ln.rstd, scratch, nt);
                 let xin = &self.dec_x[l][..c * nt];
-                self_backward(
-                    p, g, sa, &blk.ln1, &blk.qkv, &blk.out, xin, d_x, d_h, d_wide, d_y, scratch,
-                    nt, c, self_dims,
-                );
+                self_backward(p, g, sa, &blk.ln1, &blk.qkv, &blk.out, xin, d_x, d_h, d_wide, d_y, scratch, nt, c, self_dims);
             }
             // ---- decoder embeddings: start, positions, action embedding
             bias_grad(&mut g[net.start..net.start + c], d_x, nt, np);
@@ -574,24 +376,10 @@ impl TrainShard {
             self.d_scalar[..n].copy_from_slice(dh.value);
             self.d_scalar[n..np].fill(0.0);
             let d_hid = &mut self.d_hid[..hh * np];
-            net.v.fc2.backward(
-                p,
-                g,
-                Some((&mut *d_hid, np, false)),
-                &self.d_scalar,
-                np,
-                fm(&self.v_act, np, hh, np),
-            );
+            net.v.fc2.backward(p, g, Some((&mut *d_hid, np, false)), &self.d_scalar, np, fm(&self.v_act, np, hh, np));
             gelu_backward(d_hid, &self.v_grad[..hh * np]);
             let x = fm(&self.enc_out, np, c, ne);
-            net.v.fc1.backward(
-                p,
-                g,
-                Some((&mut self.d_enc_out[..], ne, true)),
-                d_hid,
-                np,
-                x,
-            );
+            net.v.fc1.backward(p, g, Some((&mut self.d_enc_out[..], ne, true)), d_hid, np, x);
         }
 
         // ---- encoder, in reverse
@@ -599,42 +387,15 @@ impl TrainShard {
         d_x.fill(0.0);
         let x_last = &self.enc_x[d.enc_layers][..c * ne];
         let lnf = &self.enc_lnf;
-        net.enc_ln.backward(
-            p,
-            g,
-            d_x,
-            &self.d_enc_out[..c * ne],
-            x_last,
-            &lnf.mean,
-            &lnf.rstd,
-            &mut self.ln_scratch,
-            ne,
-        );
-        let dims = AttnDims {
-            n: np,
-            tq: E,
-            tk: E,
-            heads: d.h,
-            dh: d.dh,
-            causal: false,
-        };
+        net.enc_ln.backward(p, g, d_x, &self.d_enc_out[..c * ne], x_last, &lnf.mean, &lnf.rstd, &mut self.ln_scratch, ne);
+        let dims = AttnDims { n: np, tq: E, tk: E, heads: d.h, dh: d.dh, causal: false };
         for (l, blk) in net.enc.iter().enumerate().rev() {
             let (sa, ff) = (&self.enc_sa[l], &self.enc_ff[l]);
-            let (d_h, d_wide, d_y) = (
-                &mut self.d_h[..c * ne],
-                &mut self.d_wide[..],
-                &mut self.d_y[..c * ne],
-            );
+            let (d_h, d_wide, d_y) = (&mut self.d_h[..c * ne], &mut self.d_wide[..], &mut self.d_y[..c * ne]);
             let scratch = &mut self.ln_scratch;
-            ff_backward(
-                p, g, ff, &blk.ln2, &blk.fc1, &blk.fc2, &sa.x_mid, d_x, d_h, d_wide, scratch, ne,
-                c, f,
-            );
+            ff_backward(p, g, ff, &blk.ln2, &blk.fc1, &blk.fc2, &sa.x_mid, d_x, d_h, d_wide, scratch, ne, c, f);
             let xin = &self.enc_x[l][..c * ne];
-            self_backward(
-                p, g, sa, &blk.ln1, &blk.qkv, &blk.out, xin, d_x, d_h, d_wide, d_y, scratch, ne, c,
-                dims,
-            );
+            self_backward(p, g, sa, &blk.ln1, &blk.qkv, &blk.out, xin, d_x, d_h, d_wide, d_y, scratch, ne, c, dims);
         }
         // ---- observation embeddings and type embedding
         for (gi, grp) in OBS_GROUPS.iter().enumerate() {
@@ -687,14 +448,7 @@ fn self_backward(
     c: usize,
     dims: AttnDims,
 ) {
-    out.backward(
-        p,
-        g,
-        Some((&mut *d_y, rows, false)),
-        d_x,
-        rows,
-        fm(&sa.y, rows, c, rows),
-    );
+    out.backward(p, g, Some((&mut *d_y, rows, false)), d_x, rows, fm(&sa.y, rows, c, rows));
     {
         let (dq, dkv) = d_wide[..3 * c * rows].split_at_mut(c * rows);
         let (dk, dv) = dkv.split_at_mut(c * rows);
@@ -702,25 +456,8 @@ fn self_backward(
         let (k, v) = kv.split_at(c * rows);
         attention_backward(dq, dk, dv, d_y, rows, q, rows, k, v, rows, &sa.att, dims);
     }
-    qkv.backward(
-        p,
-        g,
-        Some((&mut *d_h, rows, false)),
-        &d_wide[..3 * c * rows],
-        rows,
-        fm(&sa.h, rows, c, rows),
-    );
-    ln.backward(
-        p,
-        g,
-        d_x,
-        d_h,
-        x_in,
-        &sa.ln.mean,
-        &sa.ln.rstd,
-        scratch,
-        rows,
-    );
+    qkv.backward(p, g, Some((&mut *d_h, rows, false)), &d_wide[..3 * c * rows], rows, fm(&sa.h, rows, c, rows));
+    ln.backward(p, g, d_x, d_h, x_in, &sa.ln.mean, &sa.ln.rstd, scratch, rows);
 }
 
 /// `x_out = x_mid + fc2(gelu(fc1(ln(x_mid))))` over `rows` rows, caching into `ff`.
@@ -763,34 +500,10 @@ fn ff_backward(
     f: usize,
 ) {
     let d_ff = &mut d_wide[..f * rows];
-    fc2.backward(
-        p,
-        g,
-        Some((&mut *d_ff, rows, false)),
-        d_x,
-        rows,
-        fm(&ff.ff_act, rows, f, rows),
-    );
+    fc2.backward(p, g, Some((&mut *d_ff, rows, false)), d_x, rows, fm(&ff.ff_act, rows, f, rows));
     gelu_backward(d_ff, &ff.ff_grad[..f * rows]);
-    fc1.backward(
-        p,
-        g,
-        Some((&mut *d_h, rows, false)),
-        d_ff,
-        rows,
-        fm(&ff.h, rows, c, rows),
-    );
-    ln.backward(
-        p,
-        g,
-        d_x,
-        d_h,
-        &x_mid[..c * rows],
-        &ff.ln.mean,
-        &ff.ln.rstd,
-        scratch,
-        rows,
-    );
+    fc1.backward(p, g, Some((&mut *d_h, rows, false)), d_ff, rows, fm(&ff.h, rows, c, rows));
+    ln.backward(p, g, d_x, d_h, &x_mid[..c * rows], &ff.ln.mean, &ff.ln.rstd, scratch, rows);
 }
 
 /// Buffers of the training pass for batches up to a capacity; reused across calls (no
@@ -876,9 +589,7 @@ impl TrainWorkspace {
         let d = model.dims();
         self.micro_cap = shard_size(batch, self.threads).min(MICRO_BATCH);
         let count = batch.div_ceil(self.micro_cap).max(self.threads);
-        self.shards = (0..count)
-            .map(|_| TrainShard::new(&d, self.micro_cap))
-            .collect();
+        self.shards = (0..count).map(|_| TrainShard::new(&d, self.micro_cap)).collect();
         self.cap = batch;
         let kab = batch * d.k * d.a;
         self.mu = vec![0.0; kab];
@@ -895,13 +606,7 @@ impl ActorCritic {
     ///
     /// Without `with_q` the decoder runs k tokens instead of k + 1 (the token of a_k only
     /// feeds Q) and `Heads::q` is empty.
-    pub fn forward_train<'w>(
-        &self,
-        ws: &'w mut TrainWorkspace,
-        obs: &[f32],
-        actions: &[f32],
-        with_q: bool,
-    ) -> Result<Heads<'w>, NnError> {
+    pub fn forward_train<'w>(&self, ws: &'w mut TrainWorkspace, obs: &[f32], actions: &[f32], with_q: bool) -> Result<Heads<'w>, NnError> {
         if ws.fingerprint != self.fingerprint() {
             return Err(NnError::WorkspaceMismatch);
         }
@@ -914,28 +619,15 @@ impl ActorCritic {
         let (ka, o) = (d.k * d.a, OBS_DIM);
         let run = |j: usize, s: &mut TrainShard| {
             let (lo, hi) = (j * micro, ((j + 1) * micro).min(b));
-            s.forward(
-                self,
-                &obs[lo * o..hi * o],
-                &actions[lo * ka..hi * ka],
-                with_q,
-            );
+            s.forward(self, &obs[lo * o..hi * o], &actions[lo * ka..hi * ka], with_q);
         };
         if count <= per_thread {
-            ws.shards[..count]
-                .iter_mut()
-                .enumerate()
-                .for_each(|(j, s)| run(j, s));
+            ws.shards[..count].iter_mut().enumerate().for_each(|(j, s)| run(j, s));
         } else {
             ws.shards[..count]
                 .par_chunks_mut(per_thread)
                 .enumerate()
-                .for_each(|(ti, chunk)| {
-                    chunk
-                        .iter_mut()
-                        .enumerate()
-                        .for_each(|(jj, s)| run(ti * per_thread + jj, s))
-                });
+                .for_each(|(ti, chunk)| chunk.iter_mut().enumerate().for_each(|(jj, s)| run(ti * per_thread + jj, s)));
         }
         for (j, s) in ws.shards[..count].iter().enumerate() {
             let (lo, n) = (j * micro, s.n);
@@ -947,24 +639,14 @@ impl ActorCritic {
             }
         }
         (ws.batch, ws.micro, ws.with_q, ws.ready) = (b, micro, with_q, true);
-        Ok(Heads {
-            mu: &ws.mu[..b * ka],
-            log_std: &ws.log_std[..b * ka],
-            value: &ws.value[..b],
-            q: if with_q { &ws.q[..b] } else { &[] },
-        })
+        Ok(Heads { mu: &ws.mu[..b * ka], log_std: &ws.log_std[..b * ka], value: &ws.value[..b], q: if with_q { &ws.q[..b] } else { &[] } })
     }
 
     /// Backward of the last [`forward_train`](Self::forward_train) on `ws`, which must have
     /// run with these same parameters. Accumulates (`+=`) dL/dθ into `grads` (the slab
     /// layout). An empty slice in `d` means "no gradient" for that head (its backward is
     /// skipped).
-    pub fn backward(
-        &self,
-        ws: &mut TrainWorkspace,
-        d: &HeadGrads<'_>,
-        grads: &mut [f32],
-    ) -> Result<(), NnError> {
+    pub fn backward(&self, ws: &mut TrainWorkspace, d: &HeadGrads<'_>, grads: &mut [f32]) -> Result<(), NnError> {
         if ws.fingerprint != self.fingerprint() {
             return Err(NnError::WorkspaceMismatch);
         }
@@ -974,12 +656,7 @@ impl ActorCritic {
         let dims = self.dims();
         let (b, micro, ka) = (ws.batch, ws.micro, dims.k * dims.a);
         NnError::check_len("grads", self.num_params(), grads.len())?;
-        for (what, s, len) in [
-            ("d_mu", d.mu, b * ka),
-            ("d_log_std", d.log_std, b * ka),
-            ("d_value", d.value, b),
-            ("d_q", d.q, b),
-        ] {
+        for (what, s, len) in [("d_mu", d.mu, b * ka), ("d_log_std", d.log_std, b * ka), ("d_value", d.value, b), ("d_q", d.q, b)] {
             if !s.is_empty() {
                 NnError::check_len(what, len, s.len())?;
             }
@@ -1014,23 +691,15 @@ impl ActorCritic {
         let used = rest.len().div_ceil(per_thread);
         let private = &mut ws.grads[..used];
         rayon::join(
+            || first.iter_mut().enumerate().for_each(|(j, s)| s.backward(self, &shard_grads(j), grads)),
             || {
-                first
-                    .iter_mut()
-                    .enumerate()
-                    .for_each(|(j, s)| s.backward(self, &shard_grads(j), grads))
-            },
-            || {
-                rest.par_chunks_mut(per_thread)
-                    .zip(private.par_iter_mut())
-                    .enumerate()
-                    .for_each(|(ti, (chunk, g))| {
-                        g.resize(np, 0.0);
-                        g.fill(0.0);
-                        for (jj, s) in chunk.iter_mut().enumerate() {
-                            s.backward(self, &shard_grads((ti + 1) * per_thread + jj), g);
-                        }
-                    })
+                rest.par_chunks_mut(per_thread).zip(private.par_iter_mut()).enumerate().for_each(|(ti, (chunk, g))| {
+                    g.resize(np, 0.0);
+                    g.fill(0.0);
+                    for (jj, s) in chunk.iter_mut().enumerate() {
+                        s.backward(self, &shard_grads((ti + 1) * per_thread + jj), g);
+                    }
+                })
             },
         );
         for g in ws.grads[..used].iter() {
