@@ -3,7 +3,7 @@
 use std::path::PathBuf;
 
 use crate::viz::mcap_out::McapRecording;
-use crate::viz::{self, ActionChoice, Player, PolicySpec};
+use crate::viz;
 
 /// What `liftrl record --help` explains after the options.
 const HELP: &str = "\
@@ -24,35 +24,21 @@ Example: liftrl record --policy expert --episodes 2 --seed 7 --out episode.mcap"
 #[derive(clap::Args, Debug)]
 #[command(after_long_help = HELP)]
 pub struct Args {
-    /// `random` (uniform actions), `expert` (the scripted grasp) or a checkpoint
-    /// `.safetensors` file.
-    #[arg(long, value_parser = PolicySpec::parse)]
-    policy: PolicySpec,
+    #[command(flatten)]
+    play: viz::Playback,
     /// Episodes to record, one after the other.
     #[arg(long, default_value_t = 1, value_parser = clap::value_parser!(u32).range(1..))]
     episodes: u32,
-    /// Seed of the env (cube spawn, goal) and of the policy's random draws.
-    #[arg(long, default_value_t = 0)]
-    seed: u64,
     /// Output file (written atomically; its folder must exist).
     #[arg(long)]
     out: PathBuf,
-    /// With a checkpoint: act with the policy's mean instead of sampling.
-    #[arg(long)]
-    mean_action: bool,
-    /// Take the task's parameters from this run config (a run's `config.toml`, its `[env]`
-    /// table); default: the built-in task.
-    #[arg(long)]
-    config: Option<PathBuf>,
 }
 
 /// Runs the command.
 pub fn run(args: Args) -> anyhow::Result<()> {
     viz::output::check(&args.out)?;
-    let cfg = viz::env_config(args.config.as_deref())?;
-    let choice = ActionChoice::from_flag(&args.policy, args.mean_action)?;
-    let mut player = Player::new(&cfg, &args.policy, choice, args.seed)?;
-    let mut recording = McapRecording::create(&args.out, &cfg, viz::recording_info(&args.policy, choice, args.seed))?;
+    let (cfg, choice, mut player) = args.play.start()?;
+    let mut recording = McapRecording::create(&args.out, &cfg, viz::recording_info(&args.play.policy, choice, args.play.seed))?;
     let mut ends = Vec::new();
     let mut steps = 0;
     for episode in 0..args.episodes as usize {

@@ -2,7 +2,7 @@
 
 use std::path::PathBuf;
 
-use crate::viz::{self, filmstrip, ActionChoice, Player, PolicySpec};
+use crate::viz::{self, filmstrip};
 
 /// What `liftrl render --help` explains after the options.
 const HELP: &str = "\
@@ -19,32 +19,19 @@ Example: liftrl render --policy expert --seed 7 --out filmstrip.png";
 #[derive(clap::Args, Debug)]
 #[command(after_long_help = HELP)]
 pub struct Args {
-    /// `random` (uniform actions), `expert` (the scripted grasp) or a checkpoint
-    /// `.safetensors` file.
-    #[arg(long, value_parser = PolicySpec::parse)]
-    policy: PolicySpec,
-    /// Seed of the env (cube spawn, goal) and of the policy's random draws.
-    #[arg(long, default_value_t = 0)]
-    seed: u64,
+    #[command(flatten)]
+    play: viz::Playback,
     /// Output PNG (written atomically; its folder must exist).
     #[arg(long)]
     out: PathBuf,
-    /// With a checkpoint: act with the policy's mean instead of sampling.
-    #[arg(long)]
-    mean_action: bool,
-    /// Take the task's parameters from this run config (a run's `config.toml`, its `[env]`
-    /// table); default: the built-in task.
-    #[arg(long)]
-    config: Option<PathBuf>,
 }
 
 /// Runs the command.
 pub fn run(args: Args) -> anyhow::Result<()> {
     viz::output::check(&args.out)?;
-    let cfg = viz::env_config(args.config.as_deref())?;
-    let choice = ActionChoice::from_flag(&args.policy, args.mean_action)?;
-    let episode = Player::new(&cfg, &args.policy, choice, args.seed)?.record_episode()?;
-    let bytes = filmstrip::render(&episode, &cfg, &viz::title(&args.policy, choice, args.seed))?;
+    let (cfg, choice, mut player) = args.play.start()?;
+    let episode = player.record_episode()?;
+    let bytes = filmstrip::render(&episode, &cfg, &viz::title(&args.play.policy, choice, args.play.seed))?;
     viz::output::write(&args.out, &bytes)?;
     let (w, h) = filmstrip::size(episode.frames.len());
     println!("wrote {} ({w}×{h} px; episode of {} steps, return {:.2})", args.out.display(), episode.frames.len(), episode.end.ep_return);

@@ -92,6 +92,36 @@ fn choice_name(spec: &PolicySpec, choice: ActionChoice) -> &'static str {
     }
 }
 
+/// The options `record` and `render` share: which policy plays which episode, on which task.
+#[derive(clap::Args, Debug)]
+pub struct Playback {
+    /// `random` (uniform actions), `expert` (the scripted grasp) or a checkpoint
+    /// `.safetensors` file.
+    #[arg(long, value_parser = PolicySpec::parse)]
+    pub policy: PolicySpec,
+    /// Seed of the env (cube spawn, goal) and of the policy's random draws.
+    #[arg(long, default_value_t = 0)]
+    pub seed: u64,
+    /// With a checkpoint: act with the policy's mean instead of sampling.
+    #[arg(long)]
+    pub mean_action: bool,
+    /// Take the task's parameters from this run config (a run's `config.toml`, its `[env]`
+    /// table); default: the built-in task.
+    #[arg(long)]
+    pub config: Option<std::path::PathBuf>,
+}
+
+impl Playback {
+    /// The task config, how the policy acts, and a player ready for the first episode; every
+    /// bad input (run config, policy, checkpoint) is an error here, before anything is written.
+    pub fn start(&self) -> anyhow::Result<(EnvConfig, ActionChoice, Player)> {
+        let cfg = env_config(self.config.as_deref())?;
+        let choice = ActionChoice::from_flag(&self.policy, self.mean_action)?;
+        let player = Player::new(&cfg, &self.policy, choice, self.seed)?;
+        Ok((cfg, choice, player))
+    }
+}
+
 /// The task config: the built-in default, or the `[env]` table of a run config file (a run's
 /// `config.toml`).
 pub fn env_config(run_config: Option<&Path>) -> anyhow::Result<EnvConfig> {
