@@ -64,6 +64,20 @@ fn train_runs_end_to_end_and_every_segment_arrives_once_in_order() {
     let steps: Vec<u64> = column(&metrics, "env_steps");
     assert_eq!(*steps.last().unwrap(), 12 * 2 * 4 * 8);
     assert!(run_dir.join("checkpoints/final.safetensors").exists());
+
+    // Its learning curves draw from the metrics: two charts of the documented size that differ.
+    let out = run(&["plot", "--run", run_dir.to_str().unwrap()], LONG);
+    assert!(out.status.success(), "plot failed: {}", String::from_utf8_lossy(&out.stderr));
+    let (w, h, rates) = read_png(&run_dir.join("curves.png"));
+    let (w2, h2, ret) = read_png(&run_dir.join("curves_return.png"));
+    assert_eq!((w, h, w2, h2), (960, 560, 960, 560));
+    assert_ne!(rates, ret, "the rate and return charts are the same picture");
+    let mean = rates.iter().map(|&v| f64::from(v)).sum::<f64>() / rates.len() as f64;
+    assert!(mean < 254.0, "the chart is blank");
+    // A folder that is not a run is refused, naming what is missing.
+    let out = run(&["plot", "--run", dir.path().to_str().unwrap()], LONG);
+    assert!(!out.status.success());
+    assert!(String::from_utf8_lossy(&out.stderr).contains("metrics.csv"), "{}", String::from_utf8_lossy(&out.stderr));
 }
 
 #[test]

@@ -9,6 +9,8 @@
 //!   misplaced flag):
 //!   a clear error, a non-zero exit, and nothing written.
 
+mod util;
+
 use std::collections::{BTreeMap, BTreeSet, HashMap};
 use std::path::Path;
 use std::process::{Command, Output};
@@ -20,6 +22,7 @@ use shared::nn::{checkpoint, ActorCritic, ModelConfig};
 use simworker::batch::BatchEnv;
 use simworker::expert::Expert;
 use simworker::snapshot::{ObjectSnapshot, SceneSnapshot, ShapeKind};
+use util::read_png;
 
 const STEP_NS: u64 = 20_000_000;
 
@@ -344,17 +347,6 @@ fn checkpoint_policy_records_deterministically_with_the_mean_action_and_renders(
     assert!(std::fs::read(dir.path().join("sampled.mcap")).unwrap() != a, "sampling differs from the mean");
     ok(dir.path(), &["render", "--policy", "policy.safetensors", "--mean-action", "--seed", "5", "--out", "strip.png"]);
     assert!(dir.path().join("strip.png").is_file());
-}
-
-/// Decodes an 8-bit RGB PNG: (width, height, pixels).
-fn read_png(path: &Path) -> (u32, u32, Vec<u8>) {
-    let decoder = png::Decoder::new(std::fs::File::open(path).unwrap());
-    let mut reader = decoder.read_info().unwrap();
-    let mut buf = vec![0; reader.output_buffer_size()];
-    let info = reader.next_frame(&mut buf).unwrap();
-    assert_eq!((info.color_type, info.bit_depth), (png::ColorType::Rgb, png::BitDepth::Eight));
-    buf.truncate(info.buffer_size());
-    (info.width, info.height, buf)
 }
 
 #[test]

@@ -26,15 +26,14 @@ use std::collections::HashMap;
 use std::fmt::Write as _;
 use std::path::{Path, PathBuf};
 use std::process::{Command, Stdio};
-use std::sync::OnceLock;
 use std::time::Instant;
 
 use anyhow::{bail, ensure, Context};
-use plotters::prelude::*;
-use plotters::style::{register_font, FontFamily, FontStyle};
+use plotters::style::RGBColor;
 use serde::{Deserialize, Serialize};
 
 use super::eval::loadavg;
+use crate::viz::chart::{line_chart, Csv};
 
 /// Run seed 1's comparisons (Table 1, Table 2, chunk length) and write tables and curves.
 #[derive(clap::Args, Debug)]
@@ -278,35 +277,6 @@ struct Eval {
     mean_return: f64,
 }
 
-/// A CSV file as columns.
-struct Csv {
-    cols: HashMap<String, Vec<f64>>,
-}
-
-impl Csv {
-    fn read(path: &Path) -> anyhow::Result<Self> {
-        let text = std::fs::read_to_string(path).with_context(|| format!("cannot read {}", path.display()))?;
-        let mut lines = text.lines();
-        let header: Vec<String> = lines.next().unwrap_or_default().split(',').map(str::to_string).collect();
-        let mut cols: HashMap<String, Vec<f64>> = header.iter().map(|h| (h.clone(), Vec::new())).collect();
-        for l in lines.filter(|l| !l.is_empty()) {
-            for (h, v) in header.iter().zip(l.split(',')) {
-                cols.get_mut(h).expect("a header column").push(v.parse().unwrap_or(f64::NAN));
-            }
-        }
-        Ok(Self { cols })
-    }
-
-    fn col(&self, name: &str) -> &[f64] {
-        self.cols.get(name).map_or(&[], |v| v.as_slice())
-    }
-
-    /// `(x, y)` points where `y` is finite.
-    fn series(&self, x: &str, y: &str) -> Vec<(f64, f64)> {
-        self.col(x).iter().zip(self.col(y)).filter(|(a, b)| a.is_finite() && b.is_finite()).map(|(&a, &b)| (a, b)).collect()
-    }
-}
-
 /// Runs `liftrl experiment`.
 pub fn run(args: Args) -> anyhow::Result<()> {
     ensure!(!args.chunks.is_empty() && args.chunks.iter().all(|&k| (1..=16).contains(&k)), "--chunks must list chunk lengths in 1..=16");
@@ -503,7 +473,7 @@ fn table2(r: &mut Runner, a: &Args) -> anyhow::Result<String> {
         series.push((format!("{name}, mean action"), csv.series("step", "eval/success_mean"), color, false));
         series.push((format!("{name}, sampled"), csv.series("step", "eval/success_sampled"), color, true));
     }
-    plot(
+    line_chart(
         &png,
         &format!("Offline success during pretraining ({} envs × 1 episode per point)", a.curve_envs),
         "gradient step",
@@ -613,7 +583,7 @@ fn table1(r: &mut Runner, a: &Args) -> anyhow::Result<String> {
         curves.push((format!("{label}: lift"), csv.series("iteration", "train/lift_rate"), color, true));
     }
     let png = r.path("table1.png");
-    plot(
+    line_chart(
         &png,
         "PPO: training success (solid) and lift rate (dashed), rolling 100 episodes",
         "PPO iteration",
@@ -696,7 +666,7 @@ fn chunks(r: &mut Runner, a: &Args) -> anyhow::Result<String> {
         succ.push((format!("k = {k}: lift"), csv.series("iteration", "train/lift_rate"), color, true));
         ret.push((format!("k = {k}"), csv.series("iteration", "train/mean_return"), color, false));
     }
-    plot(
+    line_chart(
         &r.path("chunks.png"),
         "PPO from scratch: success (solid) and lift rate (dashed) by chunk length",
         "PPO iteration",
@@ -705,7 +675,7 @@ fn chunks(r: &mut Runner, a: &Args) -> anyhow::Result<String> {
         None,
         Some((0.0, 1.0)),
     )?;
-    plot(
+    line_chart(
         &r.path("chunks_return.png"),
         "PPO from scratch: mean episode return by chunk length",
         "PPO iteration",
@@ -733,103 +703,4 @@ fn chunks(r: &mut Runner, a: &Args) -> anyhow::Result<String> {
     let _ = writeln!(md, "\n![chunk study](chunks.png) ![returns](chunks_return.png)\n");
     md.push_str(&commands(&r.done[first..]));
     Ok(md)
-}
-
-const FONT: &str = "liftrl-plot-sans";
-
-/// The embedded DejaVu Sans, registered with plotters once (no system font is assumed; the
-/// same approach as the filmstrip).
-fn font() -> anyhow::Result<FontFamily<'static>> {
-    static REGISTERED: OnceLock<bool> = OnceLock::new();
-    let ok = *REGISTERED.get_or_init(|| register_font(FONT, FontStyle::Normal, dejavu::sans::regular()).is_ok());
-    ensure!(ok, "the embedded DejaVu Sans font could not be loaded");
-    Ok(FontFamily::Name(FONT))
-}
-
-/// One curve of a chart: label, points, colour, dashed.
-type Series = (String, Vec<(f64, f64)>, RGBColor, bool);
-
-/// A line chart as PNG, written atomically: `(label, points, colour, dashed)` per series, an
-/// optional horizontal reference line, an optional fixed y range.
-fn plot(
-    path: &Path,
-    title: &str,
-    x_label: &str,
-    y_label: &str,
-    series: &[Series],
-    hline: Option<f64>,
-    y_range: Option<(f64, f64)>,
-) -> anyhow::Result<()> {
-    let font = font()?;
-    let (w, h) = (960u32, 560u32);
-    let mut rgb = vec![255u8; (w * h * 3) as usize];
-    let pts = series.iter().flat_map(|s| s.1.iter());
-    let (mut x0, mut x1, mut y0, mut y1) = (f64::INFINITY, f64::NEG_INFINITY, f64::INFINITY, f64::NEG_INFINITY);
-    for &(x, y) in pts {
-        (x0, x1, y0, y1) = (x0.min(x), x1.max(x), y0.min(y), y1.max(y));
-    }
-    if !x0.is_finite() {
-        (x0, x1, y0, y1) = (0.0, 1.0, 0.0, 1.0);
-    }
-    if x1 <= x0 {
-        x1 = x0 + 1.0;
-    }
-    let (y0, y1) = y_range.unwrap_or_else(|| {
-        let pad = ((y1 - y0) * 0.05).max(1e-6);
-        (y0 - pad, y1 + pad)
-    });
-    {
-        let root = BitMapBackend::with_buffer(&mut rgb, (w, h)).into_drawing_area();
-        let mut chart = ChartBuilder::on(&root)
-            .caption(title, (font, 18))
-            .margin(12)
-            .x_label_area_size(40)
-            .y_label_area_size(60)
-            .build_cartesian_2d(x0..x1, y0..y1)?;
-        chart
-            .configure_mesh()
-            .x_desc(x_label)
-            .y_desc(y_label)
-            .label_style((font, 13))
-            .axis_desc_style((font, 14))
-            .light_line_style(RGBColor(245, 245, 245))
-            .draw()?;
-        for (label, points, color, dashed) in series {
-            let (style, c) = (color.stroke_width(2), *color);
-            if *dashed {
-                chart
-                    .draw_series(DashedLineSeries::new(points.iter().copied(), 6, 4, style))?
-                    .label(label.as_str())
-                    .legend(move |(x, y)| plotters::element::DashedPathElement::new(vec![(x, y), (x + 20, y)], 5, 3, c.stroke_width(2)));
-            } else {
-                chart
-                    .draw_series(LineSeries::new(points.iter().copied(), style))?
-                    .label(label.as_str())
-                    .legend(move |(x, y)| PathElement::new(vec![(x, y), (x + 20, y)], c.stroke_width(2)));
-            }
-        }
-        if let Some(t) = hline {
-            chart
-                .draw_series(DashedLineSeries::new([(x0, t), (x1, t)], 3, 3, BLACK.stroke_width(1)))?
-                .label(format!("threshold {t}"))
-                .legend(|(x, y)| PathElement::new(vec![(x, y), (x + 20, y)], BLACK));
-        }
-        chart
-            .configure_series_labels()
-            .label_font((font, 13))
-            .background_style(WHITE.mix(0.85))
-            .border_style(RGBColor(180, 180, 180))
-            .position(SeriesLabelPosition::UpperLeft)
-            .draw()?;
-        root.present()?;
-    }
-    let mut png = Vec::new();
-    {
-        let mut enc = png::Encoder::new(&mut png, w, h);
-        enc.set_color(png::ColorType::Rgb);
-        enc.set_depth(png::BitDepth::Eight);
-        let mut wr = enc.write_header().context("encoding the PNG")?;
-        wr.write_image_data(&rgb).context("encoding the PNG")?;
-    }
-    shared::fsutil::write_atomic(path, &png).with_context(|| format!("cannot write {}", path.display()))
 }

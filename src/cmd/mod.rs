@@ -7,6 +7,7 @@ mod demos;
 mod eval;
 mod experiment;
 mod machine;
+mod plot;
 mod pretrain;
 mod record;
 mod render;
@@ -50,6 +51,8 @@ enum Command {
     Pretrain(pretrain::Args),
     /// Evaluate a checkpoint: success rate (threshold, 95 % CI), lift rate, mean return.
     Eval(eval::Args),
+    /// Draw a training run's learning curves (success, lift rate, return) as PNG.
+    Plot(plot::Args),
     /// Run seed 1's comparisons (Table 1, Table 2, chunk length) and write tables and curves.
     Experiment(experiment::Args),
     /// Role process (started by `train`/`serve`): step one worker's envs.
@@ -84,6 +87,7 @@ pub fn run(cli: Cli) -> anyhow::Result<()> {
         Command::Demos(a) => demos::run(a),
         Command::Pretrain(a) => pretrain::run(a),
         Command::Eval(a) => eval::run(a),
+        Command::Plot(a) => plot::run(a),
         Command::Experiment(a) => experiment::run(a),
         Command::Simworker(a) => roles::simworker(a),
         Command::Actor(a) => roles::actor(a),

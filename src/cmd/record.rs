@@ -2,8 +2,8 @@
 
 use std::path::PathBuf;
 
-use crate::viz::mcap_out::McapRecording;
 use crate::viz;
+use crate::viz::mcap_out::McapRecording;
 
 /// What `liftrl record --help` explains after the options.
 const HELP: &str = "\

@@ -27,15 +27,15 @@
 //! `ab_glyph` backend needs one registered from bytes, and no system font is assumed).
 
 use std::collections::BTreeMap;
-use std::sync::OnceLock;
 
-use anyhow::{ensure, Context};
+use anyhow::ensure;
 use plotters::prelude::*;
-use plotters::style::{register_font, FontFamily, FontStyle};
+use plotters::style::FontFamily;
 use shared::env_config::EnvConfig;
 use shared::layout::GRIPPER_ACTION;
 use simworker::snapshot::{ObjectSnapshot, PoseSnapshot, SceneSnapshot, ShapeKind};
 
+use super::chart::{encode_png, font};
 use super::episode::{Episode, Frame};
 use super::geom;
 
@@ -54,7 +54,6 @@ pub const GRASP_DISTANCE: f32 = 0.02;
 const SPAN: f32 = 1.2;
 /// Points per circle or rim when outlining round shapes.
 const ROUND: usize = 24;
-const FONT: &str = "liftrl-dejavu-sans";
 
 /// The picture's size for an episode of `steps` control steps (px, width × height).
 pub fn size(steps: usize) -> (u32, u32) {
@@ -314,25 +313,6 @@ fn convex_hull(mut pts: Vec<(f32, f32)>) -> Vec<(f32, f32)> {
         hull.pop();
     }
     hull
-}
-
-/// The embedded font, registered with plotters once per process.
-fn font() -> anyhow::Result<FontFamily<'static>> {
-    static REGISTERED: OnceLock<bool> = OnceLock::new();
-    let ok = *REGISTERED.get_or_init(|| register_font(FONT, FontStyle::Normal, dejavu::sans::regular()).is_ok());
-    ensure!(ok, "the embedded DejaVu Sans font could not be loaded");
-    Ok(FontFamily::Name(FONT))
-}
-
-fn encode_png(rgb: &[u8], w: u32, h: u32) -> anyhow::Result<Vec<u8>> {
-    let mut out = Vec::new();
-    let mut enc = png::Encoder::new(&mut out, w, h);
-    enc.set_color(png::ColorType::Rgb);
-    enc.set_depth(png::BitDepth::Eight);
-    let mut writer = enc.write_header().context("encoding the PNG")?;
-    writer.write_image_data(rgb).context("encoding the PNG")?;
-    writer.finish().context("encoding the PNG")?;
-    Ok(out)
 }
 
 #[cfg(test)]

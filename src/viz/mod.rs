@@ -17,6 +17,7 @@
 //! before the first step, and every output is written to a temp file that is renamed into place
 //! only once it is complete: on any error nothing is written.
 
+pub mod chart;
 pub mod episode;
 pub mod filmstrip;
 pub mod foxglove;

@@ -195,3 +195,14 @@ pub fn small_train_args<'a>(dir: &'a Path, name: &'a str, iterations: &'a str) -
         "--quiet".into(),
     ]
 }
+
+/// Decodes an 8-bit RGB PNG: (width, height, pixels).
+pub fn read_png(path: &Path) -> (u32, u32, Vec<u8>) {
+    let decoder = png::Decoder::new(std::fs::File::open(path).unwrap());
+    let mut reader = decoder.read_info().unwrap();
+    let mut buf = vec![0; reader.output_buffer_size()];
+    let info = reader.next_frame(&mut buf).unwrap();
+    assert_eq!((info.color_type, info.bit_depth), (png::ColorType::Rgb, png::BitDepth::Eight));
+    buf.truncate(info.buffer_size());
+    (info.width, info.height, buf)
+}
