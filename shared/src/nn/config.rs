@@ -43,8 +43,12 @@ pub struct ModelConfig {
     pub act_dim: usize,
     /// Hidden width of the V and Q heads (default: `64`).
     pub head_hidden: usize,
-    /// Lower bound of log σ (default: `-5.0`). The head maps its raw output r to
-    /// `log_std_min + (log_std_max - log_std_min) · sigmoid(r)`, smooth and bounded.
+    /// Lower bound of log σ (default: `-3.0`, σ ≥ 0.05, the demonstrations' own noise level).
+    /// The head maps its raw output r to `log_std_min + (log_std_max - log_std_min) ·
+    /// sigmoid(r)`, smooth and bounded. With −5, ArCHer's NLL drove the gripper's σ to e⁻⁵ on
+    /// demonstrations whose gripper actions are exactly ±1; that term then dominated the shared
+    /// trunk (offline success 16 % sampled / 41 % mean instead of 50 % / 84 %) and PPO's ratios
+    /// exploded after `train --init` (docs/offline.md, "The σ floor").
     pub log_std_min: f32,
     /// Upper bound of log σ (default: `1.0`).
     pub log_std_max: f32,
@@ -78,7 +82,7 @@ impl Default for ModelConfig {
             obs_dim: OBS_DIM,
             act_dim: ACT_DIM,
             head_hidden: 64,
-            log_std_min: -5.0,
+            log_std_min: -3.0,
             log_std_max: 1.0,
             init_log_std: 0.0,
             init_std: 0.02,
@@ -226,7 +230,7 @@ mod tests {
             ("small", 64, 4, 128, 2, 2, 4)
         );
         assert_eq!((c.obs_dim, c.act_dim, c.head_hidden), (36, 8, 64));
-        assert_eq!((c.log_std_min, c.log_std_max, c.init_log_std), (-5.0, 1.0, 0.0));
+        assert_eq!((c.log_std_min, c.log_std_max, c.init_log_std), (-3.0, 1.0, 0.0));
         assert_eq!((c.init_std, c.ln_eps, c.obs_norm_eps, c.obs_clip), (0.02, 1e-5, 1e-2, 10.0));
         c.validate().unwrap();
         let b = ModelConfig::preset("base", 8).unwrap();
