@@ -99,6 +99,12 @@ fn ctrl_c_writes_a_final_checkpoint_and_resume_continues_from_it() {
     let mut p = Proc::start(dir.path(), "train", &args(&a));
     let run_dir = dir.path().join("run");
     wait_for(LONG, || (iterations(&run_dir) >= 3).then_some(())).expect("3 iterations");
+    // While it runs, a second launch of the same run is refused and leaves the first going.
+    let out = run(&["train", "--resume", run_dir.to_str().unwrap(), "--quiet"], LONG);
+    let stderr = String::from_utf8_lossy(&out.stderr);
+    assert!(!out.status.success() && stderr.contains("in use by another liftrl process"), "{stderr}");
+    let before = iterations(&run_dir);
+    wait_for(LONG, || (iterations(&run_dir) > before).then_some(())).expect("the first run goes on");
     signal(p.pid(), SIGINT);
     let status = p.wait(Duration::from_secs(60)).expect("train stops after Ctrl-C");
     assert!(status.success(), "{}", p.log());

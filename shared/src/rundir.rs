@@ -82,6 +82,19 @@ impl RunDir {
         self.root.join("processes.json")
     }
 
+    /// Takes `<run>/lock`: an exclusive OS file lock that the launcher of a run holds while it
+    /// runs, released when the returned file is dropped or the process dies (so a crash never
+    /// leaves a stale lock). `Ok(None)`: another process holds it, i.e. the run is in use and
+    /// starting it again would make two sets of processes share its services and files.
+    pub fn lock(&self) -> std::io::Result<Option<std::fs::File>> {
+        let file = std::fs::OpenOptions::new().create(true).truncate(false).write(true).open(self.root.join("lock"))?;
+        match file.try_lock() {
+            Ok(()) => Ok(Some(file)),
+            Err(std::fs::TryLockError::WouldBlock) => Ok(None),
+            Err(std::fs::TryLockError::Error(e)) => Err(e),
+        }
+    }
+
     /// Log file of `role` (`learner`, `actor`, `worker-0`, …).
     pub fn log(&self, role: &str) -> PathBuf {
         self.logs().join(format!("{role}.log"))

@@ -61,6 +61,7 @@ pub fn run(args: Args) -> anyhow::Result<()> {
         bail!("run directory {} already exists; pick another --name", run.root().display());
     }
     run.create().with_context(|| format!("cannot create {}", run.root().display()))?;
+    let _lock = super::train::lock(&run)?;
     cfg.save(&run.config())?;
     let ckpt = std::path::absolute(&args.checkpoint)?;
     let mut actor_args = vec!["--checkpoint".into(), ckpt.into_os_string()];

@@ -82,7 +82,7 @@ pub struct Args {
 /// Runs `liftrl train`.
 pub fn run(args: Args) -> anyhow::Result<()> {
     let stop = stop_flag()?;
-    let (run, cfg, resume) = prepare(&args)?;
+    let (run, cfg, resume, _lock) = prepare(&args)?;
     let mut learner_args: Vec<OsString> = Vec::new();
     if resume {
         learner_args.push("--resume".into());
@@ -123,8 +123,9 @@ pub fn run(args: Args) -> anyhow::Result<()> {
     Ok(())
 }
 
-/// Resolves the config and prepares the run directory.
-fn prepare(args: &Args) -> anyhow::Result<(RunDir, RunConfig, bool)> {
+/// Resolves the config and prepares the run directory, holding its lock (kept until the run
+/// ends).
+fn prepare(args: &Args) -> anyhow::Result<(RunDir, RunConfig, bool, std::fs::File)> {
     let mut overrides = args.set.clone();
     let mut flag = |key: &str, v: Option<String>| {
         if let Some(v) = v {
@@ -147,12 +148,13 @@ fn prepare(args: &Args) -> anyhow::Result<(RunDir, RunConfig, bool)> {
         if !run.config().exists() {
             bail!("--resume {}: no config.toml there; is it a run directory?", dir.display());
         }
+        let lock = lock(&run)?;
         if run.latest_checkpoint().is_none() {
             bail!("--resume {}: no checkpoint in {}", dir.display(), run.checkpoints().display());
         }
         let cfg = RunConfig::load_with_overrides(&run.config(), &overrides)?;
         cfg.save(&run.config())?;
-        return Ok((run, cfg, true));
+        return Ok((run, cfg, true, lock));
     }
     let mut cfg = RunConfig::resolve(&args.preset, args.config.as_deref(), &overrides)?;
     if let Some(init) = &args.init {
@@ -172,8 +174,21 @@ fn prepare(args: &Args) -> anyhow::Result<(RunDir, RunConfig, bool)> {
         );
     }
     run.create().with_context(|| format!("cannot create the run directory {}", run.root().display()))?;
+    let lock = lock(&run)?;
     cfg.save(&run.config())?;
-    Ok((run, cfg, false))
+    Ok((run, cfg, false, lock))
+}
+
+/// The run's lock, or an error if another `liftrl train`/`serve` is running it.
+pub fn lock(run: &RunDir) -> anyhow::Result<std::fs::File> {
+    match run.lock().with_context(|| format!("cannot open the lock file in {}", run.root().display()))? {
+        Some(f) => Ok(f),
+        None => bail!(
+            "run {} is in use by another liftrl process (its launcher holds {}/lock); stop that one first (its pids are in processes.json)",
+            run.root().display(),
+            run.root().display()
+        ),
+    }
 }
 
 fn timestamp_name() -> String {
