@@ -167,7 +167,11 @@ pub struct RewardConfig {
     /// Weight of `joint_vel = ‖q̇‖²` (all 9 robot joints) before the switch (default: `-1e-4`).
     pub joint_vel_weight: f32,
     /// Control steps (per env, Isaac Lab's `common_step_counter`) after which the penalty
-    /// weights switch (default: `10000`).
+    /// weights switch (default: `160000`). Isaac Lab switches at 10,000 with its 4,096 envs,
+    /// i.e. after 41 M env steps; at our default 256 envs the same sample count is 160,000
+    /// steps per env. With the literal 10,000 the switch came after 2.6 M env steps, while the
+    /// policy was still exploring, and collapsed every run to reach-and-hover (README,
+    /// "Learning"); set `10000` for Isaac's step count.
     pub curriculum_steps: u64,
     /// Action-rate weight after the switch (default: `-0.1`).
     pub action_rate_weight_final: f32,
@@ -413,7 +417,7 @@ impl Default for RewardConfig {
             precise_std: 0.05,
             action_rate_weight: -1e-4,
             joint_vel_weight: -1e-4,
-            curriculum_steps: 10_000,
+            curriculum_steps: 160_000,
             action_rate_weight_final: -0.1,
             joint_vel_weight_final: -0.1,
             scale: 1.0,
@@ -478,7 +482,7 @@ mod tests {
         assert_eq!((r.goal_weight, r.goal_std), (16.0, 0.3));
         assert_eq!((r.precise_weight, r.precise_std), (5.0, 0.05));
         assert_eq!((r.action_rate_weight, r.joint_vel_weight), (-1e-4, -1e-4));
-        assert_eq!(r.curriculum_steps, 10_000);
+        assert_eq!(r.curriculum_steps, 160_000);
         assert_eq!((r.action_rate_weight_final, r.joint_vel_weight_final), (-0.1, -0.1));
         assert_eq!(r.scale, 1.0);
 

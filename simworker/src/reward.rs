@@ -171,8 +171,8 @@ mod tests {
     #[test]
     fn curriculum_switches_the_penalty_weights_at_the_configured_step() {
         let cfg = RewardConfig::default();
-        let before = RewardWeights::at_step(&cfg, 9_999);
-        let after = RewardWeights::at_step(&cfg, 10_000);
+        let before = RewardWeights::at_step(&cfg, cfg.curriculum_steps - 1);
+        let after = RewardWeights::at_step(&cfg, cfg.curriculum_steps);
         assert_eq!((before.action_rate, before.joint_vel), (-1e-4, -1e-4));
         assert_eq!((after.action_rate, after.joint_vel), (-0.1, -0.1));
         assert_eq!((before.reach, before.lift, before.goal, before.precise), (after.reach, after.lift, after.goal, after.precise));

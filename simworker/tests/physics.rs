@@ -314,12 +314,13 @@ fn curriculum_switch_changes_the_batch_rewards() {
         let positive = 1.0 * t[0] + 15.0 * t[1] + 16.0 * t[2] + 5.0 * t[3];
         (b.buffers().reward[i] - positive, t[4] + t[5])
     };
-    batch.set_common_step_counter(9_999);
+    let switch = cfg.reward.curriculum_steps;
+    batch.set_common_step_counter(switch - 1);
     batch.step(&actions);
     let (p, terms) = penalty(&batch, 0);
     assert!(terms > 3.9);
     assert!((p - (-1e-4 * terms)).abs() < 1e-5, "before the switch: {p} vs {}", -1e-4 * terms);
-    assert_eq!(batch.common_step_counter(), 10_000);
+    assert_eq!(batch.common_step_counter(), switch);
     actions[0] = -2.0;
     batch.step(&actions);
     let (p, terms) = penalty(&batch, 0);
