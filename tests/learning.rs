@@ -88,3 +88,32 @@ fn during_the_freeze_the_actor_is_bit_identical_while_the_value_head_learns() {
     assert!(act_a.iter().zip(&act_b).all(|(x, y)| x.to_bits() == y.to_bits()), "the frozen actor's outputs changed");
     assert!(v_a.iter().zip(&v_b).any(|(x, y)| x != y), "the value head did not learn");
 }
+
+#[test]
+fn after_init_the_pretrained_normaliser_is_kept_while_the_actor_learns() {
+    let dir = TempDir::new("keepnorm");
+    let small = ["--workers", "1", "--envs", "8", "--set", "ppo.steps_per_env=8"];
+    let mut a = vec!["--iterations", "2"];
+    a.extend_from_slice(&small);
+    train(dir.path(), "init", &a);
+    let init = dir.path().join("init/checkpoints/final.safetensors");
+    let load = |p: &std::path::Path| shared::nn::checkpoint::load_model(p, None).unwrap();
+    let fine_tune = |name: &str, keep: &str| {
+        let set = format!("ppo.keep_pretrained_obs_norm={keep}");
+        let mut a = vec!["--init", init.to_str().unwrap(), "--freeze-actor-iters", "0", "--iterations", "3", "--set", &set];
+        a.extend_from_slice(&small);
+        let rows = train(dir.path(), name, &a);
+        assert!(column::<f64>(&rows, "lr/actor").iter().all(|&l| l > 0.0), "the actor trains");
+        load(&dir.path().join(name).join("checkpoints/final.safetensors"))
+    };
+    let base = load(&init);
+    let bits = |v: &[f32]| v.iter().map(|x| x.to_bits()).collect::<Vec<_>>();
+    // Kept (the default): the statistics are the pretrained ones, bit for bit, and stay frozen.
+    let kept = fine_tune("kept", "true");
+    assert_eq!(bits(kept.obs_norm().mean()), bits(base.obs_norm().mean()));
+    assert_eq!(bits(kept.obs_norm().var()), bits(base.obs_norm().var()));
+    assert!(kept.obs_norm().is_frozen());
+    // Not kept: online data moves them.
+    let moved = fine_tune("moved", "false");
+    assert_ne!(bits(moved.obs_norm().mean()), bits(base.obs_norm().mean()));
+}

@@ -19,6 +19,10 @@
 //! Offline → online (seed 1): for the first `freeze_actor_iters` iterations only the V head
 //! learns (the actor — policy path and observation normaliser — is bit-for-bit unchanged),
 //! then the actor's rate ramps linearly from 0 to its target over `lr_ramp_iters` iterations.
+//! The pretrained normaliser stays as it was (`keep_pretrained_obs_norm`, default on): a
+//! pretrained policy is sharp (σ near its floor), and online statistics drifting from the
+//! demonstrations' shift its inputs enough to move its chunk KL past the clip range every
+//! iteration even at a learning rate of 1e-8 — that, not the gradient steps, unlearned it.
 //!
 //! The KL estimate is `mean((r − 1) − log r)` on the chunk ratio r (the rollout stores log π of
 //! the behaviour policy, not its μ and σ, so rsl_rl's closed-form Gaussian KL is not available).
@@ -158,13 +162,18 @@ impl Ppo {
 
     /// Starts from a pretrained checkpoint (BC or ArCHer): its weights and normaliser, a fresh
     /// optimiser and counters. A BC checkpoint's value head never learned, so it is
-    /// re-initialised (seed 1's protocol).
+    /// re-initialised (seed 1's protocol). With `ppo.keep_pretrained_obs_norm` the normaliser
+    /// keeps the statistics the policy was pretrained with.
     pub fn from_pretrained(cfg: &RunConfig, path: &Path) -> Result<Self, PpoError> {
         let ck = checkpoint::load(path, Some(&cfg.model))?;
         let mut model = ck.model;
         let trained_critic = ck.train.as_ref().and_then(|t| t.counters.get("pretrain.critic").copied()).unwrap_or(0);
         if trained_critic == 0 {
             model.reinit(ParamGroup::Value, cfg.run.seed ^ 0x5eed);
+        }
+        if cfg.ppo.keep_pretrained_obs_norm {
+            // Saved with the model (`liftrl.obs_norm.frozen`), so resumes keep it too.
+            model.obs_norm_mut().set_frozen(true);
         }
         Ok(Self::with_model(cfg, model, None))
     }
@@ -300,19 +309,20 @@ impl Ppo {
             self.opt.freeze_all_except(&[ParamGroup::Value]);
         }
         self.opt.set_lr(ParamGroup::Policy, c.actor_lr * ramp * self.kl_scale);
-        self.opt.set_lr(ParamGroup::Value, c.critic_lr * self.kl_scale);
-        self.opt.set_lr(ParamGroup::Q, c.critic_lr * self.kl_scale);
+        let critic_scale = if c.kl_scales_critic { self.kl_scale } else { 1.0 };
+        self.opt.set_lr(ParamGroup::Value, c.critic_lr * critic_scale);
+        self.opt.set_lr(ParamGroup::Q, c.critic_lr * critic_scale);
         actor_trains
     }
 
-    /// rsl_rl's adaptive rule on the factor, keeping the actor rate within [1e-5, 1e-2]; the
+    /// rsl_rl's adaptive rule on the factor, keeping the actor rate within [min_lr, 1e-2]; the
     /// target is per control step, so a chunk's is `desired_kl · k`.
     fn adapt(&mut self, kl: f32) {
         let c = &self.cfg;
         if c.schedule != LrSchedule::Adaptive || !kl.is_finite() {
             return;
         }
-        let (lo, hi) = (1e-5 / c.actor_lr, 1e-2 / c.actor_lr);
+        let (lo, hi) = (c.min_lr / c.actor_lr, 1e-2 / c.actor_lr);
         let target = c.desired_kl * self.action_layout.chunk_len as f32;
         if kl > 2.0 * target {
             self.kl_scale = (self.kl_scale / 1.5).max(lo.min(1.0));
@@ -457,7 +467,8 @@ impl Ppo {
         st.actor_lr = self.opt.lr(ParamGroup::Policy) as f64;
         st.critic_lr = self.opt.lr(ParamGroup::Value) as f64;
         // The normaliser learns from this iteration's observations, after the update — but
-        // not while the actor is frozen: it feeds the policy, whose outputs must not move.
+        // not while the actor is frozen (it feeds the policy, whose outputs must not move), nor
+        // when it is frozen itself (a pretrained policy's statistics).
         for seg in segments.iter().filter(|_| actor_trains) {
             for s in &seg.steps[..seg.len()] {
                 self.model.obs_norm_mut().update(self.step_layout.view(s.payload()).obs);

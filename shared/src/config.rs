@@ -126,8 +126,8 @@ pub enum LrSchedule {
     /// Constant learning rates.
     Fixed,
     /// rsl_rl's rule: after each minibatch, if KL > 2·desired_kl divide both rates by 1.5, if
-    /// KL < desired_kl/2 multiply them by 1.5 (clamped to [1e-5, 1e-2] for the actor rate; the
-    /// critic rate keeps its ratio to it).
+    /// KL < desired_kl/2 multiply them by 1.5 (the actor rate clamped to [`PpoConfig::min_lr`],
+    /// 1e-2]; the critic rate keeps its ratio to it unless `kl_scales_critic = false`).
     Adaptive,
 }
 
@@ -163,6 +163,19 @@ pub struct PpoConfig {
     /// KL of a chunk of k autoregressive actions is the sum of its steps' KLs, so the chunk
     /// target is `desired_kl · k`; the clip range applies to the chunk ratio as DESIGN §6 says.
     pub desired_kl: f32,
+    /// Lowest actor rate the adaptive schedule may set (default: `1e-5`, rsl_rl's). A
+    /// pretrained policy is sharp (σ near its floor): a step of 1e-5 already moves its chunk KL
+    /// 5–50× past the target, so seed 1's preset lets the rule go down to `1e-7`.
+    pub min_lr: f32,
+    /// Whether the adaptive factor also scales the critic rate (default: `true`, as rsl_rl's
+    /// single optimiser does). The KL measures the policy only; seed 1's preset keeps its
+    /// critic rate (2e-3) fixed while the actor rate adapts.
+    pub kl_scales_critic: bool,
+    /// After `train --init`, keep the pretrained checkpoint's observation normaliser instead of
+    /// updating it from online data (default: `true`). The statistics are part of the
+    /// pretrained policy; letting them drift moved its outputs past PPO's clip range every
+    /// iteration and unlearned it (learner/src/ppo.rs).
+    pub keep_pretrained_obs_norm: bool,
     /// Gradient-norm clip (default: `1.0`).
     pub max_grad_norm: f32,
     /// Control steps per env per iteration (default: `24`); the segment has
@@ -191,6 +204,9 @@ impl Default for PpoConfig {
             critic_lr: 1e-4,
             schedule: LrSchedule::Adaptive,
             desired_kl: 0.01,
+            min_lr: 1e-5,
+            kl_scales_critic: true,
+            keep_pretrained_obs_norm: true,
             max_grad_norm: 1.0,
             steps_per_env: 24,
             freeze_actor_iters: 0,
@@ -360,9 +376,13 @@ impl RunConfig {
                 return Err(invalid(f, v.to_string(), "expected 0..=1"));
             }
         }
-        for (f, v) in
-            [("ppo.actor_lr", o.actor_lr), ("ppo.critic_lr", o.critic_lr), ("ppo.clip", o.clip), ("ppo.max_grad_norm", o.max_grad_norm)]
-        {
+        for (f, v) in [
+            ("ppo.actor_lr", o.actor_lr),
+            ("ppo.critic_lr", o.critic_lr),
+            ("ppo.clip", o.clip),
+            ("ppo.max_grad_norm", o.max_grad_norm),
+            ("ppo.min_lr", o.min_lr),
+        ] {
             if !(v.is_finite() && v > 0.0) {
                 return Err(invalid(f, v.to_string(), "expected a positive number"));
             }
