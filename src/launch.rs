@@ -83,6 +83,18 @@ struct Slot {
     recent_restarts: VecDeque<Instant>,
 }
 
+/// The run's lock, or an error if another `liftrl train`/`serve` is running it.
+pub fn lock_run(run: &RunDir) -> anyhow::Result<std::fs::File> {
+    match run.lock().with_context(|| format!("cannot open the lock file in {}", run.root().display()))? {
+        Some(f) => Ok(f),
+        None => bail!(
+            "run {} is in use by another liftrl process (its launcher holds {}/lock); stop that one first (its pids are in processes.json)",
+            run.root().display(),
+            run.root().display()
+        ),
+    }
+}
+
 /// Owns the child processes of one run.
 pub struct Supervisor {
     exe: PathBuf,

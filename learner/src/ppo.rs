@@ -21,8 +21,9 @@
 //! then the actor's rate ramps linearly from 0 to its target over `lr_ramp_iters` iterations.
 //! The pretrained normaliser stays as it was (`keep_pretrained_obs_norm`, default on): a
 //! pretrained policy is sharp (σ near its floor), and online statistics drifting from the
-//! demonstrations' shift its inputs enough to move its chunk KL past the clip range every
-//! iteration even at a learning rate of 1e-8 — that, not the gradient steps, unlearned it.
+//! demonstrations' shift its inputs. Keeping them slowed PPO's unlearning of an ArCHer policy
+//! (success 31 % instead of 9 % after 1.5 M env steps) but did not stop it; more data per
+//! update did (README, "Offline → online").
 //!
 //! The KL estimate is `mean((r − 1) − log r)` on the chunk ratio r (the rollout stores log π of
 //! the behaviour policy, not its μ and σ, so rsl_rl's closed-form Gaussian KL is not available).

@@ -173,8 +173,8 @@ pub struct PpoConfig {
     pub kl_scales_critic: bool,
     /// After `train --init`, keep the pretrained checkpoint's observation normaliser instead of
     /// updating it from online data (default: `true`). The statistics are part of the
-    /// pretrained policy; letting them drift moved its outputs past PPO's clip range every
-    /// iteration and unlearned it (learner/src/ppo.rs).
+    /// pretrained policy; letting them drift from the demonstrations' shifts its inputs, and
+    /// fine-tuning an ArCHer policy lost its success faster (learner/src/ppo.rs).
     pub keep_pretrained_obs_norm: bool,
     /// Gradient-norm clip (default: `1.0`).
     pub max_grad_norm: f32,

@@ -1,6 +1,6 @@
 //! `liftrl plot`: a run's learning curves as PNG, drawn from its `metrics.csv`.
 
-use std::path::{Path, PathBuf};
+use std::path::PathBuf;
 
 use anyhow::{bail, Context};
 use plotters::style::RGBColor;
@@ -44,8 +44,11 @@ enum XAxis {
 
 /// Runs the command.
 pub fn run(args: Args) -> anyhow::Result<()> {
-    let (metrics, dir) =
-        if args.run.is_dir() { (args.run.join("metrics.csv"), args.run.clone()) } else { (args.run.clone(), parent(&args.run)) };
+    let (metrics, dir) = if args.run.is_dir() {
+        (args.run.join("metrics.csv"), args.run.clone())
+    } else {
+        (args.run.clone(), output::folder(&args.run).to_path_buf())
+    };
     if !metrics.is_file() {
         bail!("--run: no metrics file `{}`: give a run directory made by `liftrl train` or its metrics.csv", metrics.display());
     }
@@ -91,11 +94,4 @@ pub fn run(args: Args) -> anyhow::Result<()> {
     let rows = csv.col(x).len();
     println!("wrote {} and {} ({rows} iterations)", rates_out.display(), return_out.display());
     Ok(())
-}
-
-fn parent(p: &Path) -> PathBuf {
-    match p.parent() {
-        Some(d) if !d.as_os_str().is_empty() => d.to_path_buf(),
-        _ => PathBuf::from("."),
-    }
 }

@@ -8,7 +8,7 @@ use anyhow::{bail, Context};
 use shared::config::RunConfig;
 use shared::rundir::RunDir;
 
-use crate::launch::{stop_flag, Launched, Topology};
+use crate::launch::{lock_run, stop_flag, Launched, Topology};
 use crate::progress::describe;
 
 /// Arguments of `liftrl serve`.
@@ -61,7 +61,7 @@ pub fn run(args: Args) -> anyhow::Result<()> {
         bail!("run directory {} already exists; pick another --name", run.root().display());
     }
     run.create().with_context(|| format!("cannot create {}", run.root().display()))?;
-    let _lock = super::train::lock(&run)?;
+    let _lock = lock_run(&run)?;
     cfg.save(&run.config())?;
     let ckpt = std::path::absolute(&args.checkpoint)?;
     let mut actor_args = vec!["--checkpoint".into(), ckpt.into_os_string()];

@@ -13,7 +13,7 @@ use anyhow::{bail, Context};
 use shared::config::RunConfig;
 use shared::rundir::RunDir;
 
-use crate::launch::{stop_flag, Launched, Topology};
+use crate::launch::{lock_run, stop_flag, Launched, Topology};
 use crate::progress::Progress;
 
 /// Arguments of `liftrl train`.
@@ -148,7 +148,7 @@ fn prepare(args: &Args) -> anyhow::Result<(RunDir, RunConfig, bool, std::fs::Fil
         if !run.config().exists() {
             bail!("--resume {}: no config.toml there; is it a run directory?", dir.display());
         }
-        let lock = lock(&run)?;
+        let lock = lock_run(&run)?;
         if run.latest_checkpoint().is_none() {
             bail!("--resume {}: no checkpoint in {}", dir.display(), run.checkpoints().display());
         }
@@ -174,21 +174,9 @@ fn prepare(args: &Args) -> anyhow::Result<(RunDir, RunConfig, bool, std::fs::Fil
         );
     }
     run.create().with_context(|| format!("cannot create the run directory {}", run.root().display()))?;
-    let lock = lock(&run)?;
+    let lock = lock_run(&run)?;
     cfg.save(&run.config())?;
     Ok((run, cfg, false, lock))
-}
-
-/// The run's lock, or an error if another `liftrl train`/`serve` is running it.
-pub fn lock(run: &RunDir) -> anyhow::Result<std::fs::File> {
-    match run.lock().with_context(|| format!("cannot open the lock file in {}", run.root().display()))? {
-        Some(f) => Ok(f),
-        None => bail!(
-            "run {} is in use by another liftrl process (its launcher holds {}/lock); stop that one first (its pids are in processes.json)",
-            run.root().display(),
-            run.root().display()
-        ),
-    }
 }
 
 fn timestamp_name() -> String {

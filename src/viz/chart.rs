@@ -142,8 +142,7 @@ pub fn line_chart(
             .draw()?;
         root.present()?;
     }
-    let png = encode_png(&rgb, w, h)?;
-    shared::fsutil::write_atomic(path, &png).with_context(|| format!("cannot write {}", path.display()))
+    super::output::write(path, &encode_png(&rgb, w, h)?)
 }
 
 /// An axis tick: plain up to 10,000, then in thousands or millions (env-step axes).

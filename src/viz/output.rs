@@ -30,7 +30,8 @@ pub fn write(path: &Path, bytes: &[u8]) -> anyhow::Result<()> {
     pending.commit(w)
 }
 
-fn folder(path: &Path) -> &Path {
+/// The folder `path` is in (`.` for a bare file name).
+pub fn folder(path: &Path) -> &Path {
     path.parent().filter(|d| !d.as_os_str().is_empty()).unwrap_or(Path::new("."))
 }
 
