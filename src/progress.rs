@@ -63,11 +63,12 @@ fn pct(x: f32) -> String {
     }
 }
 
-/// One line: throughput, lag, return, success and lift rate.
+/// One line: throughput, lag, return, success and lift rate, the critic's explained variance
+/// and the update's KL.
 pub fn describe(m: &IterationMetrics) -> String {
     let ret = if m.mean_return.is_finite() { format!("{:.2}", m.mean_return) } else { "–".into() };
     format!(
-        "| {:.1}k steps/s | {:.2}M steps | lag {:.1} ({:.0}–{:.0}) | return {ret} | success {} | lift {}{}",
+        "| {:.1}k steps/s | {:.2}M steps | lag {:.1} ({:.0}–{:.0}) | return {ret} | success {} | lift {} | EV {} | KL {}{}",
         m.env_steps_per_s / 1e3,
         m.env_steps as f64 / 1e6,
         m.lag_mean,
@@ -75,6 +76,8 @@ pub fn describe(m: &IterationMetrics) -> String {
         m.lag_max,
         pct(m.success_rate),
         pct(m.lift_rate),
+        if m.explained_variance.is_finite() { format!("{:.2}", m.explained_variance) } else { "–".into() },
+        if m.update_kl.is_finite() { format!("{:.3}", m.update_kl) } else { "–".into() },
         if m.lost_segments + m.dropped_segments > 0 {
             format!(" | lost {} dropped {}", m.lost_segments, m.dropped_segments)
         } else {

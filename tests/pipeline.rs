@@ -65,13 +65,21 @@ fn train_runs_end_to_end_and_every_segment_arrives_once_in_order() {
     assert_eq!(*steps.last().unwrap(), 12 * 2 * 4 * 8);
     assert!(run_dir.join("checkpoints/final.safetensors").exists());
 
-    // Its learning curves draw from the metrics: two charts of the documented size that differ.
+    // The critic diagnostics are logged every iteration.
+    for col in ["loss/explained_variance", "loss/value_rel", "critic/return_abs_mean", "loss/update_kl", "ratio/first_mean"] {
+        let v: Vec<f64> = column(&metrics, col);
+        assert!(v.len() == metrics.len() && v.iter().all(|x| x.is_finite()), "{col}: {v:?}");
+    }
+
+    // Its learning curves draw from the metrics: three charts of the documented size that differ.
     let out = run(&["plot", "--run", run_dir.to_str().unwrap()], LONG);
     assert!(out.status.success(), "plot failed: {}", String::from_utf8_lossy(&out.stderr));
     let (w, h, rates) = read_png(&run_dir.join("curves.png"));
     let (w2, h2, ret) = read_png(&run_dir.join("curves_return.png"));
-    assert_eq!((w, h, w2, h2), (960, 560, 960, 560));
+    let (w3, h3, critic) = read_png(&run_dir.join("curves_critic.png"));
+    assert_eq!((w, h, w2, h2, w3, h3), (960, 560, 960, 560, 960, 560));
     assert_ne!(rates, ret, "the rate and return charts are the same picture");
+    assert_ne!(critic, ret, "the critic and return charts are the same picture");
     let mean = rates.iter().map(|&v| f64::from(v)).sum::<f64>() / rates.len() as f64;
     assert!(mean < 254.0, "the chart is blank");
     // A folder that is not a run is refused, naming what is missing.

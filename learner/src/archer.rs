@@ -23,13 +23,15 @@
 //! trunk is the policy path: Q's and V's gradients shape the same encoder and decoder the actor
 //! uses (seed 1: "one transformer serves as actor and critic").
 //!
-//! **Units.** The critic learns in scaled reward units (`c` = 0.01 by default: raw lift rewards
-//! reach ~37 per control step and discounted values ~1,800, which a head initialised near 0
-//! cannot reach at offline learning rates). [`Archer::save`] writes the V and Q heads rescaled
-//! by 1/c (their last linear layer, exactly), so the checkpoint's V and Q are in raw reward
-//! units, the units PPO's value loss uses after `train --init` (times
-//! [`ArcherConfig::value_units`] when the run's reward scale differs from the
-//! demonstrations'). The checkpoint carries
+//! **Units.** The critic learns in scaled reward units: `c` times the rewards of the batch
+//! (the `pretrain` runner sets `c` so that it learns in 0.01 × the raw reward terms' sum,
+//! whatever `env.reward.scale` the demonstrations were recorded with: raw lift rewards reach
+//! ~37 per control step and discounted values ~1,800, which a head initialised near 0 cannot
+//! reach at offline learning rates, and β of the advantage weights means the same at any
+//! scale). [`Archer::save`] writes the V and Q heads rescaled by `value_units / c` (their last
+//! linear layer, exactly), so the checkpoint's V and Q are in the run's reward units, the
+//! units PPO's value loss uses after `train --init`, and records that scale
+//! ([`EXTRA_REWARD_SCALE`]) so a run with another scale converts them. The checkpoint carries
 //! `pretrain.critic = 1`, which tells PPO to keep the V head.
 
 use std::path::Path;
@@ -81,7 +83,14 @@ pub struct ArcherConfig {
     /// one the demonstrations were recorded with, so the critic arrives in the units PPO sees;
     /// training itself (and so the policy) does not depend on it.
     pub value_units: f32,
+    /// The `env.reward.scale` of the run the saved critic is for (default: `1`), written to
+    /// the checkpoint as `extra.pretrain.reward_scale` so that `train --init` with another
+    /// scale converts the critic instead of fine-tuning with values in the wrong units.
+    pub saved_reward_scale: f32,
 }
+
+/// Checkpoint extra: the reward scale the saved V and Q heads are in.
+pub const EXTRA_REWARD_SCALE: &str = "pretrain.reward_scale";
 
 impl Default for ArcherConfig {
     fn default() -> Self {
@@ -99,6 +108,7 @@ impl Default for ArcherConfig {
             actor_coef: 1.0,
             max_grad_norm: 1.0,
             value_units: 1.0,
+            saved_reward_scale: 1.0,
         }
     }
 }
@@ -112,7 +122,12 @@ impl ArcherConfig {
                 return bad(field, v, "a finite number >= 0");
             }
         }
-        for (field, v) in [("reward_scale", self.reward_scale), ("max_grad_norm", self.max_grad_norm), ("value_units", self.value_units)] {
+        for (field, v) in [
+            ("reward_scale", self.reward_scale),
+            ("max_grad_norm", self.max_grad_norm),
+            ("value_units", self.value_units),
+            ("saved_reward_scale", self.saved_reward_scale),
+        ] {
             if !(v.is_finite() && v > 0.0) {
                 return bad(field, v, "a positive number");
             }
@@ -345,12 +360,14 @@ impl Archer {
     }
 
     /// Saves [`export_model`](Self::export_model) atomically, with the counters
-    /// `pretrain.steps`, `pretrain.archer = 1` and `pretrain.critic = 1`.
+    /// `pretrain.steps`, `pretrain.archer = 1` and `pretrain.critic = 1`, and the critic's
+    /// reward scale ([`EXTRA_REWARD_SCALE`]).
     pub fn save(&self, path: &Path) -> Result<(), ArcherError> {
         let mut train = TrainState::default();
         train.counters.insert(COUNTER_STEPS.into(), self.steps);
         train.counters.insert(COUNTER_ARCHER.into(), 1);
         train.counters.insert(COUNTER_CRITIC.into(), 1);
+        train.extra.insert(EXTRA_REWARD_SCALE.into(), vec![self.cfg.saved_reward_scale]);
         checkpoint::save(path, &self.export_model(), Some(&train))?;
         Ok(())
     }

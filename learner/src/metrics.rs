@@ -38,6 +38,14 @@ pub const COLUMNS: &[&str] = &[
     "lr/actor",
     "lr/critic",
     "policy_version",
+    "loss/value_rel",
+    "critic/return_abs_mean",
+    "critic/value_abs_mean",
+    "ratio/first_mean",
+    "ratio/first_max_abs_log",
+    "loss/update_kl",
+    "loss/grad_norm",
+    "train/raise_rate",
 ];
 
 /// Time spent in each pipeline stage by the processes that produced an iteration's data,
@@ -89,10 +97,18 @@ pub struct Row {
     pub lr_actor: f64,
     pub lr_critic: f64,
     pub policy_version: u64,
+    pub value_loss_rel: f64,
+    pub return_abs_mean: f64,
+    pub value_abs_mean: f64,
+    pub first_ratio_mean: f64,
+    pub first_max_abs_log_ratio: f64,
+    pub update_kl: f64,
+    pub grad_norm: f64,
+    pub raise_rate: f64,
 }
 
 impl Row {
-    fn values(&self) -> [String; 31] {
+    fn values(&self) -> [String; 39] {
         let f = |x: f64| if x.is_finite() { format!("{x:.6}") } else { String::new() };
         [
             self.iteration.to_string(),
@@ -126,6 +142,14 @@ impl Row {
             format!("{:.4e}", self.lr_actor),
             format!("{:.4e}", self.lr_critic),
             self.policy_version.to_string(),
+            f(self.value_loss_rel),
+            f(self.return_abs_mean),
+            f(self.value_abs_mean),
+            f(self.first_ratio_mean),
+            f(self.first_max_abs_log_ratio),
+            f(self.update_kl),
+            f(self.grad_norm),
+            f(self.raise_rate),
         ]
     }
 }

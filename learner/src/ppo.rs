@@ -39,7 +39,7 @@ use shared::nn::checkpoint::{self, CheckpointError, TrainState};
 use shared::nn::loss::{gaussian_entropy, gaussian_log_prob, gaussian_log_prob_backward, ppo_clip_loss, value_loss};
 use shared::nn::{ActorCritic, AdamW, AdamWConfig, HeadGradBuf, InferWorkspace, NnError, OptimError, ParamGroup, TrainWorkspace};
 
-use crate::rollout::Segment;
+use crate::rollout::Rollout;
 
 /// Why an update or a checkpoint failed.
 #[derive(Debug, thiserror::Error)]
@@ -84,16 +84,16 @@ pub enum PpoError {
     Config(#[from] shared::nn::ConfigError),
 }
 
-/// Means over one update's minibatches.
+/// Means over one update's minibatches, and the critic and ratio diagnostics.
 #[derive(Clone, Copy, Debug, Default)]
 pub struct UpdateStats {
     /// Clipped surrogate loss.
     pub policy_loss: f64,
-    /// Value loss.
+    /// Value loss (in the units of the returns, squared).
     pub value_loss: f64,
     /// Entropy of the chunk distribution.
     pub entropy: f64,
-    /// KL(π_old ‖ π) estimate.
+    /// KL(π_old ‖ π) estimate on the minibatches, against the log π the ratio uses.
     pub approx_kl: f64,
     /// Fraction of clipped ratios.
     pub clip_fraction: f64,
@@ -103,13 +103,141 @@ pub struct UpdateStats {
     pub actor_lr: f64,
     /// Critic learning rate at the end of the update.
     pub critic_lr: f64,
+    /// Value loss over Var(returns): the critic's error in units of what it predicts (1 = no
+    /// better than the mean return).
+    pub value_loss_rel: f64,
+    /// Mean |return| (GAE targets) of the batch.
+    pub return_abs_mean: f64,
+    /// Mean |V_old| of the batch.
+    pub value_abs_mean: f64,
+    /// Mean ratio on the first minibatch, before any weight moved: 1 when the ratio's
+    /// denominator is the learner's own policy; otherwise it measures the policy lag.
+    pub first_ratio_mean: f64,
+    /// Largest |log r| on the first minibatch (same caveat).
+    pub first_max_abs_log_ratio: f64,
+    /// Closed-form chunk KL(π_before ‖ π_after) between the weights before and after this
+    /// update, on a fixed probe of this batch (its first samples, teacher-forced on their stored
+    /// actions): the policy change the update made, whatever the lag.
+    pub update_kl: f64,
+    /// Mean global gradient norm before clipping.
+    pub grad_norm: f64,
+}
+
+/// One PPO minibatch as plain slices; B samples, k = the model's chunk length.
+#[derive(Clone, Copy, Debug)]
+pub struct Minibatch<'a> {
+    /// `[B, 36]` raw observations.
+    pub obs: &'a [f32],
+    /// `[B, k, 8]` the stored action chunks.
+    pub actions: &'a [f32],
+    /// `[B]` log π_old of each chunk (the ratio's denominator).
+    pub logp_old: &'a [f32],
+    /// `[B]` V_old (the value clip's centre).
+    pub v_old: &'a [f32],
+    /// `[B]` advantages (normalised over the batch).
+    pub advantages: &'a [f32],
+    /// `[B]` value targets.
+    pub returns: &'a [f32],
+}
+
+/// What one minibatch step measured.
+#[derive(Clone, Copy, Debug, Default)]
+pub struct MinibatchStats {
+    /// Surrogate, ratio and KL statistics.
+    pub ppo: shared::nn::loss::PpoStats,
+    /// Largest |log r|.
+    pub max_abs_log_ratio: f32,
+    /// Value loss.
+    pub value_loss: f32,
+    /// Mean chunk entropy.
+    pub entropy: f32,
+    /// Gradient norm before clipping.
+    pub grad_norm: f32,
+}
+
+/// The minibatch rows gathered from a rollout (capacity rows each).
+struct MinibatchBuf {
+    obs: Vec<f32>,
+    act: Vec<f32>,
+    logp_old: Vec<f32>,
+    v_old: Vec<f32>,
+    adv: Vec<f32>,
+    ret: Vec<f32>,
+    /// k · 8 floats per action chunk.
+    ka: usize,
+}
+
+impl MinibatchBuf {
+    /// Rows `0..b`.
+    fn view(&self, b: usize) -> Minibatch<'_> {
+        Minibatch {
+            obs: &self.obs[..b * OBS_DIM],
+            actions: &self.act[..b * self.ka],
+            logp_old: &self.logp_old[..b],
+            v_old: &self.v_old[..b],
+            advantages: &self.adv[..b],
+            returns: &self.ret[..b],
+        }
+    }
+}
+
+/// The trainable part: model, optimiser and the buffers of one minibatch step.
+struct Net {
+    model: ActorCritic,
+    opt: AdamW,
+    ws: TrainWorkspace,
+    grads: Vec<f32>,
+    hg: HeadGradBuf,
+    logp: Vec<f32>,
+    d_logp: Vec<f32>,
+}
+
+impl Net {
+    /// Forward, the three losses, backward, AdamW (gradient-norm clipped).
+    fn step(&mut self, c: &PpoConfig, mb: &Minibatch<'_>, iteration: u64) -> Result<MinibatchStats, PpoError> {
+        let b = mb.logp_old.len();
+        let ka = self.model.config().chunk_len * shared::layout::ACT_DIM;
+        for (what, want, got) in [
+            ("obs", b * OBS_DIM, mb.obs.len()),
+            ("actions", b * ka, mb.actions.len()),
+            ("v_old", b, mb.v_old.len()),
+            ("advantages", b, mb.advantages.len()),
+            ("returns", b, mb.returns.len()),
+            ("minibatch rows (at most the capacity)", b.min(self.logp.len()), b),
+        ] {
+            if want != got {
+                return Err(NnError::Shape { what, expected: want, found: got }.into());
+            }
+        }
+        let heads = self.model.forward_train(&mut self.ws, mb.obs, mb.actions, false)?;
+        self.hg.zero();
+        let d_logp = &mut self.d_logp[..b];
+        d_logp.fill(0.0);
+        let logp = &mut self.logp[..b];
+        let (mu_len, hg) = (b * ka, &mut self.hg);
+        gaussian_log_prob(heads.mu, heads.log_std, mb.actions, logp);
+        let ppo = ppo_clip_loss(logp, mb.logp_old, mb.advantages, c.clip, 1.0, d_logp);
+        let max_abs_log_ratio = logp.iter().zip(mb.logp_old).map(|(a, b)| (a - b).abs()).fold(0.0f32, f32::max);
+        gaussian_log_prob_backward(heads.mu, heads.log_std, mb.actions, d_logp, &mut hg.mu[..mu_len], &mut hg.log_std[..mu_len]);
+        // The bonus is on the entropy per control step (the chunk's over k): advantages are
+        // normalised, so a bonus on the chunk's entropy would weigh k times more against the
+        // surrogate than rsl_rl's coefficient means.
+        let per_step = 1.0 / self.model.config().chunk_len as f32;
+        let entropy = gaussian_entropy(heads.log_std, b, -c.entropy_coef * per_step, &mut hg.log_std[..mu_len]);
+        let clipped = c.clipped_value_loss.then_some((mb.v_old, c.clip));
+        let value_loss = value_loss(heads.value, mb.returns, clipped, c.value_coef, &mut hg.value[..b]);
+        let d = shared::nn::HeadGrads { mu: &hg.mu[..mu_len], log_std: &hg.log_std[..mu_len], value: &hg.value[..b], q: &[] };
+        self.grads.fill(0.0);
+        self.model.backward(&mut self.ws, &d, &mut self.grads)?;
+        let st = self.opt.step(self.model.params_mut(), &mut self.grads).map_err(|source| PpoError::Optim { iteration, source })?;
+        Ok(MinibatchStats { ppo, max_abs_log_ratio, value_loss, entropy, grad_norm: st.grad_norm })
+    }
 }
 
 /// PPO: model, optimiser, the iteration counter and every buffer, sized once.
 pub struct Ppo {
     cfg: PpoConfig,
-    model: ActorCritic,
-    opt: AdamW,
+    net: Net,
     rng: rand_pcg::Pcg64,
     iteration: u64,
     env_steps: u64,
@@ -127,25 +255,22 @@ pub struct Ppo {
     last_values: Vec<f32>,
     advantages: Vec<f32>,
     returns: Vec<f32>,
+    /// log π_old of every sample: the behaviour policy's, or the learner's own at the start
+    /// of the update (`ppo.recompute_logp_old`).
+    logp_old: Vec<f32>,
     order: Vec<u32>,
-    // Minibatch buffers.
-    ws: TrainWorkspace,
     vws: InferWorkspace,
-    grads: Vec<f32>,
-    hg: HeadGradBuf,
-    mb_obs: Vec<f32>,
-    mb_act: Vec<f32>,
-    mb_logp_old: Vec<f32>,
-    mb_v_old: Vec<f32>,
-    mb_adv: Vec<f32>,
-    mb_ret: Vec<f32>,
-    logp: Vec<f32>,
-    d_logp: Vec<f32>,
+    mb: MinibatchBuf,
+    // The update-KL probe: μ and log σ before the update, `[P, k, 8]`.
+    probe_mu: Vec<f32>,
+    probe_log_std: Vec<f32>,
 }
 
 const COUNTER_ITERATION: &str = "ppo.iteration";
 const COUNTER_ENV_STEPS: &str = "ppo.env_steps";
 const EXTRA_KL_SCALE: &str = "ppo.kl_scale";
+/// Samples of the update-KL probe.
+const PROBE: usize = 256;
 
 impl Ppo {
     /// A fresh model and optimiser for `cfg`.
@@ -163,14 +288,27 @@ impl Ppo {
 
     /// Starts from a pretrained checkpoint (BC or ArCHer): its weights and normaliser, a fresh
     /// optimiser and counters. A BC checkpoint's value head never learned, so it is
-    /// re-initialised (seed 1's protocol). With `ppo.keep_pretrained_obs_norm` the normaliser
-    /// keeps the statistics the policy was pretrained with.
+    /// re-initialised (seed 1's protocol). An ArCHer critic saved for another reward scale
+    /// (`pretrain.reward_scale`) is converted to this run's `env.reward.scale`, exactly (its
+    /// last layer is scaled). With `ppo.keep_pretrained_obs_norm` the normaliser keeps the
+    /// statistics the policy was pretrained with.
     pub fn from_pretrained(cfg: &RunConfig, path: &Path) -> Result<Self, PpoError> {
         let ck = checkpoint::load(path, Some(&cfg.model))?;
         let mut model = ck.model;
         let trained_critic = ck.train.as_ref().and_then(|t| t.counters.get("pretrain.critic").copied()).unwrap_or(0);
         if trained_critic == 0 {
             model.reinit(ParamGroup::Value, cfg.run.seed ^ 0x5eed);
+        } else {
+            let saved = ck.train.as_ref().and_then(|t| t.extra.get(crate::archer::EXTRA_REWARD_SCALE)).and_then(|v| v.first().copied());
+            // Checkpoints from before the scale was recorded were all made at scale 1.
+            let saved = saved.unwrap_or(1.0);
+            if saved != cfg.env.reward.scale {
+                eprintln!(
+                    "learner: the pretrained critic is in units of reward scale {saved}; converted to this run's {}",
+                    cfg.env.reward.scale
+                );
+                crate::archer::scale_critic_heads(&mut model, cfg.env.reward.scale / saved);
+            }
         }
         if cfg.ppo.keep_pretrained_obs_norm {
             // Saved with the model (`liftrl.obs_norm.frozen`), so resumes keep it too.
@@ -202,13 +340,21 @@ impl Ppo {
         }
         opt.set_max_grad_norm(Some(cfg.ppo.max_grad_norm));
         let threads = cfg.pipeline.learner_threads;
-        let ws = TrainWorkspace::with_threads(&model, mb, threads);
-        let vws = InferWorkspace::with_threads(&model, envs, threads);
-        let grads = vec![0.0; model.num_params()];
-        let hg = HeadGradBuf::new(model.config(), mb);
+        let cap = mb.max(PROBE.min(n));
+        let net = Net {
+            ws: TrainWorkspace::with_threads(&model, cap, threads),
+            grads: vec![0.0; model.num_params()],
+            hg: HeadGradBuf::new(model.config(), cap),
+            logp: vec![0.0; cap],
+            d_logp: vec![0.0; cap],
+            opt,
+            model,
+        };
+        let probe = PROBE.min(n);
         Self {
             cfg: cfg.ppo.clone(),
-            opt,
+            vws: InferWorkspace::with_threads(&net.model, envs, threads),
+            net,
             rng,
             iteration,
             env_steps,
@@ -224,20 +370,19 @@ impl Ppo {
             last_values: vec![0.0; n / cfg.segment_len().max(1)],
             advantages: vec![0.0; n],
             returns: vec![0.0; n],
+            logp_old: vec![0.0; n],
             order: Vec::with_capacity(n),
-            ws,
-            vws,
-            grads,
-            hg,
-            mb_obs: vec![0.0; mb * OBS_DIM],
-            mb_act: vec![0.0; mb * ka],
-            mb_logp_old: vec![0.0; mb],
-            mb_v_old: vec![0.0; mb],
-            mb_adv: vec![0.0; mb],
-            mb_ret: vec![0.0; mb],
-            logp: vec![0.0; mb],
-            d_logp: vec![0.0; mb],
-            model,
+            mb: MinibatchBuf {
+                obs: vec![0.0; cap * OBS_DIM],
+                act: vec![0.0; cap * ka],
+                logp_old: vec![0.0; cap],
+                v_old: vec![0.0; cap],
+                adv: vec![0.0; cap],
+                ret: vec![0.0; cap],
+                ka,
+            },
+            probe_mu: vec![0.0; probe * ka],
+            probe_log_std: vec![0.0; probe * ka],
         }
     }
 
@@ -258,22 +403,27 @@ impl Ppo {
 
     /// The model.
     pub fn model(&self) -> &ActorCritic {
-        &self.model
+        &self.net.model
+    }
+
+    /// The optimiser (its per-group rates and freeze mask are what the update applies).
+    pub fn optimizer(&self) -> &AdamW {
+        &self.net.opt
     }
 
     /// Floats of the flat weights (parameters + normaliser).
     pub fn flat_len(&self) -> usize {
-        self.model.flat_len()
+        self.net.model.flat_len()
     }
 
     /// Architecture fingerprint of the weights.
     pub fn fingerprint(&self) -> u64 {
-        self.model.fingerprint()
+        self.net.model.fingerprint()
     }
 
     /// Writes the flat weights for publication.
     pub fn export_flat(&self, dst: &mut [f32]) {
-        self.model.write_flat(dst).expect("buffer sized by flat_len");
+        self.net.model.write_flat(dst).expect("buffer sized by flat_len");
     }
 
     /// Counts an iteration without changing the weights (consume-only learner).
@@ -283,11 +433,11 @@ impl Ppo {
 
     /// Saves model, optimiser, counters and RNG atomically.
     pub fn save(&self, path: &Path) -> Result<(), PpoError> {
-        let mut train = TrainState { optimizer: Some(self.opt.clone()), rng: Some(self.rng.clone()), ..Default::default() };
+        let mut train = TrainState { optimizer: Some(self.net.opt.clone()), rng: Some(self.rng.clone()), ..Default::default() };
         train.counters.insert(COUNTER_ITERATION.into(), self.iteration);
         train.counters.insert(COUNTER_ENV_STEPS.into(), self.env_steps);
         train.extra.insert(EXTRA_KL_SCALE.into(), vec![self.kl_scale]);
-        checkpoint::save(path, &self.model, Some(&train))?;
+        checkpoint::save(path, &self.net.model, Some(&train))?;
         Ok(())
     }
 
@@ -304,15 +454,16 @@ impl Ppo {
             1.0
         };
         let actor_trains = ramp > 0.0;
+        let opt = &mut self.net.opt;
         if actor_trains {
-            self.opt.unfreeze_all();
+            opt.unfreeze_all();
         } else {
-            self.opt.freeze_all_except(&[ParamGroup::Value]);
+            opt.freeze_all_except(&[ParamGroup::Value]);
         }
-        self.opt.set_lr(ParamGroup::Policy, c.actor_lr * ramp * self.kl_scale);
+        opt.set_lr(ParamGroup::Policy, c.actor_lr * ramp * self.kl_scale);
         let critic_scale = if c.kl_scales_critic { self.kl_scale } else { 1.0 };
-        self.opt.set_lr(ParamGroup::Value, c.critic_lr * critic_scale);
-        self.opt.set_lr(ParamGroup::Q, c.critic_lr * critic_scale);
+        opt.set_lr(ParamGroup::Value, c.critic_lr * critic_scale);
+        opt.set_lr(ParamGroup::Q, c.critic_lr * critic_scale);
         actor_trains
     }
 
@@ -332,16 +483,16 @@ impl Ppo {
         }
     }
 
-    /// Copies the scalar fields of the segments into (S, T, E) arrays, checks them, and
+    /// Copies the scalar fields of the rollout into (S, T, E) arrays, checks them, and
     /// computes advantages and returns.
-    fn compute_returns(&mut self, segments: &[Segment]) -> Result<usize, PpoError> {
+    fn compute_returns<R: Rollout + ?Sized>(&mut self, data: &R) -> Result<usize, PpoError> {
         let e_n = self.envs;
+        let t_len = data.chunk_steps();
         let mut n = 0;
-        for (s, seg) in segments.iter().enumerate() {
-            let t_len = seg.len();
+        for s in 0..data.segments() {
             for t in 0..t_len {
-                let next = self.step_layout.view(seg.steps[t + 1].payload());
-                let act = self.action_layout.view(seg.actions[t].payload());
+                let next = self.step_layout.view(data.step(s, t + 1));
+                let act = self.action_layout.view(data.action(s, t));
                 let base = n + t * e_n;
                 for e in 0..e_n {
                     let i = base + e;
@@ -350,23 +501,18 @@ impl Ppo {
                     self.terminated[i] = next.terminated[e];
                     self.truncated[i] = next.truncated[e];
                     self.values[i] = act.value[e];
+                    self.logp_old[i] = act.logp[e];
                     for (field, v) in [("reward", next.reward[e]), ("value", act.value[e]), ("log-prob", act.logp[e])] {
                         if !v.is_finite() {
-                            return Err(PpoError::NonFinite {
-                                iteration: self.iteration,
-                                field,
-                                worker: seg.worker,
-                                segment: seg.index,
-                                step: t,
-                                env: e,
-                            });
+                            let (worker, segment) = data.origin(s);
+                            return Err(PpoError::NonFinite { iteration: self.iteration, field, worker, segment, step: t, env: e });
                         }
                     }
                 }
             }
-            let last = self.step_layout.view(seg.steps[t_len].payload());
+            let last = self.step_layout.view(data.step(s, t_len));
             let lv = &mut self.last_values[s * e_n..(s + 1) * e_n];
-            self.model.value(&mut self.vws, last.obs, lv)?;
+            self.net.model.value(&mut self.vws, last.obs, lv)?;
             let r = n..n + t_len * e_n;
             chunk_gae(
                 e_n,
@@ -394,17 +540,95 @@ impl Ppo {
         Ok(n)
     }
 
-    /// One PPO update on `segments`; calls `between_minibatches` after every minibatch (the
-    /// runner keeps receiving there).
-    pub fn update(&mut self, segments: &[Segment], between_minibatches: &mut dyn FnMut()) -> Result<UpdateStats, PpoError> {
-        let n = self.compute_returns(segments)?;
-        let explained_variance = explained_variance(&self.returns[..n], &self.values[..n]);
-        let actor_trains = self.set_rates();
-        let t_len = segments.first().map_or(0, |s| s.len());
-        let e_n = self.envs;
+    /// Copies sample `i` (in (S, T, E) order) of the rollout into minibatch row `j`.
+    fn gather<R: Rollout + ?Sized>(&mut self, data: &R, i: usize, j: usize) {
+        let (t_len, e_n) = (data.chunk_steps(), self.envs);
         let ka = self.action_layout.chunk_len * shared::layout::ACT_DIM;
+        let (s, rem) = (i / (t_len * e_n), i % (t_len * e_n));
+        let (t, e) = (rem / e_n, rem % e_n);
+        let obs = self.step_layout.view(data.step(s, t)).obs;
+        let mb = &mut self.mb;
+        mb.obs[j * OBS_DIM..(j + 1) * OBS_DIM].copy_from_slice(&obs[e * OBS_DIM..(e + 1) * OBS_DIM]);
+        let act = self.action_layout.view(data.action(s, t));
+        mb.act[j * ka..(j + 1) * ka].copy_from_slice(&act.actions[e * ka..(e + 1) * ka]);
+        mb.logp_old[j] = self.logp_old[i];
+        mb.v_old[j] = self.values[i];
+        mb.adv[j] = self.advantages[i];
+        mb.ret[j] = self.returns[i];
+    }
+
+    /// With `ppo.recompute_logp_old`: log π_old of every sample under the weights as they are
+    /// before this update (the "proximal" policy of decoupled PPO), so the ratio, the clip and
+    /// the KL rule measure this update's change alone, not the policy lag.
+    fn recompute_logp_old<R: Rollout + ?Sized>(&mut self, data: &R, n: usize) -> Result<(), PpoError> {
+        let cap = self.mb.logp_old.len();
+        for lo in (0..n).step_by(cap) {
+            let b = cap.min(n - lo);
+            for j in 0..b {
+                self.gather(data, lo + j, j);
+            }
+            let m = self.mb.view(b);
+            let h = self.net.model.forward_train(&mut self.net.ws, m.obs, m.actions, false)?;
+            gaussian_log_prob(h.mu, h.log_std, m.actions, &mut self.logp_old[lo..lo + b]);
+        }
+        Ok(())
+    }
+
+    /// Teacher-forced μ, log σ of the probe (the batch's first samples) into `mu`, `log_std`.
+    fn probe<R: Rollout + ?Sized>(&mut self, data: &R, n: usize) -> Result<usize, PpoError> {
+        let p = PROBE.min(n);
+        for j in 0..p {
+            self.gather(data, j, j);
+        }
+        let ka = self.mb.ka;
+        let m = self.mb.view(p);
+        let h = self.net.model.forward_train(&mut self.net.ws, m.obs, m.actions, false)?;
+        self.probe_mu[..p * ka].copy_from_slice(h.mu);
+        self.probe_log_std[..p * ka].copy_from_slice(h.log_std);
+        Ok(p)
+    }
+
+    /// Chunk KL(before ‖ now) on the probe, closed form per Gaussian dimension.
+    fn probe_kl<R: Rollout + ?Sized>(&mut self, data: &R, p: usize) -> Result<f64, PpoError> {
+        let ka = self.mb.ka;
+        for j in 0..p {
+            self.gather(data, j, j);
+        }
+        let m = self.mb.view(p);
+        let h = self.net.model.forward_train(&mut self.net.ws, m.obs, m.actions, false)?;
+        let kl = gaussian_kl(&self.probe_mu[..p * ka], &self.probe_log_std[..p * ka], h.mu, h.log_std);
+        Ok(kl / p.max(1) as f64)
+    }
+
+    /// One minibatch step on plain slices (what [`update`](Self::update) runs
+    /// `epochs × minibatches` times): teacher-forced pass, clipped surrogate + (clipped)
+    /// value loss − entropy bonus, backward, AdamW with gradient-norm clipping, at the rates
+    /// in force. `liftrl bench policy` times this.
+    pub fn train_minibatch(&mut self, mb: &Minibatch<'_>) -> Result<MinibatchStats, PpoError> {
+        self.net.step(&self.cfg, mb, self.iteration)
+    }
+
+    /// One PPO update on `data`; calls `between_minibatches` after every minibatch (the
+    /// runner keeps receiving there).
+    pub fn update<R: Rollout + ?Sized>(&mut self, data: &R, between_minibatches: &mut dyn FnMut()) -> Result<UpdateStats, PpoError> {
+        let n = self.compute_returns(data)?;
+        let (ret, val) = (&self.returns[..n], &self.values[..n]);
+        let explained_variance = explained_variance(ret, val);
+        let nf = n.max(1) as f64;
+        let ret_mean = ret.iter().map(|&r| r as f64).sum::<f64>() / nf;
+        let ret_var = ret.iter().map(|&r| (r as f64 - ret_mean).powi(2)).sum::<f64>() / nf;
+        let mut st = UpdateStats {
+            explained_variance,
+            return_abs_mean: ret.iter().map(|r| r.abs() as f64).sum::<f64>() / nf,
+            value_abs_mean: val.iter().map(|v| v.abs() as f64).sum::<f64>() / nf,
+            ..Default::default()
+        };
+        if self.cfg.recompute_logp_old {
+            self.recompute_logp_old(data, n)?;
+        }
+        let p = self.probe(data, n)?;
+        let actor_trains = self.set_rates();
         let mb = n.div_ceil(self.cfg.minibatches);
-        let mut st = UpdateStats { explained_variance, ..Default::default() };
         let mut count = 0usize;
         for _epoch in 0..self.cfg.epochs {
             self.order.clear();
@@ -412,72 +636,62 @@ impl Ppo {
             self.order.shuffle(&mut self.rng);
             for chunk_start in (0..n).step_by(mb.max(1)) {
                 let b = mb.min(n - chunk_start);
-                // Gather the minibatch from shared memory.
-                for (j, &idx) in self.order[chunk_start..chunk_start + b].iter().enumerate() {
-                    let i = idx as usize;
-                    let (s, rem) = (i / (t_len * e_n), i % (t_len * e_n));
-                    let (t, e) = (rem / e_n, rem % e_n);
-                    let obs = self.step_layout.view(segments[s].steps[t].payload()).obs;
-                    self.mb_obs[j * OBS_DIM..(j + 1) * OBS_DIM].copy_from_slice(&obs[e * OBS_DIM..(e + 1) * OBS_DIM]);
-                    let act = self.action_layout.view(segments[s].actions[t].payload());
-                    self.mb_act[j * ka..(j + 1) * ka].copy_from_slice(&act.actions[e * ka..(e + 1) * ka]);
-                    self.mb_logp_old[j] = act.logp[e];
-                    self.mb_v_old[j] = self.values[i];
-                    self.mb_adv[j] = self.advantages[i];
-                    self.mb_ret[j] = self.returns[i];
+                for j in 0..b {
+                    let i = self.order[chunk_start + j] as usize;
+                    self.gather(data, i, j);
                 }
-                let (obs, act) = (&self.mb_obs[..b * OBS_DIM], &self.mb_act[..b * ka]);
-                let heads = self.model.forward_train(&mut self.ws, obs, act, false)?;
-                self.hg.zero();
-                let d_logp = &mut self.d_logp[..b];
-                d_logp.fill(0.0);
-                let logp = &mut self.logp[..b];
-                let (mu_len, hg) = (b * ka, &mut self.hg);
-                gaussian_log_prob(heads.mu, heads.log_std, act, logp);
-                let ppo = ppo_clip_loss(logp, &self.mb_logp_old[..b], &self.mb_adv[..b], self.cfg.clip, 1.0, d_logp);
-                gaussian_log_prob_backward(heads.mu, heads.log_std, act, d_logp, &mut hg.mu[..mu_len], &mut hg.log_std[..mu_len]);
-                // The bonus is on the entropy per control step (the chunk's over k): advantages
-                // are normalised, so a bonus on the chunk's entropy would weigh k times more
-                // against the surrogate than rsl_rl's coefficient means.
-                let per_step = 1.0 / self.action_layout.chunk_len as f32;
-                let entropy = gaussian_entropy(heads.log_std, b, -self.cfg.entropy_coef * per_step, &mut hg.log_std[..mu_len]);
-                let clipped = self.cfg.clipped_value_loss.then_some((&self.mb_v_old[..b], self.cfg.clip));
-                let vl = value_loss(heads.value, &self.mb_ret[..b], clipped, self.cfg.value_coef, &mut hg.value[..b]);
-                let d = shared::nn::HeadGrads { mu: &hg.mu[..mu_len], log_std: &hg.log_std[..mu_len], value: &hg.value[..b], q: &[] };
-                self.grads.fill(0.0);
-                self.model.backward(&mut self.ws, &d, &mut self.grads)?;
-                let iteration = self.iteration;
-                self.opt.step(self.model.params_mut(), &mut self.grads).map_err(|source| PpoError::Optim { iteration, source })?;
+                let m = self.net.step(&self.cfg, &self.mb.view(b), self.iteration)?;
+                if count == 0 {
+                    st.first_ratio_mean = m.ppo.ratio_mean as f64;
+                    st.first_max_abs_log_ratio = m.max_abs_log_ratio as f64;
+                }
                 if actor_trains {
-                    self.adapt(ppo.approx_kl);
+                    self.adapt(m.ppo.approx_kl);
                     self.set_rates();
                 }
-                st.policy_loss += ppo.loss as f64;
-                st.value_loss += vl as f64;
-                st.entropy += entropy as f64;
-                st.approx_kl += ppo.approx_kl as f64;
-                st.clip_fraction += ppo.clip_frac as f64;
+                st.policy_loss += m.ppo.loss as f64;
+                st.value_loss += m.value_loss as f64;
+                st.entropy += m.entropy as f64;
+                st.approx_kl += m.ppo.approx_kl as f64;
+                st.clip_fraction += m.ppo.clip_frac as f64;
+                st.grad_norm += m.grad_norm as f64;
                 count += 1;
                 between_minibatches();
             }
         }
         let c = count.max(1) as f64;
-        for x in [&mut st.policy_loss, &mut st.value_loss, &mut st.entropy, &mut st.approx_kl, &mut st.clip_fraction] {
+        for x in [&mut st.policy_loss, &mut st.value_loss, &mut st.entropy, &mut st.approx_kl, &mut st.clip_fraction, &mut st.grad_norm] {
             *x /= c;
         }
-        st.actor_lr = self.opt.lr(ParamGroup::Policy) as f64;
-        st.critic_lr = self.opt.lr(ParamGroup::Value) as f64;
+        st.value_loss_rel = if ret_var > 0.0 { st.value_loss / ret_var } else { f64::NAN };
+        st.update_kl = self.probe_kl(data, p)?;
+        st.actor_lr = self.net.opt.lr(ParamGroup::Policy) as f64;
+        st.critic_lr = self.net.opt.lr(ParamGroup::Value) as f64;
         // The normaliser learns from this iteration's observations, after the update — but
         // not while the actor is frozen (it feeds the policy, whose outputs must not move), nor
         // when it is frozen itself (a pretrained policy's statistics).
-        for seg in segments.iter().filter(|_| actor_trains) {
-            for s in &seg.steps[..seg.len()] {
-                self.model.obs_norm_mut().update(self.step_layout.view(s.payload()).obs);
+        if actor_trains {
+            for s in 0..data.segments() {
+                for t in 0..data.chunk_steps() {
+                    self.net.model.obs_norm_mut().update(self.step_layout.view(data.step(s, t)).obs);
+                }
             }
         }
         self.iteration += 1;
         Ok(st)
     }
+}
+
+/// `Σ KL(N(μ₀, σ₀) ‖ N(μ₁, σ₁))` over all dimensions:
+/// `log σ₁ − log σ₀ + (σ₀² + (μ₀ − μ₁)²) / (2σ₁²) − ½`.
+pub fn gaussian_kl(mu0: &[f32], log_std0: &[f32], mu1: &[f32], log_std1: &[f32]) -> f64 {
+    let mut kl = 0.0f64;
+    for i in 0..mu0.len() {
+        let (l0, l1) = (log_std0[i] as f64, log_std1[i] as f64);
+        let d = (mu0[i] - mu1[i]) as f64;
+        kl += l1 - l0 + ((2.0 * l0).exp() + d * d) / (2.0 * (2.0 * l1).exp()) - 0.5;
+    }
+    kl
 }
 
 /// `1 − Var(returns − values) / Var(returns)`.

@@ -231,3 +231,115 @@ impl WorkerStream {
         Some(Segment { worker: self.worker, index, steps, actions })
     }
 }
+
+// ---------------------------------------------------------------------------------------------
+// What the algorithm reads: the `Rollout` trait, over shared memory or plain buffers
+// ---------------------------------------------------------------------------------------------
+
+/// One iteration's data as [`crate::ppo::Ppo::update`] reads it: `segments()` segments of
+/// `chunk_steps()` chunk steps, each a step payload and an action payload in the layouts of
+/// [`shared::ipc::payload::StepLayout`] and [`ActionLayout`](shared::ipc::payload::ActionLayout).
+///
+/// ```text
+/// step(s, 0)   action(s, 0)   step(s, 1)   action(s, 1)   …   action(s, T−1)   step(s, T)
+/// obs₀         chunk 0        rewards of   chunk 1            chunk T−1        rewards of
+///                             chunk 0, obs₁                                    chunk T−1, obs_T
+/// ```
+///
+/// The learner's [`Segment`]s implement it over the samples held in shared memory; tests and
+/// `liftrl bench policy` use [`RolloutBuf`], the same layout in plain memory.
+pub trait Rollout {
+    /// Segments S.
+    fn segments(&self) -> usize;
+    /// Chunk steps T of every segment.
+    fn chunk_steps(&self) -> usize;
+    /// Step payload `t ∈ 0..=T` of segment `s`.
+    fn step(&self, s: usize, t: usize) -> &[f32];
+    /// Action payload `t ∈ 0..T` of segment `s`.
+    fn action(&self, s: usize, t: usize) -> &[f32];
+    /// (worker, segment index) of segment `s`, for error messages.
+    fn origin(&self, s: usize) -> (usize, u64);
+}
+
+impl Rollout for [Segment] {
+    fn segments(&self) -> usize {
+        self.len()
+    }
+    fn chunk_steps(&self) -> usize {
+        self.first().map_or(0, Segment::len)
+    }
+    fn step(&self, s: usize, t: usize) -> &[f32] {
+        self[s].steps[t].payload()
+    }
+    fn action(&self, s: usize, t: usize) -> &[f32] {
+        self[s].actions[t].payload()
+    }
+    fn origin(&self, s: usize) -> (usize, u64) {
+        (self[s].worker, self[s].index)
+    }
+}
+
+/// A [`Rollout`] in plain memory: S segments × (T + 1) step payloads and S × T action payloads.
+#[derive(Clone, Debug)]
+pub struct RolloutBuf {
+    /// Step layout (envs).
+    pub step_layout: shared::ipc::payload::StepLayout,
+    /// Action layout (envs, k).
+    pub action_layout: shared::ipc::payload::ActionLayout,
+    segments: usize,
+    chunk_steps: usize,
+    steps: Vec<f32>,
+    actions: Vec<f32>,
+}
+
+impl RolloutBuf {
+    /// Zeroed storage for `segments` segments of `chunk_steps` chunk steps of `envs` envs.
+    pub fn new(segments: usize, chunk_steps: usize, envs: usize, chunk_len: usize) -> Self {
+        let step_layout = shared::ipc::payload::StepLayout::new(envs);
+        let action_layout = shared::ipc::payload::ActionLayout::new(envs, chunk_len);
+        Self {
+            steps: vec![0.0; segments * (chunk_steps + 1) * step_layout.len()],
+            actions: vec![0.0; segments * chunk_steps * action_layout.len()],
+            step_layout,
+            action_layout,
+            segments,
+            chunk_steps,
+        }
+    }
+
+    /// Mutable step payload `t ∈ 0..=T` of segment `s`.
+    pub fn step_mut(&mut self, s: usize, t: usize) -> shared::ipc::payload::StepViewMut<'_> {
+        let n = self.step_layout.len();
+        let i = s * (self.chunk_steps + 1) + t;
+        self.step_layout.view_mut(&mut self.steps[i * n..(i + 1) * n])
+    }
+
+    /// Mutable action payload `t ∈ 0..T` of segment `s`.
+    pub fn action_mut(&mut self, s: usize, t: usize) -> shared::ipc::payload::ActionViewMut<'_> {
+        let n = self.action_layout.len();
+        let i = s * self.chunk_steps + t;
+        self.action_layout.view_mut(&mut self.actions[i * n..(i + 1) * n])
+    }
+}
+
+impl Rollout for RolloutBuf {
+    fn segments(&self) -> usize {
+        self.segments
+    }
+    fn chunk_steps(&self) -> usize {
+        self.chunk_steps
+    }
+    fn step(&self, s: usize, t: usize) -> &[f32] {
+        let n = self.step_layout.len();
+        let i = s * (self.chunk_steps + 1) + t;
+        &self.steps[i * n..(i + 1) * n]
+    }
+    fn action(&self, s: usize, t: usize) -> &[f32] {
+        let n = self.action_layout.len();
+        let i = s * self.chunk_steps + t;
+        &self.actions[i * n..(i + 1) * n]
+    }
+    fn origin(&self, s: usize) -> (usize, u64) {
+        (s, 0)
+    }
+}

@@ -322,7 +322,7 @@ pub fn run(opts: LearnerOptions, stop: &AtomicBool) -> Result<LearnerSummary, Le
         let t_update = Instant::now();
         let mut pump_err = None;
         let stats = match opts.mode {
-            LearnerMode::Train => ppo.update(&segments, &mut || {
+            LearnerMode::Train => ppo.update(segments.as_slice(), &mut || {
                 if pump_err.is_none() {
                     if let Err(e) = ports.pump(&mut streams, Duration::ZERO, &mut acc) {
                         pump_err = Some(e);
@@ -381,6 +381,14 @@ pub fn run(opts: LearnerOptions, stop: &AtomicBool) -> Result<LearnerSummary, Le
             lr_actor: stats.actor_lr,
             lr_critic: stats.critic_lr,
             policy_version: version,
+            value_loss_rel: stats.value_loss_rel,
+            return_abs_mean: stats.return_abs_mean,
+            value_abs_mean: stats.value_abs_mean,
+            first_ratio_mean: stats.first_ratio_mean,
+            first_max_abs_log_ratio: stats.first_max_abs_log_ratio,
+            update_kl: stats.update_kl,
+            grad_norm: stats.grad_norm,
+            raise_rate: ep.raise_rate(),
         };
         csv.write(&row).map_err(|source| LearnerError::Metrics { path: csv.path().to_path_buf(), source })?;
         // The checkpoint comes before the metrics: a launcher that records an evaluation
@@ -402,6 +410,8 @@ pub fn run(opts: LearnerOptions, stop: &AtomicBool) -> Result<LearnerSummary, Le
             lost_segments: acc.lost_segments,
             dropped_segments: acc.dropped_segments,
             policy_version: version,
+            explained_variance: stats.explained_variance as f32,
+            update_kl: stats.update_kl as f32,
         })?;
     }
 
@@ -515,11 +525,19 @@ fn tally(segments: &[Segment], layout: &StepLayout, ep: &mut EpisodeTally) -> St
 /// buffer: episodes end in bursts, so per-iteration means would be mostly empty), plus this
 /// iteration's env steps and mean reward per control step.
 struct EpisodeTally {
-    window: std::collections::VecDeque<(f32, bool, bool)>,
+    window: std::collections::VecDeque<Ended>,
     /// Episodes finished in this iteration's data.
     episodes: u64,
     env_steps: u64,
     reward: f64,
+}
+
+/// One finished episode in the window.
+struct Ended {
+    ret: f32,
+    success: bool,
+    lifted: bool,
+    raised: bool,
 }
 
 /// Finished episodes the success rate, return and lift rate are averaged over.
@@ -546,12 +564,17 @@ impl EpisodeTally {
                 if self.window.len() == EPISODE_WINDOW {
                     self.window.pop_front();
                 }
-                self.window.push_back((v.ep_return[e], v.ep_success[e] > 0.5, v.ep_lifted[e] > 0.5));
+                self.window.push_back(Ended {
+                    ret: v.ep_return[e],
+                    success: v.ep_success[e] > 0.5,
+                    lifted: v.ep_lifted[e] > 0.5,
+                    raised: v.ep_raised[e] > 0.5,
+                });
             }
         }
     }
 
-    fn mean(&self, f: impl Fn(&(f32, bool, bool)) -> f64) -> f64 {
+    fn mean(&self, f: impl Fn(&Ended) -> f64) -> f64 {
         if self.window.is_empty() {
             f64::NAN
         } else {
@@ -560,15 +583,21 @@ impl EpisodeTally {
     }
 
     fn mean_return(&self) -> f64 {
-        self.mean(|e| f64::from(e.0))
+        self.mean(|e| f64::from(e.ret))
     }
 
     fn success_rate(&self) -> f64 {
-        self.mean(|e| f64::from(u8::from(e.1)))
+        self.mean(|e| f64::from(u8::from(e.success)))
     }
 
+    /// Held lifts (`env.lift_hold_steps` in a row).
     fn lift_rate(&self) -> f64 {
-        self.mean(|e| f64::from(u8::from(e.2)))
+        self.mean(|e| f64::from(u8::from(e.lifted)))
+    }
+
+    /// Episodes whose cube rose above the lift height at some step (tosses included).
+    fn raise_rate(&self) -> f64 {
+        self.mean(|e| f64::from(u8::from(e.raised)))
     }
 
     /// Mean reward per control step of this iteration's data (the chunk rewards are

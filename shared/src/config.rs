@@ -178,8 +178,12 @@ pub struct PpoConfig {
     pub keep_pretrained_obs_norm: bool,
     /// Gradient-norm clip (default: `1.0`).
     pub max_grad_norm: f32,
-    /// Control steps per env per iteration (default: `24`); the segment has
-    /// `steps_per_env / k` chunk steps.
+    /// Control steps per env per iteration (default: `96`); the segment has
+    /// `steps_per_env / k` chunk steps. rsl_rl's lift uses 24 with 4,096 envs (98,304 samples
+    /// per update); at our 256 envs, 24 gave 6,144 env steps (1,536 chunks) per update, and
+    /// PPO fine-tuning an ArCHer policy on updates that small *unlearned* it (success 50 % →
+    /// 22 % in 1.6 M env steps); with 96 (24,576 env steps per update) the same start improved
+    /// (docs/results/ppo.md).
     pub steps_per_env: usize,
     /// Iterations at the start during which only the value heads learn (default: `0`; seed 1
     /// uses `100` after offline pretraining).
@@ -187,6 +191,13 @@ pub struct PpoConfig {
     /// Iterations after the freeze over which the actor rate ramps linearly from 0 to
     /// `actor_lr` (default: `0`).
     pub lr_ramp_iters: u64,
+    /// Recompute log π_old of the stored chunks with the learner's weights at the start of each
+    /// update, instead of using the behaviour policy's (default: `false`). With asynchronous
+    /// collection the behaviour policy is up to `max_policy_lag` versions old, so its ratio,
+    /// clip fraction and approx KL also count the previous updates' change; recomputed, they
+    /// measure this update's alone (decoupled PPO's proximal policy; costs one forward pass over
+    /// the batch). The advantages are not reweighted.
+    pub recompute_logp_old: bool,
 }
 
 impl Default for PpoConfig {
@@ -208,9 +219,10 @@ impl Default for PpoConfig {
             kl_scales_critic: true,
             keep_pretrained_obs_norm: true,
             max_grad_norm: 1.0,
-            steps_per_env: 24,
+            steps_per_env: 96,
             freeze_actor_iters: 0,
             lr_ramp_iters: 0,
+            recompute_logp_old: false,
         }
     }
 }
@@ -462,7 +474,7 @@ mod tests {
     fn defaults_are_rsl_rl_lift() {
         let c = RunConfig::default();
         assert_eq!((c.ppo.gamma, c.ppo.lam, c.ppo.clip, c.ppo.entropy_coef), (0.98, 0.95, 0.2, 0.006));
-        assert_eq!((c.ppo.epochs, c.ppo.minibatches, c.ppo.steps_per_env), (5, 4, 24));
+        assert_eq!((c.ppo.epochs, c.ppo.minibatches, c.ppo.steps_per_env), (5, 4, 96));
         assert_eq!((c.ppo.actor_lr, c.ppo.desired_kl, c.ppo.max_grad_norm), (1e-4, 0.01, 1.0));
         assert_eq!(c.ppo.schedule, LrSchedule::Adaptive);
         assert_eq!(c.pipeline.max_policy_lag, 1);
@@ -477,7 +489,10 @@ mod tests {
             assert_eq!(back, c, "preset {name}");
         }
         let s = RunConfig::resolve("seed1", None, &[]).unwrap();
-        assert_eq!((s.ppo.actor_lr, s.ppo.critic_lr, s.ppo.freeze_actor_iters), (4e-5, 2e-3, 100));
+        assert_eq!((s.ppo.actor_lr, s.ppo.critic_lr, s.ppo.freeze_actor_iters, s.ppo.lr_ramp_iters), (4e-5, 2e-3, 25, 25));
+        // The reach check keeps raw rewards and rsl_rl's 24 steps per iteration (tests/learning.rs).
+        let r = RunConfig::resolve("reach", None, &[]).unwrap();
+        assert_eq!((r.env.reward.scale, r.ppo.steps_per_env), (1.0, 24));
     }
 
     #[test]

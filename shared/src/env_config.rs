@@ -32,6 +32,13 @@ pub struct EnvConfig {
     /// Success threshold (m) (default: `0.04`): an episode succeeds when, at its last control
     /// step, the cube centre is within this distance of the goal and the cube was not dropped.
     pub success_threshold: f32,
+    /// Control steps the cube must stay above `reward.lift_height` without a break for the
+    /// episode to count as *lifted* (default: `50`, 1 s at 50 Hz). The lift reward pays from
+    /// the first step above the height, but a cube flicked or tossed up falls back within
+    /// ~0.3 s (a 10 cm toss is in the air for 14 control steps); a lift is a cube that is held
+    /// up. An episode whose cube rose above the height at any step is counted apart, as
+    /// *raised*.
+    pub lift_hold_steps: u32,
     /// Drop threshold (m) (default: `-0.05`): the episode terminates (failure) once the cube
     /// centre is below this height, i.e. it fell off the table.
     pub drop_height: f32,
@@ -177,8 +184,12 @@ pub struct RewardConfig {
     pub action_rate_weight_final: f32,
     /// Joint-velocity weight after the switch (default: `-0.1`).
     pub joint_vel_weight_final: f32,
-    /// Factor on the summed reward (default: `1.0`). Isaac Lab's reward manager multiplies every
-    /// term by the control step (0.02 s); set `0.02` to reproduce its magnitudes.
+    /// Factor on the summed reward (default: `0.02`, Isaac Lab's: its reward manager multiplies
+    /// every term by the control step, 0.02 s). PPO's value clip (ε = 0.2 per update) and the
+    /// global gradient clip are rsl_rl's, tuned for these magnitudes: a held, goal-tracking
+    /// cube earns ≈ 0.7 per step and values reach ≈ 35. At `1.0` (raw terms) values reach
+    /// ≈ 1,800, which a V head starting near 0 cannot follow at PPO's rates: from scratch the
+    /// critic's explained variance stayed near 0 (docs/results/ppo.md).
     pub scale: f32,
 }
 
@@ -261,6 +272,9 @@ impl EnvConfig {
             return bad("episode_length_s", self.episode_length_s.to_string(), "at least one control step");
         }
         positive("success_threshold", self.success_threshold)?;
+        if self.lift_hold_steps == 0 {
+            return bad("lift_hold_steps", "0".into(), "at least 1 control step");
+        }
         finite("drop_height", self.drop_height)?;
 
         let c = &self.control;
@@ -352,6 +366,7 @@ impl Default for EnvConfig {
             decimation: 2,
             episode_length_s: 5.0,
             success_threshold: 0.04,
+            lift_hold_steps: 50,
             drop_height: -0.05,
             control: ControlConfig::default(),
             scene: SceneConfig::default(),
@@ -420,7 +435,7 @@ impl Default for RewardConfig {
             curriculum_steps: 160_000,
             action_rate_weight_final: -0.1,
             joint_vel_weight_final: -0.1,
-            scale: 1.0,
+            scale: 0.02,
         }
     }
 }
@@ -452,6 +467,7 @@ mod tests {
         assert_eq!(c.max_episode_steps(), 250);
         assert!((c.control_dt() - 0.02).abs() < 1e-7);
         assert_eq!(c.success_threshold, 0.04);
+        assert_eq!(c.lift_hold_steps, 50);
         assert_eq!(c.drop_height, -0.05);
 
         let k = &c.control;
@@ -484,7 +500,7 @@ mod tests {
         assert_eq!((r.action_rate_weight, r.joint_vel_weight), (-1e-4, -1e-4));
         assert_eq!(r.curriculum_steps, 160_000);
         assert_eq!((r.action_rate_weight_final, r.joint_vel_weight_final), (-0.1, -0.1));
-        assert_eq!(r.scale, 1.0);
+        assert_eq!(r.scale, 0.02);
 
         let v = &c.solver;
         assert_eq!((v.iterations, v.pgs_iterations, v.stabilization_iterations), (1, 2, 1));

@@ -49,7 +49,7 @@ fn one_step_sample_reaches_both_consumers_in_place() {
         assert_eq!(got.user_header().seq, 7);
         let v = layout.view(got.payload());
         assert_eq!(v.obs[5], 5.0);
-        assert_eq!(v.ep_lifted[3], (layout.len() - 1) as f32);
+        assert_eq!(v.ep_raised[3], (layout.len() - 1) as f32);
     }
 }
 

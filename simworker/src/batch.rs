@@ -53,8 +53,10 @@ pub struct BatchBuffers {
     /// `N`: 1 if the episode that just ended succeeded (cube within the threshold of the goal
     /// at its time-out).
     pub ep_success: Vec<u8>,
-    /// `N`: 1 if the cube was lifted at some point of the episode that just ended.
+    /// `N`: 1 if the cube was held up (`lift_hold_steps` in a row) in the episode that just ended.
     pub ep_lifted: Vec<u8>,
+    /// `N`: 1 if the cube rose above the lift height at some step of the episode that just ended.
+    pub ep_raised: Vec<u8>,
     /// `N`: 1 if the episode ended because an action was NaN/inf (not applied; env reset).
     pub bad_action: Vec<u8>,
     /// `N`: 1 if the episode ended because the physics state became non-finite (env rebuilt).
@@ -76,6 +78,7 @@ impl BatchBuffers {
             ep_length: vec![0; n],
             ep_success: vec![0; n],
             ep_lifted: vec![0; n],
+            ep_raised: vec![0; n],
             bad_action: vec![0; n],
             bad_state: vec![0; n],
             reward_terms: vec![0.0; n * NUM_REWARD_TERMS],
@@ -168,6 +171,7 @@ impl BatchEnv {
             b.ep_length[i] = e.ep_length;
             b.ep_success[i] = e.success as u8;
             b.ep_lifted[i] = e.lifted as u8;
+            b.ep_raised[i] = e.raised as u8;
             b.bad_action[i] = e.bad_action as u8;
             b.bad_state[i] = e.bad_state as u8;
         }
@@ -194,6 +198,7 @@ impl BatchEnv {
             out.ep_length[i] = e.ep_length as f32;
             out.ep_success[i] = f32::from(u8::from(e.success));
             out.ep_lifted[i] = f32::from(u8::from(e.lifted));
+            out.ep_raised[i] = f32::from(u8::from(e.raised));
             steps += u64::from(o.steps);
         }
         steps
@@ -441,6 +446,7 @@ mod tests {
                 assert_eq!(v.ep_length[i], x.ep_length[i] as f32);
                 assert_eq!(v.ep_success[i], f32::from(x.ep_success[i]));
                 assert_eq!(v.ep_lifted[i], f32::from(x.ep_lifted[i]));
+                assert_eq!(v.ep_raised[i], f32::from(x.ep_raised[i]));
             }
         }
         assert_eq!(a.common_step_counter(), b.common_step_counter());

@@ -88,13 +88,42 @@ pub struct EpisodeEnd {
     pub ep_length: u32,
     /// Time-out with the cube within `success_threshold` of the goal.
     pub success: bool,
-    /// The cube rose above `lift_height` after having rested below it (the spawn drop, from
-    /// above that height, does not count).
+    /// The cube was held up: above `lift_height` for at least `lift_hold_steps` consecutive
+    /// control steps, after having rested below it (the spawn drop does not count).
     pub lifted: bool,
+    /// The cube rose above `lift_height` at some step after having rested below it (a toss
+    /// counts; see `lifted` for a held lift).
+    pub raised: bool,
     /// Ended because an action was NaN or infinite (that action was not applied).
     pub bad_action: bool,
     /// Ended because the physics state became non-finite (the world was rebuilt).
     pub bad_state: bool,
+}
+
+/// Whether an episode's cube was *raised* (above `lift_height` at some step) and *lifted*
+/// (held above it for `lift_hold_steps` control steps in a row). The cube spawns above the
+/// height and falls: steps count only once it has been below it.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq)]
+pub struct LiftTracker {
+    /// The cube has been below the lift height this episode.
+    settled: bool,
+    /// Consecutive steps above it, after settling.
+    up_steps: u32,
+    /// Above the height at some step after settling.
+    pub raised: bool,
+    /// Held above it for `hold` steps in a row.
+    pub lifted: bool,
+}
+
+impl LiftTracker {
+    /// One control step: `above` = the cube centre is above the lift height.
+    pub fn observe(&mut self, above: bool, hold: u32) {
+        let up = self.settled && above;
+        self.up_steps = if up { self.up_steps + 1 } else { 0 };
+        self.raised |= up;
+        self.lifted |= self.up_steps >= hold;
+        self.settled |= !above;
+    }
 }
 
 /// What one control step produced.
@@ -141,9 +170,8 @@ pub struct LiftEnv {
     measured: Measured,
     step_in_episode: u32,
     ep_return: f32,
-    /// The cube has been below `lift_height` this episode (it spawns above and falls).
-    ep_settled: bool,
-    ep_lifted: bool,
+    /// Raised / held-lift bookkeeping of the episode.
+    ep_lift: LiftTracker,
     last_terms: RewardTerms,
     times: StageTimes,
 }
@@ -184,8 +212,7 @@ impl LiftEnv {
             measured: Measured::default(),
             step_in_episode: 0,
             ep_return: 0.0,
-            ep_settled: false,
-            ep_lifted: false,
+            ep_lift: LiftTracker::default(),
             last_terms: RewardTerms::default(),
             times: StageTimes::default(),
         };
@@ -234,10 +261,7 @@ impl LiftEnv {
         self.last_terms = terms;
         self.step_in_episode += 1;
         self.ep_return += reward;
-        // The cube spawns above the lift height and falls: it counts as lifted only once it has
-        // been down on the table and rose again.
-        self.ep_lifted |= self.ep_settled && terms.lift > 0.0;
-        self.ep_settled |= terms.lift == 0.0;
+        self.ep_lift.observe(terms.lift > 0.0, self.cfg.lift_hold_steps);
         let terminated = m.cube.z < self.cfg.drop_height;
         let truncated = !terminated && self.step_in_episode >= self.max_steps;
         let end = (terminated || truncated).then(|| EpisodeEnd {
@@ -246,7 +270,8 @@ impl LiftEnv {
             ep_return: self.ep_return,
             ep_length: self.step_in_episode,
             success: truncated && (m.cube - self.goal).length() < self.cfg.success_threshold,
-            lifted: self.ep_lifted,
+            lifted: self.ep_lift.lifted,
+            raised: self.ep_lift.raised,
             bad_action: false,
             bad_state: false,
         });
@@ -362,8 +387,7 @@ impl LiftEnv {
         self.last_terms = RewardTerms::default();
         self.step_in_episode = 0;
         self.ep_return = 0.0;
-        self.ep_settled = false;
-        self.ep_lifted = false;
+        self.ep_lift = LiftTracker::default();
         self.measure();
         self.times.reset_ns += t0.elapsed().as_nanos() as u64;
     }
@@ -381,7 +405,8 @@ impl LiftEnv {
             ep_return: self.ep_return,
             ep_length: self.step_in_episode,
             success: false,
-            lifted: self.ep_lifted,
+            lifted: self.ep_lift.lifted,
+            raised: self.ep_lift.raised,
             bad_action,
             bad_state,
         };
@@ -417,4 +442,43 @@ impl LiftEnv {
 /// A uniform draw in `[r[0], r[1])`.
 fn uniform(rng: &mut Pcg64, r: [f32; 2]) -> f32 {
     r[0] + (r[1] - r[0]) * rng.random::<f32>()
+}
+
+#[cfg(test)]
+mod lift_tests {
+    use super::LiftTracker;
+
+    fn play(heights_above: &[bool], hold: u32) -> LiftTracker {
+        let mut t = LiftTracker::default();
+        for &a in heights_above {
+            t.observe(a, hold);
+        }
+        t
+    }
+
+    /// Constructed episodes: the spawn drop, a toss, a held cube, a held cube that is dropped
+    /// and an interrupted hold.
+    #[test]
+    fn a_toss_is_raised_not_lifted_and_a_held_cube_is_lifted() {
+        let hold = 50;
+        let spawn = [true; 3]; // the cube spawns above the height and falls
+        let rest = [false; 40];
+        let seq = |parts: &[&[bool]]| parts.concat();
+        // Only the spawn drop: neither.
+        assert_eq!(play(&seq(&[&spawn, &rest]), hold), LiftTracker { settled: true, up_steps: 0, raised: false, lifted: false });
+        // A toss: 14 steps in the air, then back on the table.
+        let t = play(&seq(&[&spawn, &rest, &[true; 14], &rest]), hold);
+        assert!(t.raised && !t.lifted, "{t:?}");
+        // Held for exactly `hold` steps: lifted; one fewer: not.
+        assert!(play(&seq(&[&spawn, &rest, &[true; 50]]), hold).lifted);
+        assert!(!play(&seq(&[&spawn, &rest, &[true; 49]]), hold).lifted);
+        // Two holds of 30 with a drop between do not add up.
+        let t = play(&seq(&[&spawn, &rest, &[true; 30], &[false], &[true; 30]]), hold);
+        assert!(t.raised && !t.lifted, "{t:?}");
+        // Held, then dropped: the lift happened.
+        assert!(play(&seq(&[&spawn, &rest, &[true; 80], &rest]), hold).lifted);
+        // A cube that never came down from its spawn height (held from the start) is not
+        // counted: nothing lifted it.
+        assert!(!play(&[true; 100], hold).raised);
+    }
 }

@@ -149,8 +149,10 @@ mod tests {
         assert!(close(t.joint_vel, 5.5));
 
         let w = RewardWeights::at_step(&cfg, 0);
-        let expected = 0.537_882_8 + 15.0 + 16.0 * 0.238_405_84 + 5.0 * 1.228_8e-5 - 1e-4 * 4.25 - 1e-4 * 5.5;
-        assert!((t.total(&w) - expected).abs() < 1e-4, "{} vs {expected}", t.total(&w));
+        // Isaac Lab's scale: every term times the control step, 0.02 s.
+        assert_eq!(w.scale, 0.02);
+        let expected = 0.02 * (0.537_882_8 + 15.0 + 16.0 * 0.238_405_84 + 5.0 * 1.228_8e-5 - 1e-4 * 4.25 - 1e-4 * 5.5);
+        assert!((t.total(&w) - expected).abs() < 2e-6, "{} vs {expected}", t.total(&w));
     }
 
     #[test]
@@ -177,7 +179,7 @@ mod tests {
         assert_eq!((after.action_rate, after.joint_vel), (-0.1, -0.1));
         assert_eq!((before.reach, before.lift, before.goal, before.precise), (after.reach, after.lift, after.goal, after.precise));
         let t = RewardTerms { action_rate: 2.0, joint_vel: 3.0, ..Default::default() };
-        assert!(close(t.total(&before), -5e-4));
-        assert!(close(t.total(&after), -0.5));
+        assert!(close(t.total(&before), -5e-4 * 0.02));
+        assert!(close(t.total(&after), -0.5 * 0.02));
     }
 }

@@ -40,6 +40,9 @@ fn expert_succeeds_in_at_least_95_percent_of_1024_episodes() {
     eprintln!("expert: {total} episodes, success {:.3}, lifted {:.3}", success, lifted);
     assert_eq!(total, 1024);
     assert!(success >= 0.95, "success rate {success}");
+    // A held lift (1 s above 4 cm): every successful episode carried the cube to a goal at
+    // 0.25–0.5 m, so it held it for far longer.
+    assert!(lifted >= success, "held-lift rate {lifted} below the success rate {success}");
 }
 
 /// With action noise (for diverse demonstrations) the expert still mostly succeeds.

@@ -298,7 +298,7 @@ fn env_reward_terms_match_hand_computed_values() {
     assert!((r3.terms.precise - (1.0 - (fell / 0.05).tanh())).abs() < 2e-3, "precise {}", r3.terms.precise);
     let expected = r3.terms.total(&weights);
     assert_eq!(r3.reward, expected);
-    assert!(r3.reward > 15.0 + 16.0 * 0.99);
+    assert!(r3.reward > weights.scale * (15.0 + 16.0 * 0.99));
 }
 
 /// The penalty weights switch from −1e-4 to −0.1 at 10,000 common steps, visible in the
@@ -312,7 +312,8 @@ fn curriculum_switch_changes_the_batch_rewards() {
     let penalty = |b: &BatchEnv, i: usize| {
         let t = &b.buffers().reward_terms[i * 6..(i + 1) * 6];
         let positive = 1.0 * t[0] + 15.0 * t[1] + 16.0 * t[2] + 5.0 * t[3];
-        (b.buffers().reward[i] - positive, t[4] + t[5])
+        // In units of the raw terms (the reward is `env.reward.scale` times their sum).
+        (b.buffers().reward[i] / cfg.reward.scale - positive, t[4] + t[5])
     };
     let switch = cfg.reward.curriculum_steps;
     batch.set_common_step_counter(switch - 1);

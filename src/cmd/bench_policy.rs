@@ -3,9 +3,10 @@
 //! Two measurements, each repeated and reported as the median (with the spread):
 //! - **inference**: [`ActorCritic::act`] on a batch of observations — sample a whole chunk
 //!   autoregressively, its log-probability and V(s) — in chunks/s (one chunk per observation);
-//! - **training**: one PPO minibatch step — teacher-forced forward, Gaussian log π(chunk),
-//!   clipped surrogate, entropy bonus, clipped value loss, backward, gradient clipping, AdamW —
-//!   in samples/s.
+//! - **training**: one PPO minibatch step, the learner's own (`Ppo::train_minibatch`, with the
+//!   default config's loss settings) — teacher-forced forward, Gaussian log π(chunk), clipped
+//!   surrogate, entropy bonus, clipped value loss, backward, gradient clipping, AdamW — in
+//!   samples/s.
 //!
 //! GFLOP/s are the model's counted matmul + attention FLOPs ([`ActorCritic::flops`]) times the
 //! rate, next to the machine's peak (AVX-512: 2 FMA units × 16 f32 lanes × 2 = 64 FLOP/cycle per
@@ -15,8 +16,7 @@ use std::time::{Duration, Instant};
 
 use anyhow::Context;
 use rand::{Rng, SeedableRng};
-use shared::nn::loss::{gaussian_entropy, gaussian_log_prob, gaussian_log_prob_backward, ppo_clip_loss, value_loss};
-use shared::nn::{ActMode, ActorCritic, AdamW, AdamWConfig, HeadGradBuf, InferWorkspace, ModelConfig, TrainWorkspace};
+use shared::nn::{ActMode, ActorCritic, InferWorkspace, ModelConfig};
 
 /// Time transformer inference (chunks/s) and a PPO training step (samples/s).
 ///
@@ -180,25 +180,26 @@ pub fn run(args: Args) -> anyhow::Result<()> {
         let mut iws = InferWorkspace::with_threads(&model, b, args.threads);
         let mut sample_rng = rand::rngs::StdRng::seed_from_u64(3);
         pool.install(|| model.act(&mut iws, &obs, ActMode::Sample(&mut sample_rng), &mut actions, &mut logp_old, &mut v_old))?;
-        let mut ws = TrainWorkspace::with_threads(&model, b, args.threads);
-        let mut opt = AdamW::new(model.layout(), AdamWConfig::default());
-        let mut d = HeadGradBuf::new(model.config(), b);
-        let (mut logp, mut d_logp) = (vec![0.0; b], vec![0.0; b]);
-        let mut grads = vec![0.0; model.num_params()];
+        // The learner's own minibatch step (`learner::ppo::Ppo::train_minibatch`): a PPO whose
+        // capacity is one minibatch of `b` samples, the run config's loss settings.
+        let mut rc = shared::config::RunConfig::default();
+        rc.model = model.config().clone();
+        (rc.pipeline.workers, rc.pipeline.envs_per_worker, rc.pipeline.learner_threads) = (1, b, args.threads);
+        (rc.ppo.steps_per_env, rc.ppo.minibatches) = (k, 1);
+        rc.validate().context("the benchmark's PPO config")?;
+        let mut ppo = learner::ppo::Ppo::new(&rc)?;
+        let mb = learner::ppo::Minibatch {
+            obs: &obs,
+            actions: &actions,
+            logp_old: &logp_old,
+            v_old: &v_old,
+            advantages: &adv,
+            returns: &returns,
+        };
         eprintln!("training (PPO minibatch step), minibatch {b}:");
         let rate = pool.install(|| {
             measure("training", b, args.seconds, args.repeat, || {
-                d.zero();
-                d_logp.fill(0.0);
-                grads.fill(0.0);
-                let h = model.forward_train(&mut ws, &obs, &actions, false)?;
-                gaussian_log_prob(h.mu, h.log_std, &actions, &mut logp);
-                ppo_clip_loss(&logp, &logp_old, &adv, 0.2, 1.0, &mut d_logp);
-                gaussian_log_prob_backward(h.mu, h.log_std, &actions, &d_logp, &mut d.mu, &mut d.log_std);
-                gaussian_entropy(h.log_std, b, -0.006, &mut d.log_std);
-                value_loss(h.value, &returns, Some((&v_old, 0.2)), 1.0, &mut d.value);
-                model.backward(&mut ws, &d.without_q(), &mut grads)?;
-                opt.step(model.params_mut(), &mut grads)?;
+                ppo.train_minibatch(&mb)?;
                 Ok(())
             })
         })?;

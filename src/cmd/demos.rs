@@ -5,8 +5,11 @@
 //! step at a time. Every finished episode is cut into consecutive windows of at most
 //! `--horizon` control steps, each written as one demonstration, until `--episodes`
 //! demonstrations are written; the format, and why windows are cut from whole episodes, is in
-//! [`shared::dataset`]. Rewards are recorded with the curriculum's final penalty weights (the
-//! reward PPO optimises after its first 10,000 steps per env). The output is deterministic given
+//! [`shared::dataset`]. Rewards are recorded with the penalty weights PPO fine-tunes with
+//! (`--penalties initial`, the default: the curriculum switches only after
+//! `env.reward.curriculum_steps` steps per env, 41 M env steps at 256 envs, past any fine-tuning
+//! budget here), so the critic ArCHer pretrains and the one PPO trains estimate the same
+//! reward; `--penalties final` records the switched weights. The output is deterministic given
 //! `--seed`, `--envs`, `--noise` and the env config (not the thread count), and written
 //! atomically.
 
@@ -53,12 +56,25 @@ pub struct Args {
     /// Override one env config value (repeatable), e.g. `--set env.scene.cube_mass=0.1`.
     #[arg(long = "set", value_name = "KEY=VALUE")]
     pub set: Vec<String>,
+    /// Penalty weights the rewards are recorded with: the curriculum's `initial` ones (what
+    /// PPO trains with until `env.reward.curriculum_steps`) or its `final` ones.
+    #[arg(long, value_enum, default_value_t = Penalties::Initial)]
+    pub penalties: Penalties,
     /// Print a JSON summary on stdout.
     #[arg(long)]
     pub json: bool,
     /// No progress display.
     #[arg(long)]
     pub quiet: bool,
+}
+
+/// Which of the curriculum's penalty weights the demonstrations' rewards use.
+#[derive(clap::ValueEnum, Clone, Copy, Debug, PartialEq, Eq)]
+pub enum Penalties {
+    /// `action_rate_weight`, `joint_vel_weight` (before the switch).
+    Initial,
+    /// `action_rate_weight_final`, `joint_vel_weight_final` (after it).
+    Final,
 }
 
 const AFTER_HELP: &str = "\
@@ -115,8 +131,12 @@ pub fn run(args: Args) -> anyhow::Result<()> {
         bail!("--out {} is a folder; give a file name", args.out.display());
     }
     let (pool, threads) = pool(args.threads)?;
-    let meta =
-        DemoMeta { expert_noise: args.noise, seed: args.seed, curriculum_switched: true, ..DemoMeta::new(args.horizon, env.clone()) };
+    let meta = DemoMeta {
+        expert_noise: args.noise,
+        seed: args.seed,
+        curriculum_switched: args.penalties == Penalties::Final,
+        ..DemoMeta::new(args.horizon, env.clone())
+    };
     let mut writer = DemoWriter::create(&args.out, meta)?;
     let mut progress = Progress::new(args.episodes, args.quiet);
     let t0 = Instant::now();
@@ -160,8 +180,9 @@ pub fn run(args: Args) -> anyhow::Result<()> {
 fn generate(args: &Args, env: &shared::env_config::EnvConfig, writer: &mut DemoWriter, progress: &mut Progress) -> anyhow::Result<Summary> {
     let n = args.envs;
     let mut batch = BatchEnv::new(env, n, args.seed).context("cannot build the envs")?;
-    // Record with the final penalty weights from the first step.
-    batch.set_common_step_counter(env.reward.curriculum_steps);
+    if args.penalties == Penalties::Final {
+        batch.set_common_step_counter(env.reward.curriculum_steps);
+    }
     let mut expert = Expert::new(env, batch.model(), n, args.seed, args.noise);
     let max = env.max_episode_steps() as usize + 1;
     let mut bufs: Vec<EpisodeBuf> = (0..n)

@@ -82,11 +82,13 @@ pub struct Args {
     /// Success rate that counts as reached (Table 1; seed 1: 0.9).
     #[arg(long, default_value_t = 0.7)]
     pub threshold: f64,
-    /// Iterations the pretrained actor stays frozen (seed 1: 100).
-    #[arg(long, default_value_t = 100)]
+    /// Iterations the pretrained actor stays frozen (seed 1: 100 of its iterations; the `seed1`
+    /// preset's 25 of ours, which are 4× larger, span the same 0.6 M env steps as 100 did at
+    /// 6,144 per iteration).
+    #[arg(long, default_value_t = 25)]
     pub freeze: u64,
     /// Iterations over which its learning rate then ramps to the target.
-    #[arg(long, default_value_t = 100)]
+    #[arg(long, default_value_t = 25)]
     pub ramp: u64,
     /// Simworker processes of the PPO runs.
     #[arg(long, default_value_t = 2)]

@@ -9,13 +9,15 @@ use crate::viz::chart::{line_chart, Csv};
 use crate::viz::output;
 
 const HELP: &str = "\
-Writes two charts: the success and lift rate (rolling over the last 100 finished episodes,
-sampled actions, as the progress display shows them) and the mean episode return, against env
-steps (all envs, control steps) or PPO iterations. Works on a run that is still going: the
-metrics file is rewritten whole after every iteration.
+Writes three charts: the success and lift rate (rolling over the last 100 finished episodes,
+sampled actions, as the progress display shows them; a lift is a cube held up for
+`env.lift_hold_steps` control steps), the mean episode return, and the critic (explained
+variance of the returns by V, 1 = perfect, ≤ 0 = no better than their mean), against env steps
+(all envs, control steps) or PPO iterations. Works on a run that is still going: the metrics
+file is rewritten whole after every iteration.
 
 Examples:
-  liftrl plot --run runs/lift                        # runs/lift/curves.png, runs/lift/curves_return.png
+  liftrl plot --run runs/lift      # runs/lift/curves.png, curves_return.png, curves_critic.png
   liftrl plot --run runs/lift --x iteration --out lift.png";
 
 /// Draw a training run's learning curves (success, lift rate, return) as PNG.
@@ -66,6 +68,7 @@ pub fn run(args: Args) -> anyhow::Result<()> {
     output::check(&rates_out)?;
     let stem = rates_out.file_stem().map(|s| s.to_string_lossy().into_owned()).unwrap_or_else(|| "curves".into());
     let return_out = rates_out.with_file_name(format!("{stem}_return.png"));
+    let critic_out = rates_out.with_file_name(format!("{stem}_critic.png"));
     let name = dir.canonicalize().ok().and_then(|d| d.file_name().map(|n| n.to_string_lossy().into_owned())).unwrap_or_default();
     let (blue, red) = (RGBColor(40, 90, 200), RGBColor(200, 60, 40));
     line_chart(
@@ -91,7 +94,17 @@ pub fn run(args: Args) -> anyhow::Result<()> {
         None,
     )
     .with_context(|| format!("drawing {}", return_out.display()))?;
+    line_chart(
+        &critic_out,
+        &format!("{name}: critic explained variance"),
+        x_label,
+        "explained variance",
+        &[("explained variance".into(), csv.series(x, "loss/explained_variance"), blue, false)],
+        Some(0.0),
+        Some((-1.0, 1.0)),
+    )
+    .with_context(|| format!("drawing {}", critic_out.display()))?;
     let rows = csv.col(x).len();
-    println!("wrote {} and {} ({rows} iterations)", rates_out.display(), return_out.display());
+    println!("wrote {}, {} and {} ({rows} iterations)", rates_out.display(), return_out.display(), critic_out.display());
     Ok(())
 }

@@ -68,7 +68,9 @@ pub struct Args {
     /// ArCHer: Polyak rate of the target network per step.
     #[arg(long, default_value_t = ArcherConfig::default().polyak)]
     pub polyak: f32,
-    /// ArCHer: factor on the rewards while learning (the saved V/Q heads are in raw units).
+    /// ArCHer: factor on the raw reward terms' sum while learning (whatever `env.reward.scale`
+    /// the demonstrations were recorded with; the advantage weights exp(β·(Q − V)) are in these
+    /// units). The saved V/Q heads are in the run's reward units.
     #[arg(long, default_value_t = ArcherConfig::default().reward_scale)]
     pub reward_scale: f32,
     /// Train only on demonstrations cut from successful expert episodes.
@@ -334,8 +336,11 @@ pub fn run(args: Args) -> anyhow::Result<()> {
                 beta: args.beta,
                 max_weight: args.max_weight,
                 polyak: args.polyak,
-                reward_scale: args.reward_scale,
+                // The demonstrations' rewards carry their env's scale; learn in units of
+                // `--reward-scale` × the raw sum, so β means the same at any scale.
+                reward_scale: args.reward_scale / demos.meta.env.reward.scale,
                 value_units,
+                saved_reward_scale: cfg.env.reward.scale,
                 ..ArcherConfig::default()
             };
             Offline::Archer(Box::new(Archer::new(model, c, args.batch, threads)?))

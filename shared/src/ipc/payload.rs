@@ -151,8 +151,11 @@ pub struct StepView<'a> {
     pub ep_length: &'a [f32],
     /// (E,) 1 if the episode that just ended succeeded.
     pub ep_success: &'a [f32],
-    /// (E,) 1 if the cube was lifted at some point in the episode that just ended.
+    /// (E,) 1 if the cube was held up (`env.lift_hold_steps` in a row) in the episode that
+    /// just ended.
     pub ep_lifted: &'a [f32],
+    /// (E,) 1 if the cube rose above the lift height at some step of that episode.
+    pub ep_raised: &'a [f32],
 }
 
 /// Mutable view of a step batch's slice; field meanings as in [`StepView`].
@@ -168,11 +171,12 @@ pub struct StepViewMut<'a> {
     pub ep_length: &'a mut [f32],
     pub ep_success: &'a mut [f32],
     pub ep_lifted: &'a mut [f32],
+    pub ep_raised: &'a mut [f32],
 }
 
 impl StepLayout {
-    /// Floats per env: observation plus eight scalars.
-    pub const PER_ENV: usize = OBS_DIM + 8;
+    /// Floats per env: observation plus nine scalars.
+    pub const PER_ENV: usize = OBS_DIM + 9;
 
     /// Layout for `envs` envs.
     pub fn new(envs: usize) -> Self {
@@ -213,6 +217,7 @@ impl StepLayout {
             ep_length: next(),
             ep_success: next(),
             ep_lifted: next(),
+            ep_raised: next(),
         }
     }
 
@@ -230,9 +235,10 @@ impl StepLayout {
         let (truncated, rest) = rest.split_at_mut(e);
         let (ep_return, rest) = rest.split_at_mut(e);
         let (ep_length, rest) = rest.split_at_mut(e);
-        let (ep_success, ep_lifted) = rest.split_at_mut(e);
-        debug_assert_eq!(ep_lifted.len(), e);
-        StepViewMut { obs, reward, steps, terminated, truncated, ep_return, ep_length, ep_success, ep_lifted }
+        let (ep_success, rest) = rest.split_at_mut(e);
+        let (ep_lifted, ep_raised) = rest.split_at_mut(e);
+        debug_assert_eq!(ep_raised.len(), e);
+        StepViewMut { obs, reward, steps, terminated, truncated, ep_return, ep_length, ep_success, ep_lifted, ep_raised }
     }
 }
 
@@ -438,6 +444,10 @@ pub struct IterationMetrics {
     pub dropped_segments: u64,
     /// Policy version in use after this iteration.
     pub policy_version: u64,
+    /// The critic's explained variance on this iteration's returns (NaN before any update).
+    pub explained_variance: f32,
+    /// Closed-form chunk KL between the weights before and after the update.
+    pub update_kl: f32,
 }
 
 #[cfg(test)]
@@ -450,7 +460,7 @@ mod tests {
         let mut p: Vec<f32> = (0..l.len()).map(|i| i as f32).collect();
         {
             let v = l.view_mut(&mut p);
-            v.ep_lifted[2] = -1.0;
+            v.ep_raised[2] = -1.0;
             v.obs[0] = -2.0;
             v.reward[0] = -3.0;
         }
@@ -459,7 +469,7 @@ mod tests {
         assert_eq!(p[3 * OBS_DIM], -3.0);
         let v = l.view(&p);
         assert_eq!(v.obs.len(), 3 * OBS_DIM);
-        for f in [v.reward, v.steps, v.terminated, v.truncated, v.ep_return, v.ep_length, v.ep_success, v.ep_lifted] {
+        for f in [v.reward, v.steps, v.terminated, v.truncated, v.ep_return, v.ep_length, v.ep_success, v.ep_lifted, v.ep_raised] {
             assert_eq!(f.len(), 3);
         }
         assert_eq!(v.steps[0], (3 * OBS_DIM + 3) as f32);
