@@ -58,7 +58,9 @@ fn demos_round_trip_through_mcap_bit_exactly() {
     // Replay.
     let cfg = EnvConfig::default();
     let mut envs = BatchEnv::new(&cfg, 3, 5).unwrap();
-    envs.set_common_step_counter(cfg.reward.curriculum_steps);
+    // Recorded with the curriculum's initial penalty weights (`--penalties initial`), what PPO
+    // fine-tunes with: the replay's counter stays at 0.
+    assert!(!demos.meta.curriculum_switched);
     let mut expert = Expert::new(&cfg, envs.model(), 3, 5, 0.1);
     let mut act = vec![0.0; 3 * ACT_DIM];
     let (mut obs, mut acts, mut rews) = (vec![Vec::new(); 3], vec![Vec::new(); 3], vec![Vec::new(); 3]);
@@ -242,7 +244,8 @@ fn bc_on_expert_demos_clearly_beats_the_untrained_policy() {
     assert_eq!(b["episodes"], 24);
     let (rb, rr) = (b["mean_return"].as_f64().unwrap(), r["mean_return"].as_f64().unwrap());
     let (lb, lr) = (b["lift_rate"].as_f64().unwrap(), r["lift_rate"].as_f64().unwrap());
-    assert!(rb > rr + 150.0, "mean return: BC {rb:.1}, untrained {rr:.1}");
+    // 150 in raw reward units (the default `env.reward.scale` is 0.02).
+    assert!(rb > rr + 150.0 * 0.02, "mean return: BC {rb:.1}, untrained {rr:.1}");
     assert!(lb >= lr + 0.1, "lift rate: BC {lb}, untrained {lr}");
 }
 

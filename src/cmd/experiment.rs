@@ -76,11 +76,15 @@ pub struct Args {
     /// Envs of the smaller evaluations (final PPO checkpoints, chunk study).
     #[arg(long, default_value_t = 200)]
     pub small_eval_envs: usize,
-    /// PPO iterations per start (Table 1; seed 1: 5,000).
-    #[arg(long, default_value_t = 1000)]
+    /// PPO iterations of the pretrained starts (Table 1; seed 1: 5,000).
+    #[arg(long, default_value_t = 400)]
     pub iterations: u64,
-    /// Success rate that counts as reached (Table 1; seed 1: 0.9).
-    #[arg(long, default_value_t = 0.7)]
+    /// PPO iterations of the start from scratch [default: 1.5 × --iterations, so that scratch
+    /// gets at least 1.5× the env steps of the pretrained starts].
+    #[arg(long)]
+    pub scratch_iterations: Option<u64>,
+    /// Success rate that counts as reached (Table 1; seed 1: 0.9); 50 % is reported as well.
+    #[arg(long, default_value_t = 0.9)]
     pub threshold: f64,
     /// Iterations the pretrained actor stays frozen (seed 1: 100 of its iterations; the `seed1`
     /// preset's 25 of ours, which are 4× larger, span the same 0.6 M env steps as 100 did at
@@ -121,7 +125,7 @@ the defaults take a few hours on a 2-core machine (docs/offline.md has measured 
 
 Examples:
   liftrl experiment table2 --out experiments
-  liftrl experiment table1 --out experiments --iterations 1000 --threshold 0.7
+  liftrl experiment table1 --out experiments --iterations 400 --threshold 0.9
   liftrl experiment chunks --out experiments --chunks 1,4,8 --chunk-iterations 400
   liftrl experiment all --out /tmp/quick --demos 500 --pretrain-steps 300 --eval-envs 16 \\
       --eval-episodes 1 --iterations 20 --chunk-iterations 10 --envs 16";
@@ -547,9 +551,23 @@ fn table1(r: &mut Runner, a: &Args) -> anyhow::Result<String> {
     let mut curves = Vec::new();
     let colors = [RGBColor(90, 90, 90), RGBColor(200, 60, 40), RGBColor(40, 90, 200)];
     let mut reached = Vec::new();
-    for ((label, name, extra), color) in starts.iter().zip(colors) {
-        let (csv, rec) = train(r, name, &train_args(r, a, name, a.iterations, extra))?;
+    let scratch_iterations = a.scratch_iterations.unwrap_or(a.iterations * 3 / 2);
+    for (((label, name, extra), color), frozen) in starts.iter().zip(colors).zip([0, a.freeze, a.freeze]) {
+        let iterations = if *name == "t1_scratch" { scratch_iterations } else { a.iterations };
+        let (csv, rec) = train(r, name, &train_args(r, a, name, iterations, extra))?;
         let hit = first_reaching(&csv, a.threshold);
+        // Iterations and env steps to 50 % and to the threshold; a hit while the actor was
+        // still frozen is the pretrained policy's level, not PPO's progress.
+        let to = |thr: f64| {
+            let it = first_reaching(&csv, thr);
+            let steps = it.and_then(|i| csv.series("iteration", "env_steps").into_iter().find(|p| p.0 == i).map(|p| p.1));
+            match (it, steps) {
+                (Some(i), Some(st)) => {
+                    format!("{i:.0} / {:.2} M{}", st / 1e6, if i <= frozen as f64 { " (actor frozen)" } else { "" })
+                }
+                _ => format!("> {iterations} / > {:.2} M", csv.col("env_steps").last().copied().unwrap_or(0.0) / 1e6),
+            }
+        };
         let succ = csv.col("train/success_rate");
         let tail = &succ[succ.len().saturating_sub(20)..];
         let last = tail.iter().filter(|v| v.is_finite()).sum::<f64>() / tail.iter().filter(|v| v.is_finite()).count().max(1) as f64;
@@ -571,8 +589,9 @@ fn table1(r: &mut Runner, a: &Args) -> anyhow::Result<String> {
             }
         });
         rows.push(format!(
-            "| {label} | {} | {} (iteration {:.0}) | {} | {} | {:.2} M | {:.0} min |",
-            hit.map_or(format!("> {}", a.iterations), |i| format!("{i:.0}")),
+            "| {label} | {} | {} | {} (iteration {:.0}) | {} | {} | {:.2} M | {:.0} min |",
+            to(0.5),
+            to(a.threshold),
             pct(peak.1),
             peak.0,
             pct(last),
@@ -602,7 +621,7 @@ fn table1(r: &mut Runner, a: &Args) -> anyhow::Result<String> {
     );
     let _ = writeln!(
         md,
-        "{} iterations per start, {} workers × {} envs, {} control steps per env per iteration, `--preset seed1` (actor lr 4e-5, critic lr 2e-3, adaptive KL); pretrained starts freeze the actor for {} iterations, then ramp its rate over {}. Success = rolling mean of the last 100 training episodes (sampled actions); the final checkpoint is also evaluated ({} envs × 2 episodes, sampled).\n",
+        "{} iterations per pretrained start, {scratch_iterations} from scratch, {} workers × {} envs, {} control steps per env per iteration (the same data per update for all three), `--preset seed1` (actor lr 4e-5, critic lr 2e-3, adaptive KL); pretrained starts freeze the actor for {} iterations, then ramp its rate over {}. Success = rolling mean of the last 100 training episodes (sampled actions); the final checkpoint is also evaluated ({} envs × 2 episodes, sampled).\n",
         a.iterations,
         a.workers,
         a.envs,
@@ -611,7 +630,11 @@ fn table1(r: &mut Runner, a: &Args) -> anyhow::Result<String> {
         a.ramp,
         a.small_eval_envs
     );
-    md.push_str("| start | iterations to threshold | peak training success | training success, last 20 iterations | final checkpoint eval (95 % CI) | env steps | wall-clock |\n|---|---|---|---|---|---|---|\n");
+    let _ = writeln!(
+        md,
+        "| start | iterations / env steps to 50 % | iterations / env steps to {} | peak training success | training success, last 20 iterations | final checkpoint eval (95 % CI) | env steps | wall-clock |\n|---|---|---|---|---|---|---|---|",
+        pct(a.threshold)
+    );
     for row in rows {
         md.push_str(&row);
         md.push('\n');

@@ -191,63 +191,43 @@ fn causal_mask_hides_future_actions() {
 }
 
 /// The KV-cached sampler agrees with the teacher-forced pass on its own actions: log π, V,
-/// and (in mean mode) the actions are μ.
+/// and (in mean mode) the actions are μ. Log π must agree to float precision at σ ≈ 1 and at a
+/// pretrained policy's sharp σ ≈ 0.05 (log σ at −3, where ArCHer leaves it), or PPO's ratio
+/// measures rounding instead of the policy's change: an error δ in μ moves log π by ε·δ/σ per
+/// dimension, 20× more at σ = 0.05 than at 1.
 #[test]
 fn sampling_agrees_with_teacher_forcing() {
     for k in [1, 4, 8] {
-        let b = 5;
-        let (model, obs) = model_with_norm(ModelConfig::preset("small", k).unwrap(), 13, b);
-        let mut iws = InferWorkspace::new(&model, b);
-        let mut tws = TrainWorkspace::new(&model, b);
-        let (mut act, mut logp, mut v) = (vec![0.0; b * k * 8], vec![0.0; b], vec![0.0; b]);
-        let mut rng = rand_pcg::Pcg64::seed_from_u64(14);
-        model.act(&mut iws, &obs, ActMode::Sample(&mut rng), &mut act, &mut logp, &mut v).unwrap();
-        let h = model.forward_train(&mut tws, &obs, &act, false).unwrap();
-        let mut lp = vec![0.0; b];
-        gaussian_log_prob(h.mu, h.log_std, &act, &mut lp);
-        for s in 0..b {
-            assert!((lp[s] - logp[s]).abs() < 1e-3, "k={k}: log π {} vs teacher-forced {}", logp[s], lp[s]);
-            assert!((h.value[s] - v[s]).abs() < 1e-5);
+        for (log_std_min, init_log_std) in [(-3.0f32, 0.0f32), (-3.5, -3.0)] {
+            let b = 64;
+            let cfg = ModelConfig { log_std_min, init_log_std, ..ModelConfig::preset("small", k).unwrap() };
+            let (model, obs) = model_with_norm(cfg, 13, b);
+            let mut iws = InferWorkspace::new(&model, b);
+            let mut tws = TrainWorkspace::new(&model, b);
+            let (mut act, mut logp, mut v) = (vec![0.0; b * k * 8], vec![0.0; b], vec![0.0; b]);
+            let mut rng = rand_pcg::Pcg64::seed_from_u64(14);
+            model.act(&mut iws, &obs, ActMode::Sample(&mut rng), &mut act, &mut logp, &mut v).unwrap();
+            let h = model.forward_train(&mut tws, &obs, &act, false).unwrap();
+            let mut lp = vec![0.0; b];
+            gaussian_log_prob(h.mu, h.log_std, &act, &mut lp);
+            let sigma = h.log_std[0].exp();
+            let max_diff = lp.iter().zip(&logp).map(|(a, b)| (a - b).abs()).fold(0.0f32, f32::max);
+            let scale = logp.iter().map(|l| l.abs()).fold(1.0f32, f32::max);
+            eprintln!("k={k}, σ = {sigma:.3}: max |log π_learner − log π_actor| = {max_diff:.2e} (|log π| up to {scale:.1})");
+            // f32 rounding of a sum of k·8 terms of this size, with room for the matmul order.
+            assert!(max_diff < 2e-5 * scale, "k={k}, σ = {sigma}: log π differs by {max_diff} (|log π| ≤ {scale})");
+            for s in 0..b {
+                assert!((h.value[s] - v[s]).abs() < 1e-5);
+            }
+            model.act(&mut iws, &obs, ActMode::Mean, &mut act, &mut logp, &mut v).unwrap();
+            let h = model.forward_train(&mut tws, &obs, &act, false).unwrap();
+            for (a, m) in act.iter().zip(h.mu) {
+                assert!((a - m).abs() < 1e-5, "k={k}: mean action {a} vs μ {m}");
+            }
+            let mut v_only = vec![0.0; b];
+            model.value(&mut iws, &obs, &mut v_only).unwrap();
+            assert_eq!(v_only, v);
         }
-        model.act(&mut iws, &obs, ActMode::Mean, &mut act, &mut logp, &mut v).unwrap();
-        let h = model.forward_train(&mut tws, &obs, &act, false).unwrap();
-        for (a, m) in act.iter().zip(h.mu) {
-            assert!((a - m).abs() < 1e-5, "k={k}: mean action {a} vs μ {m}");
-        }
-        let mut v_only = vec![0.0; b];
-        model.value(&mut iws, &obs, &mut v_only).unwrap();
-        assert_eq!(v_only, v);
-    }
-}
-
-/// The same at a pretrained policy's sharp σ ≈ 0.05 (log σ at −3, where ArCHer leaves it) and at
-/// σ = 1, on the small preset: the learner's teacher-forced log π of the actor's stored chunk
-/// must equal the actor's own to float precision, or PPO's ratio measures rounding instead of
-/// the policy's change (issue: KL 0.1 per update at an actor rate of 1e-7). With σ = 0.05 an
-/// error δ in μ moves log π by ε·δ/σ per dimension, 20× more than at σ = 1.
-#[test]
-fn sampled_log_prob_is_reproduced_by_teacher_forcing_at_sharp_sigma() {
-    let (b, k) = (256, 4);
-    for (log_std_min, init_log_std) in [(-3.0f32, 0.0f32), (-3.5, -3.0)] {
-        let cfg = ModelConfig { log_std_min, init_log_std, ..ModelConfig::preset("small", k).unwrap() };
-        let (model, obs) = model_with_norm(cfg, 21, b);
-        let mut iws = InferWorkspace::new(&model, b);
-        let mut tws = TrainWorkspace::new(&model, b);
-        let (mut act, mut logp, mut v) = (vec![0.0; b * k * 8], vec![0.0; b], vec![0.0; b]);
-        let mut rng = rand_pcg::Pcg64::seed_from_u64(22);
-        model.act(&mut iws, &obs, ActMode::Sample(&mut rng), &mut act, &mut logp, &mut v).unwrap();
-        let h = model.forward_train(&mut tws, &obs, &act, false).unwrap();
-        let mut lp = vec![0.0; b];
-        gaussian_log_prob(h.mu, h.log_std, &act, &mut lp);
-        let sigma = h.log_std[0].exp();
-        let max_diff = lp.iter().zip(&logp).map(|(a, b)| (a - b).abs()).fold(0.0f32, f32::max);
-        let scale = logp.iter().map(|l| l.abs()).fold(0.0f32, f32::max);
-        eprintln!("σ = {sigma:.4}: max |log π_learner − log π_actor| = {max_diff:.2e} (|log π| up to {scale:.1})");
-        // f32 rounding of a sum of k·8 terms of this size, with room for the matmul order.
-        assert!(max_diff < 2e-5 * scale.max(1.0), "σ = {sigma}: log π differs by {max_diff} (|log π| ≤ {scale})");
-        // The ratio PPO sees on an unchanged policy.
-        let max_log_ratio = max_diff;
-        assert!(max_log_ratio < 5e-3, "σ = {sigma}: ratio off by up to {max_log_ratio}");
     }
 }
 
