@@ -65,6 +65,21 @@ fn train_runs_end_to_end_and_every_segment_arrives_once_in_order() {
     assert_eq!(*steps.last().unwrap(), 12 * 2 * 4 * 8);
     assert!(run_dir.join("checkpoints/final.safetensors").exists());
 
+    // Copies on the per-step path, counted where they happen: per env and chunk, the worker
+    // copies 27 observation floats and 9 outcome scalars into its sample, the actor k·8
+    // actions + log π + V into its own. 2 workers × 2 chunks × 4 envs per iteration; the first
+    // observation's copy (written before any chunk) arrives with iteration 1.
+    let copied: Vec<u64> = column(&metrics, "data/payload_copied_bytes");
+    let per_iteration = 2 * 2 * 4 * ((27 + 9) * 4 + (4 * 8 + 2) * 4);
+    assert_eq!(copied.len(), metrics.len());
+    assert!(copied[1..].iter().all(|&c| c == per_iteration), "{copied:?} vs {per_iteration} per iteration");
+    assert_eq!(copied[0], per_iteration + 2 * 4 * 27 * 4, "{copied:?}");
+    // The learner's copies out of the samples: 6 GAE scalars per chunk sample, and every
+    // gathered row's observation and actions (5 epochs + the 16-sample update-KL probe twice).
+    let learner: Vec<u64> = column(&metrics, "data/learner_copied_bytes");
+    let samples = 2 * 2 * 4;
+    assert!(learner.iter().all(|&c| c == (samples * 6 * 4 + (5 * samples + 2 * samples) * (36 + 32) * 4) as u64), "{learner:?}");
+
     // The critic diagnostics are logged every iteration.
     for col in ["loss/explained_variance", "loss/value_rel", "critic/return_abs_mean", "loss/update_kl", "ratio/first_mean"] {
         let v: Vec<f64> = column(&metrics, col);

@@ -247,7 +247,9 @@ pub fn run(opts: ActorOptions, stop: &AtomicBool) -> Result<ActorSummary, ActorE
                 infer_ns,
                 sent_at_ns: now_ns(),
                 step_sent_at_ns: h.sent_at_ns,
-                payload_copied_bytes: 0,
+                // act() computes in its own buffers and copies actions, log π and V into the
+                // loaned sample: those bytes are the actor's copies on the per-step path.
+                payload_copied_bytes: ws.take_copied_bytes(),
             };
             drop(step);
             out.send().map_err(|e| IpcError::new("send", "actions", e))?;

@@ -46,6 +46,7 @@ pub const COLUMNS: &[&str] = &[
     "loss/update_kl",
     "loss/grad_norm",
     "train/raise_rate",
+    "data/learner_copied_bytes",
 ];
 
 /// Time spent in each pipeline stage by the processes that produced an iteration's data,
@@ -62,7 +63,8 @@ pub struct StageSums {
     /// Both transport legs: worker send → actor receive, actor send → worker receive
     /// (including the wake-ups).
     pub transport_s: f64,
-    /// Payload bytes copied by producers (0 = everything written in place).
+    /// Payload bytes the producers copied into their samples from memory of their own (the
+    /// workers' observation parts and per-env scalars, the actor's actions, log π and V).
     pub payload_copied_bytes: u64,
 }
 
@@ -95,7 +97,7 @@ pub struct Row {
 }
 
 impl Row {
-    fn values(&self) -> [String; 39] {
+    fn values(&self) -> [String; 40] {
         let f = |x: f64| if x.is_finite() { format!("{x:.6}") } else { String::new() };
         let u = &self.update;
         [
@@ -138,6 +140,7 @@ impl Row {
             f(u.update_kl),
             f(u.grad_norm),
             f(self.raise_rate),
+            u.rollout_bytes_copied.to_string(),
         ]
     }
 }

@@ -121,6 +121,10 @@ pub struct UpdateStats {
     pub update_kl: f64,
     /// Mean global gradient norm before clipping.
     pub grad_norm: f64,
+    /// Bytes copied out of the rollout's payloads: the scalars GAE reads (6 per chunk sample)
+    /// and every minibatch row's observation and actions (per epoch, plus the update-KL probe
+    /// and, with `recompute_logp_old`, one more pass).
+    pub rollout_bytes_copied: u64,
 }
 
 /// One PPO minibatch as plain slices; B samples, k = the model's chunk length.
@@ -264,6 +268,8 @@ pub struct Ppo {
     // The update-KL probe: μ and log σ before the update, `[P, k, 8]`.
     probe_mu: Vec<f32>,
     probe_log_std: Vec<f32>,
+    /// Bytes copied out of the rollout in this update (see `UpdateStats::rollout_bytes_copied`).
+    copied_bytes: u64,
 }
 
 const COUNTER_ITERATION: &str = "ppo.iteration";
@@ -383,6 +389,7 @@ impl Ppo {
             },
             probe_mu: vec![0.0; probe * ka],
             probe_log_std: vec![0.0; probe * ka],
+            copied_bytes: 0,
         }
     }
 
@@ -510,6 +517,7 @@ impl Ppo {
                     }
                 }
             }
+            self.copied_bytes += (t_len * e_n * 6 * 4) as u64;
             let last = self.step_layout.view(data.step(s, t_len));
             let lv = &mut self.last_values[s * e_n..(s + 1) * e_n];
             self.net.model.value(&mut self.vws, last.obs, lv)?;
@@ -551,6 +559,7 @@ impl Ppo {
         mb.obs[j * OBS_DIM..(j + 1) * OBS_DIM].copy_from_slice(&obs[e * OBS_DIM..(e + 1) * OBS_DIM]);
         let act = self.action_layout.view(data.action(s, t));
         mb.act[j * ka..(j + 1) * ka].copy_from_slice(&act.actions[e * ka..(e + 1) * ka]);
+        self.copied_bytes += (4 * (OBS_DIM + ka)) as u64;
         mb.logp_old[j] = self.logp_old[i];
         mb.v_old[j] = self.values[i];
         mb.adv[j] = self.advantages[i];
@@ -611,6 +620,7 @@ impl Ppo {
     /// One PPO update on `data`; calls `between_minibatches` after every minibatch (the
     /// runner keeps receiving there).
     pub fn update<R: Rollout + ?Sized>(&mut self, data: &R, between_minibatches: &mut dyn FnMut()) -> Result<UpdateStats, PpoError> {
+        self.copied_bytes = 0;
         let n = self.compute_returns(data)?;
         let (ret, val) = (&self.returns[..n], &self.values[..n]);
         let explained_variance = explained_variance(ret, val);
@@ -665,6 +675,7 @@ impl Ppo {
         }
         st.value_loss_rel = if ret_var > 0.0 { st.value_loss / ret_var } else { f64::NAN };
         st.update_kl = self.probe_kl(data, p)?;
+        st.rollout_bytes_copied = self.copied_bytes;
         st.actor_lr = self.net.opt.lr(ParamGroup::Policy) as f64;
         st.critic_lr = self.net.opt.lr(ParamGroup::Value) as f64;
         // The normaliser learns from this iteration's observations, after the update — but

@@ -98,6 +98,8 @@ struct ChunkOut {
     steps: u32,
     terms: RewardTerms,
     end: Option<EpisodeEnd>,
+    /// Bytes the observation copied unchanged from the env's state ([`LiftEnv::observe`]).
+    obs_copied: usize,
 }
 
 /// N lift envs. See the module docs.
@@ -110,6 +112,9 @@ pub struct BatchEnv {
     common_step_counter: u64,
     bad_action_resets: u64,
     bad_state_resets: u64,
+    /// Bytes copied into callers' step slices ([`step_chunk_into`](Self::step_chunk_into),
+    /// [`observe_into`](Self::observe_into)) since the last [`take_copied_bytes`](Self::take_copied_bytes).
+    copied_bytes: u64,
 }
 
 impl BatchEnv {
@@ -141,6 +146,7 @@ impl BatchEnv {
             common_step_counter: 0,
             bad_action_resets: 0,
             bad_state_resets: 0,
+            copied_bytes: 0,
         };
         for (env, obs) in batch.envs.iter().zip(batch.buffers.obs.chunks_mut(OBS_DIM)) {
             env.observe(obs);
@@ -200,6 +206,9 @@ impl BatchEnv {
             out.ep_lifted[i] = f32::from(u8::from(e.lifted));
             out.ep_raised[i] = f32::from(u8::from(e.raised));
             steps += u64::from(o.steps);
+            // The nine scalars above come from the chunk's scratch record, the observation's
+            // copied parts from the env's state.
+            self.copied_bytes += (o.obs_copied + 9 * 4) as u64;
         }
         steps
     }
@@ -217,11 +226,18 @@ impl BatchEnv {
 
     /// Writes every env's current observation into `obs` (`N×36`): the first observation of a
     /// run, or the current one again.
-    pub fn observe_into(&self, obs: &mut [f32]) {
+    pub fn observe_into(&mut self, obs: &mut [f32]) {
         assert_eq!(obs.len(), self.envs.len() * OBS_DIM, "obs must be num_envs × {OBS_DIM}");
         for (env, o) in self.envs.iter().zip(obs.chunks_mut(OBS_DIM)) {
-            env.observe(o);
+            self.copied_bytes += env.observe(o) as u64;
         }
+    }
+
+    /// Bytes copied unchanged into callers' step slices (the observation's copied parts and
+    /// the eight per-env scalars of [`step_chunk_into`](Self::step_chunk_into), written from
+    /// the envs' own state) since the last call; resets the count.
+    pub fn take_copied_bytes(&mut self) -> u64 {
+        std::mem::take(&mut self.copied_bytes)
     }
 
     /// The parallel part of a chunk: every env plays its actions and writes its observation
@@ -239,7 +255,7 @@ impl BatchEnv {
             .zip(self.out.par_iter_mut())
             .for_each(|(((env, chunk), obs), out)| {
                 *out = play_chunk(env, chunk, &weights, gamma);
-                env.observe(obs);
+                out.obs_copied = env.observe(obs);
             });
         self.common_step_counter += k as u64;
         for o in &self.out {

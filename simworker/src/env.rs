@@ -285,7 +285,11 @@ impl LiftEnv {
     }
 
     /// Writes the current observation (36 floats, [`shared::layout`] order).
-    pub fn observe(&self, out: &mut [f32]) {
+    ///
+    /// Returns the bytes it copied unchanged from the env's state (joint velocities, cube,
+    /// goal, orientation, last action: 27 floats); the 9 joint positions are computed
+    /// (relative to the default pose).
+    pub fn observe(&self, out: &mut [f32]) -> usize {
         assert_eq!(out.len(), OBS_DIM, "an observation is {OBS_DIM} floats");
         let m = &self.measured;
         for i in 0..ROBOT_DOF {
@@ -296,6 +300,7 @@ impl LiftEnv {
         out[21..24].copy_from_slice(&self.goal.to_array());
         out[24..28].copy_from_slice(&[1.0, 0.0, 0.0, 0.0]);
         out[28..36].copy_from_slice(&self.last_action);
+        4 * (ROBOT_DOF + 3 + 3 + 4 + ACT_DIM)
     }
 
     /// Unweighted reward terms of the last control step (zeros right after a reset).

@@ -222,7 +222,9 @@ fn run_in_pool(opts: WorkerOptions, stop: &AtomicBool) -> Result<WorkerSummary, 
             actions_received_at_ns: received_at,
             actions_sent_at_ns: actions_sent_at,
             resend: 0,
-            payload_copied_bytes: 0,
+            // The envs write the observation and the outcome straight into the loaned sample;
+            // what they copy unchanged from their own state is counted here.
+            payload_copied_bytes: env.take_copied_bytes(),
             ..header
         };
         summary.chunks += 1;

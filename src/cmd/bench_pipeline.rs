@@ -56,9 +56,13 @@ the single-process env-steps/s of the same envs and model on the same cores. Sta
 process time per env step, from the sample headers: physics and waiting in the workers,
 inference in the actor, transport = both legs between worker and actor including the wake-ups
 and the time a step batch queues while the actor answers another worker.
-payload_bytes_copied_per_env_step counts bytes a producer copied into shared memory instead of
-writing them in place (observations, actions, rollouts); the weights published once per update
-are reported separately.
+payload_bytes_copied_per_env_step counts the bytes the producers copy into their loaned samples
+from memory of their own, incremented where the copies happen: the workers' observation parts
+taken unchanged from the env state and the per-env outcome scalars, the actor's actions, log π
+and V (computed in its workspace, then copied in). The learner's copies out of the samples
+(minibatch gathers) are `data/learner_copied_bytes` in a training run's metrics.csv (this
+benchmark's learner only accounts). The weights published once per update are reported
+separately.
 
 Example:
   liftrl bench pipeline --workers 2 --envs 64 --seconds 10 --json";

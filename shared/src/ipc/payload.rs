@@ -120,8 +120,10 @@ pub struct StepHeader {
     pub resend: u32,
     /// Padding.
     pub _pad: u32,
-    /// Payload bytes the worker copied into this sample from memory of its own (0 when the
-    /// envs write their outputs straight into the loaned sample).
+    /// Payload bytes the worker copied into this sample unchanged from memory of its own: per
+    /// env, the 27 observation floats taken from the env's state as they are (velocities,
+    /// cube, goal, orientation, last action) and the 9 scalars of the chunk's outcome; the
+    /// joint positions are computed into the sample.
     pub payload_copied_bytes: u64,
 }
 
@@ -275,8 +277,9 @@ pub struct ActionHeader {
     pub sent_at_ns: u64,
     /// `sent_at_ns` of the step sample this answers (for the worker's transport timing).
     pub step_sent_at_ns: u64,
-    /// Payload bytes the actor copied into this sample from memory of its own (0: the model
-    /// writes its outputs straight into the loaned sample).
+    /// Payload bytes the actor copied into this sample from memory of its own: inference
+    /// computes actions, log π and V in its workspace and copies them in (k·8 + 2 floats per
+    /// env).
     pub payload_copied_bytes: u64,
 }
 

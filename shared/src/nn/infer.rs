@@ -205,6 +205,10 @@ pub struct InferWorkspace {
     shards: Vec<InferShard>,
     cap: usize,
     noise: Vec<f32>, // [B, k, A] standard normal draws of one call
+    /// Bytes copied from the shards' buffers into callers' output slices since the last
+    /// [`take_copied_bytes`](Self::take_copied_bytes) (the actor's outputs are computed in the
+    /// shards, then copied into the loaned action sample).
+    copied_bytes: u64,
 }
 
 impl InferWorkspace {
@@ -218,7 +222,7 @@ impl InferWorkspace {
     /// pool thread also lets faer allocate its thread-local matmul packing buffer, once.
     pub fn with_threads(model: &ActorCritic, batch: usize, threads: usize) -> Self {
         let mut ws =
-            Self { fingerprint: model.fingerprint(), threads: threads.max(1), micro_cap: 0, shards: Vec::new(), cap: 0, noise: Vec::new() };
+            Self { fingerprint: model.fingerprint(), threads: threads.max(1), micro_cap: 0, shards: Vec::new(), cap: 0, noise: Vec::new(), copied_bytes: 0 };
         ws.reserve(model, batch);
         ws
     }
@@ -231,6 +235,12 @@ impl InferWorkspace {
     /// Largest batch served without allocating.
     pub fn capacity(&self) -> usize {
         self.cap
+    }
+
+    /// Bytes [`ActorCritic::act`] and [`ActorCritic::value`] copied into their output slices
+    /// since the last call; resets the count.
+    pub fn take_copied_bytes(&mut self) -> u64 {
+        std::mem::take(&mut self.copied_bytes)
     }
 
     fn reserve(&mut self, model: &ActorCritic, batch: usize) {
@@ -314,6 +324,7 @@ impl ActorCritic {
             actions[lo * ka..(lo + n) * ka].copy_from_slice(&s.actions[..n * ka]);
             logp[lo..lo + n].copy_from_slice(&s.logp[..n]);
             value[lo..lo + n].copy_from_slice(&s.v_out[..n]);
+            ws.copied_bytes += (4 * n * (ka + 2)) as u64;
         }
         Ok(())
     }
@@ -333,6 +344,7 @@ impl ActorCritic {
         for (i, s) in ws.shards.iter().enumerate().take(b.div_ceil(per)) {
             let (lo, n) = (i * per, (b - i * per).min(per));
             value[lo..lo + n].copy_from_slice(&s.v_out[..n]);
+            ws.copied_bytes += (4 * n) as u64;
         }
         Ok(())
     }
