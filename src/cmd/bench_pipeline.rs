@@ -52,7 +52,9 @@ pub struct Args {
 
 const AFTER_HELP: &str = "\
 Env-steps are control steps summed over all envs. efficiency = pipeline env-steps/s divided by
-the single-process env-steps/s of the same envs and model on the same cores. Stage times are
+the single-process env-steps/s of the same envs and model on the same cores, where both stages
+use every core (physics on all threads, then one inference batch of all W × E observations on
+all threads). Stage times are
 process time per env step, from the sample headers: physics and waiting in the workers,
 inference in the actor, transport = both legs between worker and actor including the wake-ups
 and the time a step batch queues while the actor answers another worker.
@@ -199,17 +201,19 @@ fn pipeline(args: &Args, cfg: &RunConfig, run: &RunDir, stop: &AtomicBool) -> an
     })
 }
 
-/// The same W × E envs and the same model in one process: all cores step the envs, the model
-/// answers each worker's batch in turn, the loop runs on the envs' pool. Returns env-steps/s.
+/// The same W × E envs and the same model in one process, every stage on all cores: the envs
+/// step on the pool's threads, then the model answers all W × E observations in one batch split
+/// over the same threads (the stages alternate; they cannot overlap in one loop). Returns
+/// env-steps/s.
 fn single_process(args: &Args, cfg: &RunConfig) -> anyhow::Result<f64> {
     let (w, e, k) = (args.workers, args.envs, cfg.model.chunk_len);
     let threads = std::thread::available_parallelism().map_or(1, |n| n.get());
     let pool = rayon::ThreadPoolBuilder::new().num_threads(threads).build()?;
     let mut envs = BatchEnv::new(&cfg.env, w * e, cfg.run.seed)?;
     let model = ActorCritic::new(cfg.model.clone(), cfg.run.seed)?;
-    let mut ws = InferWorkspace::with_threads(&model, e, cfg.pipeline.actor_threads);
+    let mut ws = InferWorkspace::with_threads(&model, w * e, threads);
     let mut rng = rand_pcg::Pcg64Mcg::seed_from_u64(cfg.run.seed);
-    let (mut actions, mut logp, mut value) = (vec![0.0f32; w * e * k * ACT_DIM], vec![0.0f32; e], vec![0.0f32; e]);
+    let (mut actions, mut logp, mut value) = (vec![0.0f32; w * e * k * ACT_DIM], vec![0.0f32; w * e], vec![0.0f32; w * e]);
     let mut obs = vec![0.0f32; w * e * OBS_DIM];
     pool.install(|| {
         let t0 = Instant::now();
@@ -218,11 +222,7 @@ fn single_process(args: &Args, cfg: &RunConfig) -> anyhow::Result<f64> {
         let mut steps = 0u64;
         loop {
             obs.copy_from_slice(&envs.buffers().obs);
-            for s in 0..w {
-                let o = &obs[s * e * OBS_DIM..(s + 1) * e * OBS_DIM];
-                let a = &mut actions[s * e * k * ACT_DIM..(s + 1) * e * k * ACT_DIM];
-                model.act(&mut ws, o, ActMode::Sample(&mut rng), a, &mut logp, &mut value)?;
-            }
+            model.act(&mut ws, &obs, ActMode::Sample(&mut rng), &mut actions, &mut logp, &mut value)?;
             envs.step_chunk(&actions, k, cfg.ppo.gamma);
             steps += envs.buffers().steps.iter().map(|&s| u64::from(s)).sum::<u64>();
             match measured {
