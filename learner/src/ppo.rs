@@ -1,7 +1,8 @@
 //! PPO on chunks (DESIGN §6): the algorithm, with its model, optimiser and buffers.
 //!
-//! One policy step is a chunk of k control steps. [`Ppo::update`] takes the iteration's
-//! segments (held in shared memory, read in place) and runs
+//! One policy step is a chunk of k control steps. [`Ppo::update`] takes the iteration's data
+//! as a [`Rollout`] (the learner's segments, held in shared memory and read in place; or
+//! [`crate::rollout::RolloutBuf`] in tests) and runs
 //!
 //! 1. **returns** — chunk-level GAE ([`chunk_gae`]) from the rewards the workers reported and
 //!    the values the actor computed; V of the observation after the last chunk is computed
@@ -25,8 +26,12 @@
 //! (success 31 % instead of 9 % after 1.5 M env steps) but did not stop it; more data per
 //! update did (README, "Offline → online").
 //!
-//! The KL estimate is `mean((r − 1) − log r)` on the chunk ratio r (the rollout stores log π of
-//! the behaviour policy, not its μ and σ, so rsl_rl's closed-form Gaussian KL is not available).
+//! The KL estimate the adaptive rule uses is `mean((r − 1) − log r)` on the chunk ratio r (the
+//! rollout stores log π of the behaviour policy, not its μ and σ). Diagnostics: the first
+//! minibatch's ratio before any weight moved (1 on-policy; the lag otherwise), and the
+//! closed-form chunk KL between the weights before and after the update on a fixed probe
+//! (`UpdateStats::update_kl`). The minibatch step itself is [`Ppo::train_minibatch`] on plain
+//! slices ([`Minibatch`]).
 
 use std::path::{Path, PathBuf};
 
