@@ -178,12 +178,16 @@ pub struct PpoConfig {
     pub keep_pretrained_obs_norm: bool,
     /// Gradient-norm clip (default: `1.0`).
     pub max_grad_norm: f32,
-    /// Control steps per env per iteration (default: `96`); the segment has
-    /// `steps_per_env / k` chunk steps. rsl_rl's lift uses 24 with 4,096 envs (98,304 samples
-    /// per update); at our 256 envs, 24 gave 6,144 env steps (1,536 chunks) per update, and
-    /// PPO fine-tuning an ArCHer policy on updates that small *unlearned* it (success 50 % →
-    /// 22 % in 1.6 M env steps); with 96 (24,576 env steps per update) the same start improved
-    /// (docs/results/ppo.md).
+    /// Control steps per env per iteration (default: `24`, rsl_rl's); the segment has
+    /// `steps_per_env / k` chunk steps. rsl_rl runs it with 4,096 envs (98,304 samples per
+    /// update); at our 256 envs, 24 gives 6,144 env steps (1,536 chunks) per update, and PPO
+    /// fine-tuning an ArCHer policy on updates that small *unlearned* it (success 50 % → 22 % in
+    /// 1.6 M env steps); with 96 (24,576 env steps per update) the same start improved, so the
+    /// `seed1` preset uses 96 (docs/results/ppo.md). From scratch, 4× larger updates mean 4×
+    /// fewer of them per env step; the one from-scratch run at 96 (seed 1's rates) raised the
+    /// cube in 47 % of its episodes at 6 M env steps, the earlier default run at 24 in 71 % —
+    /// with other rates and reward scale, so not a measurement of the batch alone. The
+    /// default stays rsl_rl's until a run says otherwise.
     pub steps_per_env: usize,
     /// Iterations at the start during which only the value heads learn (default: `0`; seed 1
     /// uses `100` after offline pretraining).
@@ -219,7 +223,7 @@ impl Default for PpoConfig {
             kl_scales_critic: true,
             keep_pretrained_obs_norm: true,
             max_grad_norm: 1.0,
-            steps_per_env: 96,
+            steps_per_env: 24,
             freeze_actor_iters: 0,
             lr_ramp_iters: 0,
             recompute_logp_old: false,
@@ -474,7 +478,7 @@ mod tests {
     fn defaults_are_rsl_rl_lift() {
         let c = RunConfig::default();
         assert_eq!((c.ppo.gamma, c.ppo.lam, c.ppo.clip, c.ppo.entropy_coef), (0.98, 0.95, 0.2, 0.006));
-        assert_eq!((c.ppo.epochs, c.ppo.minibatches, c.ppo.steps_per_env), (5, 4, 96));
+        assert_eq!((c.ppo.epochs, c.ppo.minibatches, c.ppo.steps_per_env), (5, 4, 24));
         assert_eq!((c.ppo.actor_lr, c.ppo.desired_kl, c.ppo.max_grad_norm), (1e-4, 0.01, 1.0));
         assert_eq!(c.ppo.schedule, LrSchedule::Adaptive);
         assert_eq!(c.pipeline.max_policy_lag, 1);
@@ -490,7 +494,8 @@ mod tests {
         }
         let s = RunConfig::resolve("seed1", None, &[]).unwrap();
         assert_eq!((s.ppo.actor_lr, s.ppo.critic_lr, s.ppo.freeze_actor_iters, s.ppo.lr_ramp_iters), (4e-5, 2e-3, 25, 25));
-        // The reach check keeps raw rewards and rsl_rl's 24 steps per iteration (tests/learning.rs).
+        assert_eq!(s.ppo.steps_per_env, 96);
+        // The reach check keeps raw rewards (tests/learning.rs).
         let r = RunConfig::resolve("reach", None, &[]).unwrap();
         assert_eq!((r.env.reward.scale, r.ppo.steps_per_env), (1.0, 24));
     }

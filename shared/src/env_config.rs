@@ -188,8 +188,10 @@ pub struct RewardConfig {
     /// every term by the control step, 0.02 s). PPO's value clip (ε = 0.2 per update) and the
     /// global gradient clip are rsl_rl's, tuned for these magnitudes: a held, goal-tracking
     /// cube earns ≈ 0.7 per step and values reach ≈ 35. At `1.0` (raw terms) values reach
-    /// ≈ 1,800, which a V head starting near 0 cannot follow at PPO's rates: from scratch the
-    /// critic's explained variance stayed near 0 (docs/results/ppo.md).
+    /// ≈ 1,800, which a V head starting near 0 follows slowly at PPO's rates: from scratch, over
+    /// the first 100 iterations of the default config, the critic explained a median 8 % of the
+    /// return variance in iterations 1–20 and 83 % (21–99 %) in 21–100 at scale 1, against
+    /// 60 % and 97 % (93–99 %) at 0.02 (docs/results/ppo.md).
     pub scale: f32,
 }
 

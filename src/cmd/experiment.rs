@@ -625,7 +625,7 @@ fn table1(r: &mut Runner, a: &Args) -> anyhow::Result<String> {
         a.iterations,
         a.workers,
         a.envs,
-        shared::config::RunConfig::default().ppo.steps_per_env,
+        shared::config::RunConfig::resolve("seed1", None, &[]).map_or(0, |c| c.ppo.steps_per_env),
         a.freeze,
         a.ramp,
         a.small_eval_envs
