@@ -182,8 +182,7 @@ pub fn run(args: Args) -> anyhow::Result<()> {
         pool.install(|| model.act(&mut iws, &obs, ActMode::Sample(&mut sample_rng), &mut actions, &mut logp_old, &mut v_old))?;
         // The learner's own minibatch step (`learner::ppo::Ppo::train_minibatch`): a PPO whose
         // capacity is one minibatch of `b` samples, the run config's loss settings.
-        let mut rc = shared::config::RunConfig::default();
-        rc.model = model.config().clone();
+        let mut rc = shared::config::RunConfig { model: model.config().clone(), ..Default::default() };
         (rc.pipeline.workers, rc.pipeline.envs_per_worker, rc.pipeline.learner_threads) = (1, b, args.threads);
         (rc.ppo.steps_per_env, rc.ppo.minibatches) = (k, 1);
         rc.validate().context("the benchmark's PPO config")?;

@@ -221,8 +221,15 @@ impl InferWorkspace {
     /// the current rayon pool (use `ThreadPool::install` to bound it). The first call on each
     /// pool thread also lets faer allocate its thread-local matmul packing buffer, once.
     pub fn with_threads(model: &ActorCritic, batch: usize, threads: usize) -> Self {
-        let mut ws =
-            Self { fingerprint: model.fingerprint(), threads: threads.max(1), micro_cap: 0, shards: Vec::new(), cap: 0, noise: Vec::new(), copied_bytes: 0 };
+        let mut ws = Self {
+            fingerprint: model.fingerprint(),
+            threads: threads.max(1),
+            micro_cap: 0,
+            shards: Vec::new(),
+            cap: 0,
+            noise: Vec::new(),
+            copied_bytes: 0,
+        };
         ws.reserve(model, batch);
         ws
     }

@@ -216,8 +216,8 @@ fn sampling_agrees_with_teacher_forcing() {
             eprintln!("k={k}, σ = {sigma:.3}: max |log π_learner − log π_actor| = {max_diff:.2e} (|log π| up to {scale:.1})");
             // f32 rounding of a sum of k·8 terms of this size, with room for the matmul order.
             assert!(max_diff < 2e-5 * scale, "k={k}, σ = {sigma}: log π differs by {max_diff} (|log π| ≤ {scale})");
-            for s in 0..b {
-                assert!((h.value[s] - v[s]).abs() < 1e-5);
+            for (hv, av) in h.value.iter().zip(&v) {
+                assert!((hv - av).abs() < 1e-5);
             }
             model.act(&mut iws, &obs, ActMode::Mean, &mut act, &mut logp, &mut v).unwrap();
             let h = model.forward_train(&mut tws, &obs, &act, false).unwrap();
