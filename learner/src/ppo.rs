@@ -571,6 +571,13 @@ impl Ppo {
         mb.ret[j] = self.returns[i];
     }
 
+    /// Copies the contiguous samples `lo..lo + b` (in (S, T, E) order) into minibatch rows `0..b`.
+    fn gather_rows<R: Rollout + ?Sized>(&mut self, data: &R, lo: usize, b: usize) {
+        for j in 0..b {
+            self.gather(data, lo + j, j);
+        }
+    }
+
     /// With `ppo.recompute_logp_old`: log π_old of every sample under the weights as they are
     /// before this update (the "proximal" policy of decoupled PPO), so the ratio, the clip and
     /// the KL rule measure this update's change alone, not the policy lag.
@@ -578,9 +585,7 @@ impl Ppo {
         let cap = self.mb.logp_old.len();
         for lo in (0..n).step_by(cap) {
             let b = cap.min(n - lo);
-            for j in 0..b {
-                self.gather(data, lo + j, j);
-            }
+            self.gather_rows(data, lo, b);
             let m = self.mb.view(b);
             let h = self.net.model.forward_train(&mut self.net.ws, m.obs, m.actions, false)?;
             gaussian_log_prob(h.mu, h.log_std, m.actions, &mut self.logp_old[lo..lo + b]);
@@ -591,9 +596,7 @@ impl Ppo {
     /// Teacher-forced μ, log σ of the probe (the batch's first samples) into `mu`, `log_std`.
     fn probe<R: Rollout + ?Sized>(&mut self, data: &R, n: usize) -> Result<usize, PpoError> {
         let p = PROBE.min(n);
-        for j in 0..p {
-            self.gather(data, j, j);
-        }
+        self.gather_rows(data, 0, p);
         let ka = self.mb.ka;
         let m = self.mb.view(p);
         let h = self.net.model.forward_train(&mut self.net.ws, m.obs, m.actions, false)?;
@@ -605,9 +608,7 @@ impl Ppo {
     /// Chunk KL(before ‖ now) on the probe, closed form per Gaussian dimension.
     fn probe_kl<R: Rollout + ?Sized>(&mut self, data: &R, p: usize) -> Result<f64, PpoError> {
         let ka = self.mb.ka;
-        for j in 0..p {
-            self.gather(data, j, j);
-        }
+        self.gather_rows(data, 0, p);
         let m = self.mb.view(p);
         let h = self.net.model.forward_train(&mut self.net.ws, m.obs, m.actions, false)?;
         let kl = gaussian_kl(&self.probe_mu[..p * ka], &self.probe_log_std[..p * ka], h.mu, h.log_std);
