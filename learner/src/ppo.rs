@@ -302,9 +302,12 @@ impl Ppo {
     /// re-initialised (seed 1's protocol). An ArCHer critic saved for another reward scale
     /// (`pretrain.reward_scale`) is converted to this run's `env.reward.scale`, exactly (its
     /// last layer is scaled). With `ppo.keep_pretrained_obs_norm` the normaliser keeps the
-    /// statistics the policy was pretrained with.
+    /// statistics the policy was pretrained with. With `ppo.init_std_scale` its σ is scaled
+    /// (the run's model config has the shifted bounds, [`ModelConfig::with_std_scale`]).
+    ///
+    /// [`ModelConfig::with_std_scale`]: shared::nn::ModelConfig::with_std_scale
     pub fn from_pretrained(cfg: &RunConfig, path: &Path) -> Result<Self, PpoError> {
-        let ck = checkpoint::load(path, Some(&cfg.model))?;
+        let ck = checkpoint::load_std_scaled(path, Some(&cfg.model), cfg.ppo.init_std_scale)?;
         let mut model = ck.model;
         let trained_critic = ck.train.as_ref().and_then(|t| t.counters.get("pretrain.critic").copied()).unwrap_or(0);
         if trained_critic == 0 {

@@ -179,3 +179,36 @@ fn train_minibatch_refuses_mismatched_slices() {
     let e = ppo.train_minibatch(&short).unwrap_err().to_string();
     assert!(e.contains("actions"), "{e}");
 }
+
+/// `ppo.init_std_scale` starts fine-tuning from the pretrained weights with every σ scaled: the
+/// parameters are the file's, the config's log σ bounds shifted (what the launcher writes to
+/// the run's config.toml); a run config that was not shifted the same way is refused.
+#[test]
+fn init_std_scale_keeps_the_weights_and_shifts_the_bounds() {
+    let cfg = config(4, 2, 1);
+    let model = shared::nn::ActorCritic::new(cfg.model.clone(), 5).unwrap();
+    let dir = std::env::temp_dir().join(format!("liftrl-ppo-init-{}", std::process::id()));
+    std::fs::create_dir_all(&dir).unwrap();
+    let path = dir.join("pre.safetensors");
+    let train = shared::nn::checkpoint::TrainState {
+        counters: [("pretrain.critic".to_string(), 1)].into(),
+        // Saved at this run's reward scale, so the critic is taken as it is.
+        extra: [("pretrain.reward_scale".to_string(), vec![cfg.env.reward.scale])].into(),
+        ..Default::default()
+    };
+    shared::nn::checkpoint::save(&path, &model, Some(&train)).unwrap();
+
+    let mut scaled = cfg.clone();
+    scaled.ppo.init_std_scale = 0.25;
+    scaled.model = cfg.model.with_std_scale(0.25);
+    let ppo = Ppo::from_pretrained(&scaled, &path).unwrap();
+    assert!(ppo.model().params() == model.params(), "the weights are the file's");
+    assert_eq!(ppo.model().config(), &scaled.model);
+    assert!((ppo.model().config().log_std_min - (cfg.model.log_std_min + 0.25f32.ln())).abs() < 1e-6);
+
+    let mut unshifted = cfg.clone();
+    unshifted.ppo.init_std_scale = 0.25;
+    let err = Ppo::from_pretrained(&unshifted, &path).err().expect("a config that was not shifted is refused").to_string();
+    assert!(err.contains("log_std") && err.contains("pre.safetensors"), "{err}");
+    std::fs::remove_dir_all(&dir).ok();
+}

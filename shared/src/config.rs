@@ -202,6 +202,14 @@ pub struct PpoConfig {
     /// measure this update's alone (decoupled PPO's proximal policy; costs one forward pass over
     /// the batch). The advantages are not reweighted.
     pub recompute_logp_old: bool,
+    /// With `train --init`, multiply the pretrained policy's σ by this factor (default: `1.0`;
+    /// no effect without `--init`). The model's log σ bounds shift by ln f, which scales σ
+    /// exactly for every input and moves the floor with it; μ, V and Q are unchanged. An
+    /// ArCHer policy learns the demonstrations' own noise (σ ≈ 0.05, at the default floor):
+    /// evaluated with σ × 0.25 the same checkpoint succeeds in 74 % of episodes instead of
+    /// 50 % (82 % with the mean action), and PPO can lower σ below the old floor
+    /// (docs/results/ppo.md, "The σ floor").
+    pub init_std_scale: f32,
 }
 
 impl Default for PpoConfig {
@@ -227,6 +235,7 @@ impl Default for PpoConfig {
             freeze_actor_iters: 0,
             lr_ramp_iters: 0,
             recompute_logp_old: false,
+            init_std_scale: 1.0,
         }
     }
 }
@@ -398,6 +407,7 @@ impl RunConfig {
             ("ppo.clip", o.clip),
             ("ppo.max_grad_norm", o.max_grad_norm),
             ("ppo.min_lr", o.min_lr),
+            ("ppo.init_std_scale", o.init_std_scale),
         ] {
             if !(v.is_finite() && v > 0.0) {
                 return Err(invalid(f, v.to_string(), "expected a positive number"));
@@ -514,6 +524,8 @@ mod tests {
         assert!(e.contains("ppo.gama"), "{e}");
         let e = RunConfig::resolve("default", None, &["ppo.gamma=1.5".into()]).unwrap_err().to_string();
         assert!(e.contains("ppo.gamma") && e.contains("0..=1"), "{e}");
+        let e = RunConfig::resolve("default", None, &["ppo.init_std_scale=0".into()]).unwrap_err().to_string();
+        assert!(e.contains("ppo.init_std_scale") && e.contains("positive"), "{e}");
         let e = RunConfig::resolve("nope", None, &[]).unwrap_err().to_string();
         assert!(e.contains("nope") && e.contains("seed1"), "{e}");
         let e = RunConfig::resolve("default", None, &["ppo.steps_per_env=10".into()]).unwrap_err().to_string();

@@ -161,7 +161,7 @@ fn prepare(args: &Args) -> anyhow::Result<(RunDir, RunConfig, bool, std::fs::Fil
         // The run takes the pretrained model's architecture; checked before anything is
         // created, so a wrong file fails early.
         let model = shared::nn::checkpoint::load_model(init, None).with_context(|| format!("--init {}", init.display()))?;
-        cfg.model = model.config().clone();
+        cfg.model = model.config().with_std_scale(cfg.ppo.init_std_scale);
         cfg.validate()?;
     }
     let name = args.name.clone().unwrap_or_else(timestamp_name);

@@ -289,6 +289,19 @@ pub fn load(path: &Path, expect: Option<&ModelConfig>) -> Result<Checkpoint> {
     decode(&bytes, expect).map_err(|e| e.at(path))
 }
 
+/// [`load`] with every σ of the policy multiplied by `std_scale` ([`ActorCritic::scale_std`]);
+/// `expect` is compared with the scaled config. `train --init` with `ppo.init_std_scale`.
+pub fn load_std_scaled(path: &Path, expect: Option<&ModelConfig>, std_scale: f32) -> Result<Checkpoint> {
+    let mut ck = load(path, None)?;
+    ck.model
+        .scale_std(std_scale)
+        .map_err(|e| CheckpointError::from(CheckpointErrorKind::Metadata { key: KEY_CONFIG, reason: e.to_string() }).at(path))?;
+    if let Some((field, expected, found)) = expect.and_then(|want| want.first_difference(ck.model.config())) {
+        return Err(CheckpointError::from(CheckpointErrorKind::ConfigMismatch { field, expected, found }).at(path));
+    }
+    Ok(ck)
+}
+
 /// [`load`], keeping only the model (inference processes: actor, eval).
 pub fn load_model(path: &Path, expect: Option<&ModelConfig>) -> Result<ActorCritic> {
     load(path, expect).map(|ck| ck.model)

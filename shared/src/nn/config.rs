@@ -193,6 +193,20 @@ impl ModelConfig {
         m
     }
 
+    /// The same architecture with every σ multiplied by `f > 0`: the log σ bounds (and the
+    /// initial log σ) shift by ln f. The head maps its raw output into the bounds, so the
+    /// shift scales σ exactly for every input, the floor included, and leaves μ, V and Q as
+    /// they are (`ppo.init_std_scale` applies it to a pretrained policy).
+    pub fn with_std_scale(&self, f: f32) -> ModelConfig {
+        let d = f.ln();
+        ModelConfig {
+            log_std_min: self.log_std_min + d,
+            log_std_max: self.log_std_max + d,
+            init_log_std: self.init_log_std + d,
+            ..self.clone()
+        }
+    }
+
     /// Stable 64-bit hash (FNV-1a) of the architecture: equal exactly when
     /// [`first_difference`](Self::first_difference) is `None`. Weights samples carry it so the
     /// actor can refuse a slab laid out for another model.

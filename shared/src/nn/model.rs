@@ -230,6 +230,16 @@ impl ActorCritic {
         self.layout.init(&mut self.params, &mut rng, |e| e.group == group);
     }
 
+    /// Multiplies the policy's σ by `f > 0` for every input ([`ModelConfig::with_std_scale`]);
+    /// the parameters do not change.
+    pub fn scale_std(&mut self, f: f32) -> Result<(), ConfigError> {
+        let cfg = self.cfg.with_std_scale(f);
+        cfg.validate()?;
+        self.fingerprint = cfg.fingerprint();
+        self.cfg = cfg;
+        Ok(())
+    }
+
     /// The architecture.
     pub fn config(&self) -> &ModelConfig {
         &self.cfg

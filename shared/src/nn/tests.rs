@@ -231,6 +231,33 @@ fn sampling_agrees_with_teacher_forcing() {
     }
 }
 
+/// `scale_std(f)` multiplies σ by f for every input and changes nothing else: same μ, V and Q
+/// under teacher forcing, log σ shifted by ln f; the floor moves with it; bad factors are
+/// refused.
+#[test]
+fn scale_std_scales_sigma_exactly() {
+    let (b, k) = (32, 4);
+    let (model, obs) = model_with_norm(ModelConfig::preset("small", k).unwrap(), 21, b);
+    let act: Vec<f32> = (0..b * k * 8).map(|i| ((i * 37 % 101) as f32 / 50.0) - 1.0).collect();
+    let mut scaled = model.clone();
+    scaled.scale_std(0.25).unwrap();
+    assert_ne!(scaled.fingerprint(), model.fingerprint(), "the bounds are part of the architecture");
+    assert!((scaled.config().log_std_min - (model.config().log_std_min + 0.25f32.ln())).abs() < 1e-6);
+    let mut tws = TrainWorkspace::new(&model, b);
+    let h = model.forward_train(&mut tws, &obs, &act, true).unwrap();
+    let (mu, ls, v, q) = (h.mu.to_vec(), h.log_std.to_vec(), h.value.to_vec(), h.q.to_vec());
+    let mut tws = TrainWorkspace::new(&scaled, b);
+    let h = scaled.forward_train(&mut tws, &obs, &act, true).unwrap();
+    assert_eq!((h.mu, h.value, h.q), (&mu[..], &v[..], &q[..]));
+    for (a, s) in ls.iter().zip(h.log_std) {
+        assert!((s - a - 0.25f32.ln()).abs() < 1e-5, "log σ {a} became {s}, expected + ln 0.25");
+        assert!(*s >= scaled.config().log_std_min);
+    }
+    for f in [0.0, -1.0, f32::NAN, f32::INFINITY] {
+        assert!(model.clone().scale_std(f).is_err(), "scale_std({f}) must be refused");
+    }
+}
+
 /// A batch larger than one micro-shard, on 1 and 3 threads, gives the same numbers (up to
 /// matmul rounding) as smaller batches: outputs per sample, gradients as sums over samples,
 /// and, for sampling, the same noise.
