@@ -280,9 +280,18 @@ fn an_archer_checkpoint_starts_ppo_and_evaluates() {
     assert!(ck.with_extension("csv").exists());
     let mut a = small_train_args(dir.path(), "online", "2");
     a.extend(["--init".into(), ck.display().to_string(), "--freeze-actor-iters".into(), "1".into()]);
+    a.extend(["--set".into(), "ppo.init_std_scale=0.5".into()]);
     let a: Vec<&str> = a.iter().map(String::as_str).collect();
     ok(&a);
+    // The run's model is the pretrained one with σ halved: its log σ bounds moved by ln 0.5.
+    let pre = shared::nn::checkpoint::load_model(&ck, None).unwrap();
+    let run_cfg = shared::config::RunConfig::load_with_overrides(&dir.path().join("online/config.toml"), &[]).unwrap();
+    assert_eq!(run_cfg.model, pre.config().with_std_scale(0.5));
     let fin = dir.path().join("online/checkpoints/final.safetensors");
     let e = json(&ok(&["eval", "--checkpoint", s(&fin), "--envs", "2", "--episodes-per-env", "1", "--json", "--quiet"]));
     assert_eq!(e["episodes"], 2);
+    let e = json(&ok(&["eval", "--checkpoint", s(&fin), "--envs", "2", "--episodes-per-env", "1", "--std-scale", "0.5", "--json", "--quiet"]));
+    assert_eq!((e["episodes"].as_u64(), e["std_scale"].as_f64()), (Some(2), Some(0.5)));
+    let err = fails(&["eval", "--checkpoint", s(&fin), "--envs", "2", "--std-scale", "0", "--quiet"]);
+    assert!(err.contains("--std-scale 0") && err.contains("log_std"), "{err}");
 }

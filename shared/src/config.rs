@@ -504,6 +504,7 @@ mod tests {
         }
         let s = RunConfig::resolve("seed1", None, &[]).unwrap();
         assert_eq!((s.ppo.actor_lr, s.ppo.critic_lr, s.ppo.freeze_actor_iters, s.ppo.lr_ramp_iters), (4e-5, 2e-3, 25, 25));
+        assert_eq!((s.ppo.init_std_scale, RunConfig::default().ppo.init_std_scale), (0.25, 1.0));
         assert_eq!(s.ppo.steps_per_env, 96);
         // The reach check keeps raw rewards (tests/learning.rs).
         let r = RunConfig::resolve("reach", None, &[]).unwrap();

@@ -49,6 +49,11 @@ pub struct Args {
     /// Act with the mean of the policy ("without sampling") instead of sampling from it.
     #[arg(long)]
     pub mean_action: bool,
+    /// Sample with the checkpoint's σ multiplied by this factor (its log σ bounds shifted by
+    /// ln f, as `ppo.init_std_scale` does at `train --init`): how much of the success the
+    /// exploration noise costs.
+    #[arg(long, default_value_t = 1.0, conflicts_with = "mean_action")]
+    pub std_scale: f32,
     /// Seed of the envs' randomisation and of the action sampling.
     #[arg(long, default_value_t = 1)]
     pub seed: u64,
@@ -306,9 +311,15 @@ pub fn run(args: Args) -> anyhow::Result<()> {
     }
     let cfg = RunConfig::resolve("default", None, &args.set)?;
     let model = match &args.checkpoint {
-        Some(p) => Some(checkpoint::load_model(p, None).with_context(|| format!("--checkpoint {}: cannot evaluate it", p.display()))?),
+        Some(p) => {
+            let ck = checkpoint::load_std_scaled(p, None, args.std_scale);
+            Some(ck.with_context(|| format!("--checkpoint {}: cannot evaluate it (--std-scale {})", p.display(), args.std_scale))?.model)
+        }
         None => None,
     };
+    if args.std_scale != 1.0 && model.is_none() {
+        bail!("--std-scale applies to a --checkpoint, not to --policy {}", args.policy.as_deref().unwrap_or(""));
+    }
     if args.mean_action && model.is_none() {
         bail!("--mean-action applies to a --checkpoint, not to --policy {}", args.policy.as_deref().unwrap_or(""));
     }
@@ -337,6 +348,7 @@ pub fn run(args: Args) -> anyhow::Result<()> {
         o.insert("policy".into(), name.into());
         o.insert("actions".into(), actions.into());
         o.insert("mean_action".into(), args.mean_action.into());
+        o.insert("std_scale".into(), args.std_scale.into());
         o.insert("chunk_len".into(), k.into());
         o.insert("seed".into(), args.seed.into());
         o.insert("threads".into(), threads.into());
