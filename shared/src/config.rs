@@ -207,8 +207,8 @@ pub struct PpoConfig {
     /// exactly for every input and moves the floor with it; μ, V and Q are unchanged. An
     /// ArCHer policy learns the demonstrations' own noise (σ ≈ 0.05, at the default floor):
     /// evaluated with σ × 0.25 the same checkpoint succeeds in 74 % of episodes instead of
-    /// 50 % (82 % with the mean action), and PPO can lower σ below the old floor
-    /// (docs/results/ppo.md, "The σ floor").
+    /// 50 % (84 % with the mean action), and PPO can lower σ below the old floor; the `seed1`
+    /// preset uses 0.25 (docs/results/ppo.md, "The σ floor").
     pub init_std_scale: f32,
 }
 
