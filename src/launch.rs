@@ -332,6 +332,16 @@ impl Launched {
             for h in self.sup.check()? {
                 match h {
                     Happened::Exited(Role::Learner, status) if status.success() => return Ok(()),
+                    // A child exits with status 0 only when asked to stop. A signal to the whole
+                    // process group (a terminal's Ctrl-C, `timeout`, a job scheduler) reaches the
+                    // children as well as this process, and one may end before this loop has
+                    // seen the flag: that exit is part of the stop, not a failure.
+                    Happened::Exited(role, status) if status.success() || stop.load(Ordering::Relaxed) => {
+                        if !stop.swap(true, Ordering::Relaxed) {
+                            eprintln!("liftrl: the {} process stopped ({status}); stopping the run", role.name());
+                        }
+                        return Ok(());
+                    }
                     Happened::Exited(role, status) => {
                         bail!("the {} process ended ({status}):\n{}", role.name(), log_tail(&self.run.log(&role.name())))
                     }

@@ -147,6 +147,42 @@ fn ctrl_c_writes_a_final_checkpoint_and_resume_continues_from_it() {
     assert!(steps.windows(2).all(|w| w[1] > w[0]), "env steps continue: {steps:?}");
 }
 
+/// SIGINT or SIGTERM to the launcher alone, to its whole process group (what a terminal's
+/// Ctrl-C, `timeout` or a job scheduler send) or to one child alone (which then exits 0 before
+/// the launcher knows of any stop — the order a group signal can also produce), at different
+/// moments of a run: always exit 0 with "stopped", and a final checkpoint that loads.
+#[test]
+fn signals_to_the_launcher_or_its_group_are_clean_stops() {
+    let dir = TempDir::new("signals");
+    let trials = [
+        (SIGINT, "group", 1),
+        (SIGTERM, "group", 2),
+        (SIGINT, "launcher", 2),
+        (SIGTERM, "launcher", 1),
+        (SIGTERM, "actor", 1),
+        (SIGINT, "worker-0", 2),
+        (SIGINT, "group", 3),
+    ];
+    for (trial, (sig, to, after)) in trials.into_iter().enumerate() {
+        let name = format!("run{trial}");
+        let a = small_train_args(dir.path(), &name, "100000");
+        let mut p = Proc::start_group(dir.path(), &name, &args(&a));
+        let run_dir = dir.path().join(&name);
+        wait_for(LONG, || (iterations(&run_dir) >= after).then_some(())).expect("iterations");
+        match to {
+            "group" => p.signal_group(sig),
+            "launcher" => signal(p.pid(), sig),
+            child => signal(processes(&run_dir)[child].0, sig),
+        }
+        let status = p.wait(Duration::from_secs(60)).expect("train stops after the signal");
+        let what = format!("trial {trial}: signal {sig} to the {to}");
+        assert!(status.success(), "{what}: {status}\n{}", p.log());
+        assert!(p.log().contains("stopped"), "{what}: {}", p.log());
+        let ck = run_dir.join("checkpoints/final.safetensors");
+        shared::nn::checkpoint::load(&ck, None).unwrap_or_else(|e| panic!("{what}: the final checkpoint does not load: {e}"));
+    }
+}
+
 #[test]
 fn a_killed_simworker_is_restarted_and_its_lost_segment_is_counted() {
     let dir = TempDir::new("kill-worker");

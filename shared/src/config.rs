@@ -349,6 +349,7 @@ impl RunConfig {
             })?;
             base.insert("model".into(), toml::Value::try_from(preset).expect("a model config serialises"));
         }
+        check_types(&base, &mut overlay, "")?;
         merge(&mut base, overlay);
         let cfg: RunConfig = base
             .try_into()
@@ -367,7 +368,20 @@ impl RunConfig {
     pub fn validate(&self) -> Result<(), ConfigError> {
         let invalid =
             |field: &str, value: String, expected: &str| ConfigError::Invalid { field: field.into(), value, expected: expected.into() };
-        self.env.validate().map_err(|e| invalid("env", String::new(), &e.to_string()))?;
+        // One error shape for the three config modules: the field named by its table.
+        self.env.validate().map_err(|e| ConfigError::Invalid {
+            field: format!("env.{}", e.field),
+            value: e.value.clone(),
+            expected: e.expected.into(),
+        })?;
+        self.model.validate().map_err(|e| match e {
+            crate::nn::ConfigError::Invalid { field, value, expected } => {
+                ConfigError::Invalid { field: format!("model.{field}"), value, expected }
+            }
+            crate::nn::ConfigError::UnknownPreset(name) => {
+                ConfigError::Invalid { field: "model.preset".into(), value: name, expected: "\"small\" or \"base\"".into() }
+            }
+        })?;
         let p = &self.pipeline;
         if p.workers == 0 || p.workers > 64 {
             return Err(invalid("pipeline.workers", p.workers.to_string(), "expected 1..=64"));
@@ -445,6 +459,36 @@ fn merge(base: &mut toml::Table, top: toml::Table) {
             }
         }
     }
+}
+
+/// Checks every value of `overlay` against the type of the default at the same key, so that a
+/// wrong type names its key (`ppo.clip = "abc"`: expected a float) instead of serde's bare
+/// "expected f32". An integer where a float is expected is taken as that float. Keys the
+/// defaults do not have are left to serde (`deny_unknown_fields` names them).
+fn check_types(defaults: &toml::Table, overlay: &mut toml::Table, prefix: &str) -> Result<(), ConfigError> {
+    use toml::Value;
+    for (key, value) in overlay.iter_mut() {
+        let Some(default) = defaults.get(key) else { continue };
+        let field = format!("{prefix}{key}");
+        match (default, &mut *value) {
+            (Value::Table(d), Value::Table(o)) => check_types(d, o, &format!("{field}."))?,
+            (Value::Float(_), Value::Integer(i)) => *value = Value::Float(*i as f64),
+            (d, v) if d.type_str() == v.type_str() => {}
+            (d, v) => {
+                let expected = match d {
+                    Value::Float(_) => "a number".to_string(),
+                    Value::Integer(_) => "an integer".to_string(),
+                    Value::Boolean(_) => "true or false".to_string(),
+                    Value::String(s) => format!("a string (like {s:?})"),
+                    Value::Array(_) => "an array".to_string(),
+                    Value::Table(_) => "a table".to_string(),
+                    Value::Datetime(_) => "a date".to_string(),
+                };
+                return Err(ConfigError::Invalid { field, value: v.to_string(), expected: format!("expected {expected}") });
+            }
+        }
+    }
+    Ok(())
 }
 
 /// Applies `a.b.c=value` to `overlay`; the key must exist in `base` (the full default tree),
@@ -525,6 +569,16 @@ mod tests {
         assert!(e.contains("ppo.gama"), "{e}");
         let e = RunConfig::resolve("default", None, &["ppo.gamma=1.5".into()]).unwrap_err().to_string();
         assert!(e.contains("ppo.gamma") && e.contains("0..=1"), "{e}");
+        let e = RunConfig::resolve("default", None, &["ppo.clip=abc".into()]).unwrap_err().to_string();
+        assert!(e.contains("ppo.clip") && e.contains("abc") && e.contains("a number"), "{e}");
+        let e = RunConfig::resolve("default", None, &["pipeline.workers=1.5".into()]).unwrap_err().to_string();
+        assert!(e.contains("pipeline.workers") && e.contains("an integer"), "{e}");
+        let e = RunConfig::resolve("default", None, &["model.n_heads=5".into()]).unwrap_err().to_string();
+        assert!(e.contains("model.n_heads") && e.contains("d_model"), "{e}");
+        let e = RunConfig::resolve("default", None, &["env.physics_dt=-1".into()]).unwrap_err().to_string();
+        assert!(e.contains("env.physics_dt"), "{e}");
+        let c = RunConfig::resolve("default", None, &["ppo.clip=1".into()]).unwrap();
+        assert_eq!(c.ppo.clip, 1.0, "an integer where a float is expected is that float");
         let e = RunConfig::resolve("default", None, &["ppo.init_std_scale=0".into()]).unwrap_err().to_string();
         assert!(e.contains("ppo.init_std_scale") && e.contains("positive"), "{e}");
         let e = RunConfig::resolve("nope", None, &[]).unwrap_err().to_string();

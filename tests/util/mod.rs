@@ -86,6 +86,32 @@ impl Proc {
         Self { child: Some(child), stderr_path: log }
     }
 
+    /// Starts `liftrl args…` as the leader of a new process group, as a shell job is: a
+    /// [`signal_group`](Self::signal_group) then reaches it and every process it starts.
+    pub fn start_group(dir: &Path, tag: &str, args: &[&str]) -> Self {
+        use std::os::unix::process::CommandExt;
+        let log = dir.join(format!("{tag}.log"));
+        let f = std::fs::File::create(&log).unwrap();
+        let child = liftrl()
+            .args(args)
+            .process_group(0)
+            .stdin(Stdio::null())
+            .stdout(f.try_clone().unwrap())
+            .stderr(f)
+            .spawn()
+            .expect("start liftrl");
+        Self { child: Some(child), stderr_path: log }
+    }
+
+    /// Sends `sig` to its whole process group (it must have been started with
+    /// [`start_group`](Self::start_group)).
+    pub fn signal_group(&self, sig: i32) {
+        // SAFETY: kill(2) has no memory effects on this process.
+        unsafe {
+            libc::kill(-(self.pid() as libc::pid_t), sig);
+        }
+    }
+
     /// Its pid.
     pub fn pid(&self) -> u32 {
         self.child.as_ref().unwrap().id()
