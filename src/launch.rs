@@ -14,7 +14,7 @@ use std::path::PathBuf;
 use std::process::{Child, Command, ExitStatus, Stdio};
 use std::time::{Duration, Instant};
 
-use std::sync::atomic::Ordering;
+use std::sync::atomic::{AtomicBool, Ordering};
 
 use anyhow::{bail, Context};
 use shared::config::RunConfig;
@@ -286,8 +286,11 @@ const START_TIMEOUT: Duration = Duration::from_secs(120);
 
 impl Launched {
     /// Starts the learner (if the topology has one), the actor and the workers, in that
-    /// order, each after the previous ones announced they are ready.
-    pub fn start(run: &RunDir, cfg: &RunConfig, topology: Topology) -> anyhow::Result<Self> {
+    /// order, each after the previous ones announced they are ready. `None` when `stop` was
+    /// set (SIGINT/SIGTERM) or a starting child exited cleanly — a signal to the whole group —
+    /// before the run was up: what had started is stopped again (a learner that was up writes
+    /// its final checkpoint as in any stop).
+    pub fn start(run: &RunDir, cfg: &RunConfig, topology: Topology, stop: &AtomicBool) -> anyhow::Result<Option<Self>> {
         shared::ipc::init_logging();
         let svc = RunServices::new(run.run_id(), cfg.transport_limits(), "launcher")?;
         let stale = svc.cleanup_dead_nodes();
@@ -298,18 +301,26 @@ impl Launched {
         let mut sup = Supervisor::new(run)?;
         let with_learner = topology.learner.is_some();
         let no_learner: Vec<OsString> = if with_learner { Vec::new() } else { vec!["--no-learner".into()] };
+        let mut started = Self { sup, run: run.clone(), svc, inbox, workers: cfg.pipeline.workers, with_learner };
+        let mut stages = Vec::new();
         if let Some(args) = topology.learner {
-            sup.spawn(Role::Learner, args)?;
-            wait_ready(&inbox, &mut sup, event::LEARNER_READY, Role::Learner, run)?;
+            stages.push((Role::Learner, args, event::LEARNER_READY));
         }
         let mut actor_args = topology.actor;
         actor_args.extend(no_learner.iter().cloned());
-        sup.spawn(Role::Actor, actor_args)?;
-        wait_ready(&inbox, &mut sup, event::ACTOR_READY, Role::Actor, run)?;
-        for w in 0..cfg.pipeline.workers {
-            sup.spawn(Role::Worker(w), no_learner.clone())?;
+        stages.push((Role::Actor, actor_args, event::ACTOR_READY));
+        for (role, args, ready) in stages {
+            started.sup.spawn(role, args)?;
+            if !wait_ready(&started.inbox, &mut started.sup, ready, role, run, stop)? {
+                stop.store(true, Ordering::Relaxed);
+                started.shutdown();
+                return Ok(None);
+            }
         }
-        Ok(Self { sup, run: run.clone(), svc, inbox, workers: cfg.pipeline.workers, with_learner })
+        for w in 0..cfg.pipeline.workers {
+            started.sup.spawn(Role::Worker(w), no_learner.clone())?;
+        }
+        Ok(Some(started))
     }
 
     /// Watches the run until the learner finishes, a role fails for good, `stop` is set or
@@ -371,20 +382,32 @@ impl Launched {
     }
 }
 
-/// Waits for `role`'s READY on the launcher's inbox; fails with the tail of its log if it
-/// dies or takes too long.
-fn wait_ready(inbox: &shared::ipc::Inbox, sup: &mut Supervisor, id: usize, role: Role, run: &RunDir) -> anyhow::Result<()> {
+/// Waits for `role`'s READY on the launcher's inbox: `true` once it is ready, `false` if the
+/// start-up is being stopped (`stop` set, or a child exited with status 0, which it does only
+/// when told to stop); fails with the tail of its log if it dies or takes too long.
+fn wait_ready(
+    inbox: &shared::ipc::Inbox,
+    sup: &mut Supervisor,
+    id: usize,
+    role: Role,
+    run: &RunDir,
+    stop: &AtomicBool,
+) -> anyhow::Result<bool> {
     let t0 = Instant::now();
     loop {
+        if stop.load(Ordering::Relaxed) {
+            return Ok(false);
+        }
         if inbox.wait(Duration::from_millis(100))?.has(id) {
-            return Ok(());
+            return Ok(true);
         }
         for h in sup.check()? {
             let (Happened::Exited(r, status) | Happened::Restarted(r, _, status)) = h;
-            {
-                if r == role {
-                    bail!("the {} process failed to start ({status}):\n{}", role.name(), log_tail(&run.log(&role.name())));
-                }
+            if status.success() || stop.load(Ordering::Relaxed) {
+                return Ok(false);
+            }
+            if r == role {
+                bail!("the {} process failed to start ({status}):\n{}", role.name(), log_tail(&run.log(&role.name())));
             }
         }
         if t0.elapsed() > START_TIMEOUT {

@@ -155,6 +155,9 @@ fn ctrl_c_writes_a_final_checkpoint_and_resume_continues_from_it() {
 fn signals_to_the_launcher_or_its_group_are_clean_stops() {
     let dir = TempDir::new("signals");
     let trials = [
+        // 0: during start-up, as soon as the learner is spawned.
+        (SIGINT, "group", 0),
+        (SIGTERM, "launcher", 0),
         (SIGINT, "group", 1),
         (SIGTERM, "group", 2),
         (SIGINT, "launcher", 2),
@@ -168,7 +171,11 @@ fn signals_to_the_launcher_or_its_group_are_clean_stops() {
         let a = small_train_args(dir.path(), &name, "100000");
         let mut p = Proc::start_group(dir.path(), &name, &args(&a));
         let run_dir = dir.path().join(&name);
-        wait_for(LONG, || (iterations(&run_dir) >= after).then_some(())).expect("iterations");
+        if after == 0 {
+            wait_for(LONG, || processes(&run_dir).contains_key("learner").then_some(())).expect("the learner spawned");
+        } else {
+            wait_for(LONG, || (iterations(&run_dir) >= after).then_some(())).expect("iterations");
+        }
         match to {
             "group" => p.signal_group(sig),
             "launcher" => signal(p.pid(), sig),
@@ -179,7 +186,16 @@ fn signals_to_the_launcher_or_its_group_are_clean_stops() {
         assert!(status.success(), "{what}: {status}\n{}", p.log());
         assert!(p.log().contains("stopped"), "{what}: {}", p.log());
         let ck = run_dir.join("checkpoints/final.safetensors");
-        shared::nn::checkpoint::load(&ck, None).unwrap_or_else(|e| panic!("{what}: the final checkpoint does not load: {e}"));
+        // Stopped during start-up, a learner that was not up yet has nothing to save.
+        if after > 0 || ck.exists() {
+            shared::nn::checkpoint::load(&ck, None).unwrap_or_else(|e| panic!("{what}: the final checkpoint does not load: {e}"));
+        }
+        // Every process of the run has ended with it.
+        for (role, (pid, _)) in processes(&run_dir) {
+            // SAFETY: kill(2) with signal 0 only checks that the process exists.
+            let alive = unsafe { libc::kill(pid as libc::pid_t, 0) } == 0;
+            assert!(!alive, "{what}: {role} (pid {pid}) outlived the run");
+        }
     }
 }
 

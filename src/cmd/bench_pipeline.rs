@@ -157,7 +157,9 @@ struct Pipe {
 
 fn pipeline(args: &Args, cfg: &RunConfig, run: &RunDir, stop: &AtomicBool) -> anyhow::Result<Pipe> {
     let learner: Vec<OsString> = vec!["--consume-only".into()];
-    let mut launched = Launched::start(run, cfg, Topology { learner: Some(learner), actor: Vec::new() })?;
+    let Some(mut launched) = Launched::start(run, cfg, Topology { learner: Some(learner), actor: Vec::new() }, stop)? else {
+        anyhow::bail!("stopped during start-up; nothing was measured");
+    };
     let t0 = Instant::now();
     let (warm, end) = (Duration::from_secs_f64(args.warmup), Duration::from_secs_f64(args.warmup + args.seconds));
     // (time, iteration, env steps) at the first metrics after the warm-up and after the end.

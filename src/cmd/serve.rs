@@ -68,7 +68,10 @@ pub fn run(args: Args) -> anyhow::Result<()> {
     if args.mean_action {
         actor_args.push("--mean-action".into());
     }
-    let mut launched = Launched::start(&run, &cfg, Topology { learner: None, actor: actor_args })?;
+    let Some(mut launched) = Launched::start(&run, &cfg, Topology { learner: None, actor: actor_args }, &stop)? else {
+        eprintln!("liftrl: stopped during start-up");
+        return Ok(());
+    };
     eprintln!(
         "liftrl: serving {} in {} ({} workers × {} envs); push another policy with `liftrl swap --run {} <checkpoint>`",
         args.checkpoint.display(),

@@ -91,7 +91,10 @@ pub fn run(args: Args) -> anyhow::Result<()> {
         learner_args.push("--init".into());
         learner_args.push(std::path::absolute(init)?.into_os_string());
     }
-    let mut launched = Launched::start(&run, &cfg, Topology { learner: Some(learner_args), actor: Vec::new() })?;
+    let Some(mut launched) = Launched::start(&run, &cfg, Topology { learner: Some(learner_args), actor: Vec::new() }, &stop)? else {
+        eprintln!("liftrl: stopped during start-up; continue with `liftrl train --resume {}`", run.root().display());
+        return Ok(());
+    };
     eprintln!(
         "liftrl: training in {} ({} workers × {} envs, k = {}, {} iterations); Ctrl-C stops with a final checkpoint",
         run.root().display(),
