@@ -298,7 +298,7 @@ impl Launched {
             eprintln!("liftrl: removed the shared-memory leftovers of {stale} dead process(es)");
         }
         let inbox = svc.inbox("launcher")?;
-        let mut sup = Supervisor::new(run)?;
+        let sup = Supervisor::new(run)?;
         let with_learner = topology.learner.is_some();
         let no_learner: Vec<OsString> = if with_learner { Vec::new() } else { vec!["--no-learner".into()] };
         let mut started = Self { sup, run: run.clone(), svc, inbox, workers: cfg.pipeline.workers, with_learner };
