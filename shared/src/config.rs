@@ -462,7 +462,7 @@ fn merge(base: &mut toml::Table, top: toml::Table) {
 }
 
 /// Checks every value of `overlay` against the type of the default at the same key, so that a
-/// wrong type names its key (`ppo.clip = "abc"`: expected a float) instead of serde's bare
+/// wrong type names its key (`ppo.clip = "abc"`: expected a number) instead of serde's bare
 /// "expected f32". An integer where a float is expected is taken as that float. Keys the
 /// defaults do not have are left to serde (`deny_unknown_fields` names them).
 fn check_types(defaults: &toml::Table, overlay: &mut toml::Table, prefix: &str) -> Result<(), ConfigError> {

@@ -80,26 +80,22 @@ pub struct Proc {
 impl Proc {
     /// Starts `liftrl args…`, stderr and stdout to `<dir>/<tag>.log`.
     pub fn start(dir: &Path, tag: &str, args: &[&str]) -> Self {
-        let log = dir.join(format!("{tag}.log"));
-        let f = std::fs::File::create(&log).unwrap();
-        let child = liftrl().args(args).stdin(Stdio::null()).stdout(f.try_clone().unwrap()).stderr(f).spawn().expect("start liftrl");
-        Self { child: Some(child), stderr_path: log }
+        Self::spawn(liftrl(), dir, tag, args)
     }
 
     /// Starts `liftrl args…` as the leader of a new process group, as a shell job is: a
     /// [`signal_group`](Self::signal_group) then reaches it and every process it starts.
     pub fn start_group(dir: &Path, tag: &str, args: &[&str]) -> Self {
         use std::os::unix::process::CommandExt;
+        let mut cmd = liftrl();
+        cmd.process_group(0);
+        Self::spawn(cmd, dir, tag, args)
+    }
+
+    fn spawn(mut cmd: Command, dir: &Path, tag: &str, args: &[&str]) -> Self {
         let log = dir.join(format!("{tag}.log"));
         let f = std::fs::File::create(&log).unwrap();
-        let child = liftrl()
-            .args(args)
-            .process_group(0)
-            .stdin(Stdio::null())
-            .stdout(f.try_clone().unwrap())
-            .stderr(f)
-            .spawn()
-            .expect("start liftrl");
+        let child = cmd.args(args).stdin(Stdio::null()).stdout(f.try_clone().unwrap()).stderr(f).spawn().expect("start liftrl");
         Self { child: Some(child), stderr_path: log }
     }
 

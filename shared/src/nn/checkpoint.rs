@@ -296,10 +296,16 @@ pub fn load_std_scaled(path: &Path, expect: Option<&ModelConfig>, std_scale: f32
     ck.model
         .scale_std(std_scale)
         .map_err(|e| CheckpointError::from(CheckpointErrorKind::Metadata { key: KEY_CONFIG, reason: e.to_string() }).at(path))?;
-    if let Some((field, expected, found)) = expect.and_then(|want| want.first_difference(ck.model.config())) {
-        return Err(CheckpointError::from(CheckpointErrorKind::ConfigMismatch { field, expected, found }).at(path));
-    }
+    check_expected(expect, ck.model.config()).map_err(|e| e.at(path))?;
     Ok(ck)
+}
+
+/// With `expect`, the config found must match it ([`ModelConfig::first_difference`]).
+fn check_expected(expect: Option<&ModelConfig>, found: &ModelConfig) -> Result<()> {
+    match expect.and_then(|want| want.first_difference(found)) {
+        Some((field, expected, found)) => Err(CheckpointErrorKind::ConfigMismatch { field, expected, found }.into()),
+        None => Ok(()),
+    }
 }
 
 /// [`load`], keeping only the model (inference processes: actor, eval).
@@ -327,11 +333,7 @@ pub fn decode(bytes: &[u8], expect: Option<&ModelConfig>) -> Result<Checkpoint> 
     let cfg: ModelConfig =
         serde_json::from_str(get(KEY_CONFIG)?).map_err(|e| CheckpointErrorKind::Metadata { key: KEY_CONFIG, reason: e.to_string() })?;
     cfg.validate().map_err(|e| CheckpointErrorKind::Metadata { key: KEY_CONFIG, reason: e.to_string() })?;
-    if let Some(want) = expect {
-        if let Some((field, expected, found)) = want.first_difference(&cfg) {
-            return Err(CheckpointErrorKind::ConfigMismatch { field, expected, found }.into());
-        }
-    }
+    check_expected(expect, &cfg)?;
     let nm: ObsNormMeta =
         serde_json::from_str(get(KEY_OBS_NORM)?).map_err(|e| CheckpointErrorKind::Metadata { key: KEY_OBS_NORM, reason: e.to_string() })?;
     let tm: Option<TrainMeta> = match meta.get(KEY_TRAIN) {
