@@ -1,17 +1,22 @@
 #!/usr/bin/env python3
 """liftrl against its peers, side by side in one run on this machine.
 
-Runs `liftrl bench sim --policy random` and MuJoCo stepping the same scene
-(bench/peers/mujoco_lift.py) in turn, A B A B …, at the same envs, threads and seconds, and
-prints each pair's ratio (ours / MuJoCo's env-steps/s) with the min–max over the pairs. The
-pairs are taken one right after the other so that a change in the machine's load hits both
-sides of a pair alike; the load average is reported with every run.
+Two comparisons, each run in turn with its peer, A B A B …, at the same sizes and threads:
+- sim: `liftrl bench sim --policy random` against MuJoCo stepping the same scene
+  (bench/peers/mujoco_lift.py), env-steps/s at the same envs, threads and seconds;
+- policy: `liftrl bench policy` against PyTorch running the same model from the same checkpoint
+  (bench/peers/torch_policy.py), inference chunks/s at batch 64 and PPO training samples/s at
+  minibatch 512.
+Each pair's ratio is ours / the peer's, reported with the min–max over the pairs. The pairs are
+taken one right after the other so that a change in the machine's load hits both sides of a
+pair alike; the load average is reported with every run.
 
 Usage:
-  bench/peers/setup.sh                     # once: MuJoCo into bench/peers/.venv
+  bench/peers/setup.sh [--torch]           # once: MuJoCo (and PyTorch) into bench/peers/.venv
   cargo build --release
-  python3 bench/compare.py                 # 1 and 2 threads, 5 pairs each, 10 s per run
-  python3 bench/compare.py --threads 1 --pairs 3 --seconds 5 --json
+  python3 bench/compare.py                 # both; 1 and 2 threads, 5 pairs each
+  python3 bench/compare.py --only sim --threads 1 --pairs 3 --seconds 5 --json
+  python3 bench/compare.py --only policy --threads 1 --torch-compile
 
 Standard library only; the peer runs in bench/peers/.venv.
 """
@@ -22,6 +27,7 @@ import os
 import statistics
 import subprocess
 import sys
+import tempfile
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 
@@ -33,14 +39,74 @@ def run_json(cmd):
     return json.loads(p.stdout)
 
 
+def sim_pairs(a, t):
+    peer = os.path.join(ROOT, "bench", "peers", "mujoco_lift.py")
+    common = ["--envs", str(a.envs), "--threads", str(t), "--seconds", str(a.seconds), "--json"]
+    pairs, version = [], None
+    for i in range(a.pairs):
+        ours = run_json([a.liftrl, "bench", "sim", "--policy", "random"] + common)
+        theirs = run_json([a.python, peer] + common)
+        version = theirs["mujoco_version"]
+        ratio = ours["env_steps_per_s"] / theirs["env_steps_per_s"]
+        pairs.append({"liftrl": ours["env_steps_per_s"], "mujoco": theirs["env_steps_per_s"], "ratio": ratio, "loadavg_1min": theirs["loadavg_1min"]})
+        if not a.json:
+            print("sim, threads %d, pair %d: liftrl %.0f, mujoco %.0f env-steps/s, ratio %.2f (load %.2f)" % (t, i + 1, pairs[-1]["liftrl"], pairs[-1]["mujoco"], ratio, pairs[-1]["loadavg_1min"]), file=sys.stderr)
+    ratios = [p["ratio"] for p in pairs]
+    return {
+        "peer": "mujoco",
+        "mujoco_version": version,
+        "envs": a.envs,
+        "threads": t,
+        "seconds": a.seconds,
+        "pairs": pairs,
+        "ratio_median": statistics.median(ratios),
+        "ratio_min": min(ratios),
+        "ratio_max": max(ratios),
+    }
+
+
+def policy_pairs(a, t, checkpoint):
+    peer = os.path.join(ROOT, "bench", "peers", "torch_policy.py")
+    sizes = ["--batch", "64", "--minibatch", "512", "--threads", str(t), "--seconds", str(a.policy_seconds), "--repeat", "3", "--json"]
+    pairs, version = [], None
+    for i in range(a.pairs):
+        ours = run_json([a.liftrl, "bench", "policy", "--preset", "small"] + sizes)
+        theirs = run_json([a.python, peer, "--checkpoint", checkpoint] + sizes + (["--compile"] if a.torch_compile else []))
+        version = theirs["torch_version"]
+        p = {"loadavg_1min": theirs["loadavg_1min"]}
+        for what, key in [("infer", "infer_chunks_per_s"), ("train", "train_samples_per_s")]:
+            p[what] = {"liftrl": ours[key], "pytorch": theirs[key], "ratio": ours[key] / theirs[key]}
+        pairs.append(p)
+        if not a.json:
+            print(
+                "policy, threads %d, pair %d: inference liftrl %.0f, pytorch %.0f chunks/s (%.2f); training liftrl %.0f, pytorch %.0f samples/s (%.2f) (load %.2f)"
+                % (t, i + 1, p["infer"]["liftrl"], p["infer"]["pytorch"], p["infer"]["ratio"], p["train"]["liftrl"], p["train"]["pytorch"], p["train"]["ratio"], p["loadavg_1min"]),
+                file=sys.stderr,
+            )
+    out = {"peer": "pytorch", "torch_version": version, "torch_compile": a.torch_compile, "threads": t, "batch": 64, "minibatch": 512, "pairs": pairs}
+    for what in ["infer", "train"]:
+        ratios = [p[what]["ratio"] for p in pairs]
+        out[what] = {
+            "liftrl_median": statistics.median(p[what]["liftrl"] for p in pairs),
+            "pytorch_median": statistics.median(p[what]["pytorch"] for p in pairs),
+            "ratio_median": statistics.median(ratios),
+            "ratio_min": min(ratios),
+            "ratio_max": max(ratios),
+        }
+    return out
+
+
 def main():
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0], formatter_class=argparse.RawDescriptionHelpFormatter, epilog=__doc__.split("\n\n", 1)[1])
     ap.add_argument("--liftrl", default=os.path.join(ROOT, "target", "release", "liftrl"), help="the liftrl binary (default: target/release/liftrl)")
-    ap.add_argument("--python", default=os.path.join(ROOT, "bench", "peers", ".venv", "bin", "python"), help="Python with mujoco (default: bench/peers/.venv)")
-    ap.add_argument("--envs", type=int, default=64)
+    ap.add_argument("--python", default=os.path.join(ROOT, "bench", "peers", ".venv", "bin", "python"), help="Python with the peers (default: bench/peers/.venv)")
+    ap.add_argument("--only", choices=["sim", "policy"], help="run one comparison (default: both)")
+    ap.add_argument("--envs", type=int, default=64, help="sim: envs (default 64)")
     ap.add_argument("--threads", type=int, action="append", help="thread counts (repeatable; default 1 and 2)")
-    ap.add_argument("--pairs", type=int, default=5, help="A B pairs per thread count (default 5)")
-    ap.add_argument("--seconds", type=float, default=10.0, help="measured seconds per run (default 10)")
+    ap.add_argument("--pairs", type=int, default=5, help="A B pairs per comparison and thread count (default 5)")
+    ap.add_argument("--seconds", type=float, default=10.0, help="sim: measured seconds per run (default 10)")
+    ap.add_argument("--policy-seconds", type=float, default=1.0, help="policy: seconds per timed run, 3 runs per figure (default 1)")
+    ap.add_argument("--torch-compile", action="store_true", help="policy: run the PyTorch peer under torch.compile (~1 min of compiling per run)")
     ap.add_argument("--json", action="store_true", help="print one JSON object instead of the table")
     a = ap.parse_args()
     threads = a.threads or [1, 2]
@@ -49,41 +115,33 @@ def main():
             raise SystemExit("compare.py: %s not found at %s" % (what, os.path.relpath(path)))
     if a.pairs < 1:
         raise SystemExit("compare.py: --pairs must be at least 1")
-    peer = os.path.join(ROOT, "bench", "peers", "mujoco_lift.py")
-    results = []
-    for t in threads:
-        common = ["--envs", str(a.envs), "--threads", str(t), "--seconds", str(a.seconds), "--json"]
-        pairs = []
-        for i in range(a.pairs):
-            ours = run_json([a.liftrl, "bench", "sim", "--policy", "random"] + common)
-            theirs = run_json([a.python, peer] + common)
-            ratio = ours["env_steps_per_s"] / theirs["env_steps_per_s"]
-            pairs.append({"liftrl": ours["env_steps_per_s"], "mujoco": theirs["env_steps_per_s"], "ratio": ratio, "loadavg_1min": theirs["loadavg_1min"]})
-            if not a.json:
-                print("threads %d pair %d: liftrl %.0f, mujoco %.0f env-steps/s, ratio %.2f (load %.2f)" % (t, i + 1, pairs[-1]["liftrl"], pairs[-1]["mujoco"], ratio, pairs[-1]["loadavg_1min"]), file=sys.stderr)
-        ratios = [p["ratio"] for p in pairs]
-        results.append(
-            {
-                "peer": "mujoco",
-                "mujoco_version": theirs["mujoco_version"],
-                "envs": a.envs,
-                "threads": t,
-                "seconds": a.seconds,
-                "pairs": pairs,
-                "ratio_median": statistics.median(ratios),
-                "ratio_min": min(ratios),
-                "ratio_max": max(ratios),
-            }
-        )
+    out = {}
+    if a.only in (None, "sim"):
+        out["sim"] = [sim_pairs(a, t) for t in threads]
+    if a.only in (None, "policy"):
+        with tempfile.TemporaryDirectory(prefix="liftrl-compare-") as d:
+            checkpoint = os.path.join(d, "model.safetensors")
+            # The model both sides time: ours writes it, the peer loads it with the README's loader.
+            run_json([a.liftrl, "bench", "policy", "--preset", "small", "--infer-only", "--seconds", "0.1", "--repeat", "1", "--save-model", checkpoint, "--json"])
+            out["policy"] = [policy_pairs(a, t, checkpoint) for t in threads]
     if a.json:
-        print(json.dumps({"sim": results}))
+        print(json.dumps(out))
         return
-    print("simulation, %d envs, random actions (liftrl bench sim vs bench/peers/mujoco_lift.py)" % a.envs)
-    print("%-8s %14s %14s %22s" % ("threads", "liftrl /s", "mujoco /s", "ratio median (min-max)"))
-    for r in results:
-        ours = statistics.median(p["liftrl"] for p in r["pairs"])
-        theirs = statistics.median(p["mujoco"] for p in r["pairs"])
-        print("%-8d %14.0f %14.0f %10.2f (%.2f-%.2f)" % (r["threads"], ours, theirs, r["ratio_median"], r["ratio_min"], r["ratio_max"]))
+    if "sim" in out:
+        print("simulation, %d envs, random actions (liftrl bench sim vs bench/peers/mujoco_lift.py)" % a.envs)
+        print("%-8s %14s %14s %22s" % ("threads", "liftrl /s", "mujoco /s", "ratio median (min-max)"))
+        for r in out["sim"]:
+            ours = statistics.median(p["liftrl"] for p in r["pairs"])
+            theirs = statistics.median(p["mujoco"] for p in r["pairs"])
+            print("%-8d %14.0f %14.0f %10.2f (%.2f-%.2f)" % (r["threads"], ours, theirs, r["ratio_median"], r["ratio_min"], r["ratio_max"]))
+    if "policy" in out:
+        mode = "torch.compile" if a.torch_compile else "eager"
+        print("policy, small model, k = 4 (liftrl bench policy vs bench/peers/torch_policy.py, PyTorch %s)" % mode)
+        print("%-8s %-28s %12s %12s %22s" % ("threads", "figure", "liftrl /s", "pytorch /s", "ratio median (min-max)"))
+        for r in out["policy"]:
+            for what, label in [("infer", "inference chunks, batch 64"), ("train", "PPO samples, minibatch 512")]:
+                x = r[what]
+                print("%-8d %-28s %12.0f %12.0f %10.2f (%.2f-%.2f)" % (r["threads"], label, x["liftrl_median"], x["pytorch_median"], x["ratio_median"], x["ratio_min"], x["ratio_max"]))
 
 
 if __name__ == "__main__":

@@ -9,8 +9,9 @@
 //!   samples/s.
 //!
 //! GFLOP/s are the model's counted matmul + attention FLOPs ([`ActorCritic::flops`]) times the
-//! rate, next to the machine's peak (AVX-512: 2 FMA units × 16 f32 lanes × 2 = 64 FLOP/cycle per
-//! core, at the clock `/proc/cpuinfo` reports). Progress goes to stderr, the result to stdout.
+//! rate, next to the machine's peak: the f32 FLOPs per cycle of the instruction set the loops
+//! run with ([`shared::nn::simd_peak`]: AVX-512 64, AVX2 32, per core with 2 FMA units) at the
+//! clock `/proc/cpuinfo` reports. Progress goes to stderr, the result to stdout.
 
 use std::time::{Duration, Instant};
 
@@ -55,6 +56,10 @@ pub struct Args {
     /// Only measure training.
     #[arg(long)]
     train_only: bool,
+    /// Also write the timed model (its initial weights and observation statistics) as a
+    /// checkpoint, for a peer to time the same model (`bench/peers/torch_policy.py`).
+    #[arg(long, value_name = "PATH")]
+    save_model: Option<std::path::PathBuf>,
     /// Print one JSON object instead of a table.
     #[arg(long)]
     json: bool,
@@ -149,6 +154,10 @@ pub fn run(args: Args) -> anyhow::Result<()> {
     // Observations of the right scale for a normaliser that has seen them.
     let warm_obs = uniform(1024 * obs_dim, 1.0);
     model.obs_norm_mut().update(&warm_obs);
+    if let Some(path) = &args.save_model {
+        shared::nn::checkpoint::save(path, &model, None).with_context(|| format!("--save-model {}", path.display()))?;
+        eprintln!("wrote the timed model to {}", path.display());
+    }
 
     let infer = if args.train_only {
         None
@@ -205,7 +214,8 @@ pub fn run(args: Args) -> anyhow::Result<()> {
         Some(rate)
     };
 
-    let peak = clock_ghz().map(|ghz| ghz * 64.0);
+    let (simd, flops_per_cycle) = shared::nn::simd_peak();
+    let peak = clock_ghz().map(|ghz| ghz * flops_per_cycle);
     let gflops = |rate: &Rate, per: u64| rate.median * per as f64 / 1e9;
     if args.json {
         let mut o = serde_json::json!({
@@ -218,6 +228,7 @@ pub fn run(args: Args) -> anyhow::Result<()> {
             "repeat": args.repeat,
             "seconds": args.seconds,
             "load_avg_1m": load,
+            "simd": simd,
             "peak_gflops_per_thread": peak,
             "flops_per_chunk": flops.infer_per_chunk,
             "flops_per_train_sample": flops.train_step_per_sample,
@@ -239,7 +250,7 @@ pub fn run(args: Args) -> anyhow::Result<()> {
         println!("{o}");
     } else {
         let peak_all = peak.map(|p| p * args.threads as f64);
-        let pct = |g: f64| peak_all.map_or(String::new(), |p| format!(" ({:.0}% of {p:.0} GFLOP/s peak)", 100.0 * g / p));
+        let pct = |g: f64| peak_all.map_or(String::new(), |p| format!(" ({:.0}% of {p:.0} GFLOP/s {simd} peak)", 100.0 * g / p));
         println!("preset {} k={k} ({} params), {} thread(s)", args.preset, model.num_params(), args.threads);
         if let Some(r) = &infer {
             let g = gflops(r, flops.infer_per_chunk);

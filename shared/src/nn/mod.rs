@@ -98,4 +98,5 @@ pub use model::{ActMode, ActorCritic, FlopCount, HeadGradBuf, HeadGrads, Heads, 
 pub use norm::ObsNorm;
 pub use optim::{polyak_update, AdamW, AdamWConfig, OptimError, StepStats};
 pub use params::{Init, ParamEntry, ParamGroup, ParamLayout};
+pub use simd::simd_peak;
 pub use train::{TrainWorkspace, MICRO_BATCH};

@@ -37,6 +37,17 @@ pub(crate) fn level() -> Level {
     Level::Base
 }
 
+/// The instruction set the hand-written loops run with on this CPU, and the f32 FLOPs per cycle
+/// and core its vectors allow, assuming two FMA units (true of the Xeons and EPYCs we run on):
+/// AVX-512 2 × 16 lanes × 2, AVX2 2 × 8 × 2, baseline SSE2 a multiply and an add of 4 lanes.
+pub fn simd_peak() -> (&'static str, f64) {
+    match level() {
+        Level::V4 => ("avx512", 64.0),
+        Level::V3 => ("avx2", 32.0),
+        Level::Base => ("baseline", 8.0),
+    }
+}
+
 /// Defines `fn name(args) -> ret { body }` compiled for each [`Level`] and dispatched at run
 /// time. The body must not be generic; helpers it calls must be `#[inline(always)]` so they are
 /// compiled with the caller's target features.
