@@ -68,8 +68,13 @@ fn pct(x: f32) -> String {
 pub fn describe(m: &IterationMetrics) -> String {
     let ret = if m.mean_return.is_finite() { format!("{:.2}", m.mean_return) } else { "–".into() };
     format!(
-        "| {:.1}k steps/s | {:.2}M steps | lag {:.1} ({:.0}–{:.0}) | return {ret} | success {} | lift {} | EV {} | KL {}{}",
+        "| {:.1}k steps/s{} | {:.2}M steps | lag {:.1} ({:.0}–{:.0}) | return {ret} | success {} | lift {} | EV {} | KL {}{}",
         m.env_steps_per_s / 1e3,
+        if m.bound_env_steps_per_s.is_finite() && m.bound_env_steps_per_s > 0.0 {
+            format!(" ({:.0}% of {:.1}k)", 100.0 * m.env_steps_per_s / m.bound_env_steps_per_s, m.bound_env_steps_per_s / 1e3)
+        } else {
+            String::new()
+        },
         m.env_steps as f64 / 1e6,
         m.lag_mean,
         m.lag_min,

@@ -80,6 +80,25 @@ fn train_runs_end_to_end_and_every_segment_arrives_once_in_order() {
     let samples = 2 * 2 * 4;
     assert!(learner.iter().all(|&c| c == (samples * 6 * 4 + (5 * samples + 2 * samples) * (36 + 32) * 4) as u64), "{learner:?}");
 
+    // CPU accounting: every stage's CPU is measured, and the processes together cannot have
+    // used more CPU than the cores give in the run's wall-clock (the bound is at least the
+    // rate). Iteration 1 is left out of the sum: its data's CPU started before the learner's
+    // clock did.
+    let cores = std::thread::available_parallelism().map_or(1, |n| n.get()) as f64;
+    let cpu: Vec<f64> = ["perf/worker_cpu_s", "perf/actor_cpu_s", "perf/learner_cpu_s"]
+        .iter()
+        .map(|col| {
+            let v: Vec<f64> = column(&metrics, col);
+            assert!(v.iter().all(|&x| x > 0.0), "{col}: {v:?}");
+            v[1..].iter().sum()
+        })
+        .collect();
+    let wall: Vec<f64> = column(&metrics, "wall_s");
+    let (used, available) = (cpu.iter().sum::<f64>(), cores * (wall[wall.len() - 1] - wall[0]));
+    assert!(used <= 1.05 * available + 0.05, "{cpu:?} CPU-s used in {available:.3} core-s");
+    let of_bound: Vec<f64> = column(&metrics, "perf/of_bound");
+    assert!(of_bound.iter().all(|&f| f > 0.0 && f.is_finite()), "{of_bound:?}");
+
     // The critic diagnostics are logged every iteration.
     for col in ["loss/explained_variance", "loss/value_rel", "critic/return_abs_mean", "loss/update_kl", "ratio/first_mean"] {
         let v: Vec<f64> = column(&metrics, col);
@@ -154,19 +173,24 @@ fn ctrl_c_writes_a_final_checkpoint_and_resume_continues_from_it() {
 #[test]
 fn signals_to_the_launcher_or_its_group_are_clean_stops() {
     let dir = TempDir::new("signals");
+    // (signal, to whom, after how many iterations (0: during start-up, as soon as the learner
+    // is spawned), a second one how many ms after the first (a second Ctrl-C while the final
+    // checkpoint is written; it does not cut the stop short)).
     let trials = [
-        // 0: during start-up, as soon as the learner is spawned.
-        (SIGINT, "group", 0),
-        (SIGTERM, "launcher", 0),
-        (SIGINT, "group", 1),
-        (SIGTERM, "group", 2),
-        (SIGINT, "launcher", 2),
-        (SIGTERM, "launcher", 1),
-        (SIGTERM, "actor", 1),
-        (SIGINT, "worker-0", 2),
-        (SIGINT, "group", 3),
+        (SIGINT, "group", 0, None),
+        (SIGTERM, "launcher", 0, None),
+        (SIGINT, "group", 1, None),
+        (SIGTERM, "group", 2, None),
+        (SIGINT, "launcher", 2, None),
+        (SIGTERM, "launcher", 1, None),
+        (SIGTERM, "actor", 1, None),
+        (SIGINT, "worker-0", 2, None),
+        (SIGINT, "group", 3, None),
+        (SIGINT, "group", 2, Some(0)),
+        (SIGINT, "group", 1, Some(150)),
+        (SIGTERM, "launcher", 2, Some(50)),
     ];
-    for (trial, (sig, to, after)) in trials.into_iter().enumerate() {
+    for (trial, (sig, to, after, twice)) in trials.into_iter().enumerate() {
         let name = format!("run{trial}");
         let a = small_train_args(dir.path(), &name, "100000");
         let mut p = Proc::start_group(dir.path(), &name, &args(&a));
@@ -176,19 +200,30 @@ fn signals_to_the_launcher_or_its_group_are_clean_stops() {
         } else {
             wait_for(LONG, || (iterations(&run_dir) >= after).then_some(())).expect("iterations");
         }
-        match to {
+        let send = || match to {
             "group" => p.signal_group(sig),
             "launcher" => signal(p.pid(), sig),
             child => signal(processes(&run_dir)[child].0, sig),
+        };
+        send();
+        if let Some(ms) = twice {
+            std::thread::sleep(Duration::from_millis(ms));
+            send();
         }
         let status = p.wait(Duration::from_secs(60)).expect("train stops after the signal");
-        let what = format!("trial {trial}: signal {sig} to the {to}");
+        let what = format!("trial {trial}: signal {sig} to the {to}{}", if twice.is_some() { " twice" } else { "" });
         assert!(status.success(), "{what}: {status}\n{}", p.log());
         assert!(p.log().contains("stopped"), "{what}: {}", p.log());
         let ck = run_dir.join("checkpoints/final.safetensors");
         // Stopped during start-up, a learner that was not up yet has nothing to save.
         if after > 0 || ck.exists() {
             shared::nn::checkpoint::load(&ck, None).unwrap_or_else(|e| panic!("{what}: the final checkpoint does not load: {e}"));
+        }
+        // The metrics are flushed: whole rows only, at least the iterations seen.
+        if after > 0 {
+            let text = std::fs::read_to_string(run_dir.join("metrics.csv")).unwrap();
+            assert!(text.ends_with('\n'), "{what}: metrics.csv ends in a partial row");
+            assert!(read_csv(&run_dir.join("metrics.csv")).len() >= after, "{what}");
         }
         // Every process of the run has ended with it.
         for (role, (pid, _)) in processes(&run_dir) {

@@ -47,6 +47,11 @@ pub const COLUMNS: &[&str] = &[
     "loss/grad_norm",
     "train/raise_rate",
     "data/learner_copied_bytes",
+    "perf/worker_cpu_s",
+    "perf/actor_cpu_s",
+    "perf/learner_cpu_s",
+    "perf/bound_env_steps_per_s",
+    "perf/of_bound",
 ];
 
 /// Time spent in each pipeline stage by the processes that produced an iteration's data,
@@ -66,6 +71,12 @@ pub struct StageSums {
     /// Payload bytes the producers copied into their samples from memory of their own (the
     /// workers' observation parts and per-env scalars, the actor's actions, log π and V).
     pub payload_copied_bytes: u64,
+    /// CPU seconds the worker processes used producing the data (all their threads: physics
+    /// and the per-chunk transport work), from the step headers' `cpu_ns`.
+    pub worker_cpu_s: f64,
+    /// CPU seconds the actor used for the data's action samples (inference and the work in
+    /// between), from the action headers' `cpu_ns`.
+    pub actor_cpu_s: f64,
 }
 
 /// One row; fields follow [`COLUMNS`].
@@ -94,10 +105,32 @@ pub struct Row {
     pub update: crate::ppo::UpdateStats,
     pub policy_version: u64,
     pub raise_rate: f64,
+    /// The learner process's CPU seconds over the iteration (collect, update, publish, log).
+    pub learner_cpu_s: f64,
+    /// Cores available to the run (the bound's numerator).
+    pub cores: usize,
+    /// Env steps in this iteration's data.
+    pub iteration_env_steps: u64,
 }
 
 impl Row {
-    fn values(&self) -> [String; 40] {
+    /// Env-steps/s the machine would reach if its cores were busy all the time with this
+    /// iteration's work: `cores × env steps / (worker + actor + learner CPU seconds)`. The CPU
+    /// times are the stages' own costs (a stage that shares a core takes longer on the clock,
+    /// not in CPU), so this is the bound the stages' standalone costs imply, and
+    /// `env_steps_per_s / bound` is how much of the machine the pipeline keeps busy.
+    pub fn bound_env_steps_per_s(&self) -> f64 {
+        let cpu = self.stages.worker_cpu_s + self.stages.actor_cpu_s + self.learner_cpu_s;
+        if cpu > 0.0 {
+            self.cores as f64 * self.iteration_env_steps as f64 / cpu
+        } else {
+            f64::NAN
+        }
+    }
+}
+
+impl Row {
+    fn values(&self) -> [String; 45] {
         let f = |x: f64| if x.is_finite() { format!("{x:.6}") } else { String::new() };
         let u = &self.update;
         [
@@ -141,6 +174,11 @@ impl Row {
             f(u.grad_norm),
             f(self.raise_rate),
             u.rollout_bytes_copied.to_string(),
+            format!("{:.6}", self.stages.worker_cpu_s),
+            format!("{:.6}", self.stages.actor_cpu_s),
+            format!("{:.6}", self.learner_cpu_s),
+            f(self.bound_env_steps_per_s()),
+            f(self.env_steps_per_s / self.bound_env_steps_per_s()),
         ]
     }
 }

@@ -23,7 +23,7 @@ use iceoryx2::port::publisher::Publisher;
 use iceoryx2::port::subscriber::Subscriber;
 use iceoryx2::port::update_connections::UpdateConnections;
 use shared::config::RunConfig;
-use shared::ipc::payload::{now_ns, weights_source, ActionHeader, IterationMetrics, StepHeader, StepLayout, Text256, WeightsHeader};
+use shared::ipc::payload::{now_ns, process_cpu_ns, weights_source, ActionHeader, IterationMetrics, StepHeader, StepLayout, Text256, WeightsHeader};
 use shared::ipc::{event, stream_subscriber, Doorbell, Inbox, Ipc, IpcError, RunServices};
 use shared::rundir::RunDir;
 
@@ -293,6 +293,8 @@ pub fn run(opts: LearnerOptions, stop: &AtomicBool) -> Result<LearnerSummary, Le
     let mut summary = LearnerSummary::default();
     let mut env_steps_total = ppo.env_steps();
     let wall0 = Instant::now();
+    let mut last_iter_end_cpu = process_cpu_ns();
+    let cores = std::thread::available_parallelism().map_or(1, |n| n.get());
     let worker_timeout = Duration::from_secs_f32(cfg.pipeline.worker_timeout_s);
     let step_layout = StepLayout::new(cfg.pipeline.envs_per_worker);
     let mut last_iter_end_s = 0.0f64;
@@ -352,6 +354,9 @@ pub fn run(opts: LearnerOptions, stop: &AtomicBool) -> Result<LearnerSummary, Le
         // of this iteration was gathered while the previous update ran.
         let iter_s = (wall_s - last_iter_end_s).max(1e-9);
         last_iter_end_s = wall_s;
+        let cpu = process_cpu_ns();
+        let learner_cpu_s = cpu.saturating_sub(last_iter_end_cpu) as f64 * 1e-9;
+        last_iter_end_cpu = cpu;
         let env_steps_iter = ep.env_steps;
         let row = Row {
             iteration: version,
@@ -375,6 +380,9 @@ pub fn run(opts: LearnerOptions, stop: &AtomicBool) -> Result<LearnerSummary, Le
             update: stats,
             policy_version: version,
             raise_rate: ep.raise_rate(),
+            learner_cpu_s,
+            cores,
+            iteration_env_steps: env_steps_iter,
         };
         csv.write(&row).map_err(|source| LearnerError::Metrics { path: csv.path().to_path_buf(), source })?;
         // The checkpoint comes before the metrics: a launcher that records an evaluation
@@ -387,6 +395,7 @@ pub fn run(opts: LearnerOptions, stop: &AtomicBool) -> Result<LearnerSummary, Le
             iteration: version,
             env_steps: env_steps_total,
             env_steps_per_s: row.env_steps_per_s as f32,
+            bound_env_steps_per_s: row.bound_env_steps_per_s() as f32,
             mean_return: row.mean_return as f32,
             success_rate: row.success_rate as f32,
             lift_rate: row.lift_rate as f32,
@@ -496,12 +505,14 @@ fn tally(segments: &[Segment], layout: &StepLayout, ep: &mut EpisodeTally) -> St
             stages.wait_s += s(h.wait_ns);
             stages.transport_s += s(h.actions_received_at_ns.saturating_sub(h.actions_sent_at_ns));
             stages.payload_copied_bytes += h.payload_copied_bytes;
+            stages.worker_cpu_s += s(h.cpu_ns);
         }
         for a in &seg.actions {
             let h = a.user_header();
             stages.infer_s += s(h.infer_ns);
             stages.transport_s += s(h.received_at_ns.saturating_sub(h.step_sent_at_ns));
             stages.payload_copied_bytes += h.payload_copied_bytes;
+            stages.actor_cpu_s += s(h.cpu_ns);
         }
     }
     stages

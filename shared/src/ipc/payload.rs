@@ -24,6 +24,18 @@ pub fn now_ns() -> u64 {
     std::time::SystemTime::now().duration_since(std::time::UNIX_EPOCH).map(|d| d.as_nanos() as u64).unwrap_or(0)
 }
 
+/// CPU time this process has used so far, all its threads, in nanoseconds
+/// (`CLOCK_PROCESS_CPUTIME_ID`; 0 where the clock is unavailable). Differences of it are what a
+/// stage cost in CPU, unlike wall-clock stage times, which grow when the stage shares a core.
+pub fn process_cpu_ns() -> u64 {
+    let mut ts = libc::timespec { tv_sec: 0, tv_nsec: 0 };
+    // SAFETY: `ts` is a valid, writable timespec; the call only writes it.
+    if unsafe { libc::clock_gettime(libc::CLOCK_PROCESS_CPUTIME_ID, &mut ts) } != 0 {
+        return 0;
+    }
+    ts.tv_sec as u64 * 1_000_000_000 + ts.tv_nsec as u64
+}
+
 /// Fixed-size, NUL-padded UTF-8 text for headers (a refusal reason, a checkpoint name).
 #[repr(C)]
 #[derive(Clone, Copy, ZeroCopySend)]
@@ -125,6 +137,11 @@ pub struct StepHeader {
     /// cube, goal, orientation, last action) and the 9 scalars of the chunk's outcome; the
     /// joint positions are computed into the sample.
     pub payload_copied_bytes: u64,
+    /// CPU time of the worker process, all its threads ([`process_cpu_ns`]), since it sent its
+    /// previous sample: the physics of the chunk this sample closes and everything else the
+    /// worker did for it (waiting on events, loaning, sending). 0 in an incarnation's first
+    /// sample.
+    pub cpu_ns: u64,
 }
 
 /// Slice layout of a step batch with E envs (struct of arrays, each field E × width floats).
@@ -281,6 +298,10 @@ pub struct ActionHeader {
     /// computes actions, log π and V in its workspace and copies them in (k·8 + 2 floats per
     /// env).
     pub payload_copied_bytes: u64,
+    /// CPU time of the actor process, all its threads ([`process_cpu_ns`]), since it sent its
+    /// previous action sample (to any worker): this batch's inference and whatever else the
+    /// actor did in between (receiving, weight swaps).
+    pub cpu_ns: u64,
 }
 
 /// Slice layout of an action batch: E envs, chunk length k.
@@ -429,6 +450,9 @@ pub struct IterationMetrics {
     pub env_steps: u64,
     /// Env-steps/s over the last iteration (wall clock).
     pub env_steps_per_s: f32,
+    /// Env-steps/s the iteration's work would run at with every core busy (its CPU cost:
+    /// workers, actor and learner; NaN if unmeasured).
+    pub bound_env_steps_per_s: f32,
     /// Mean return of episodes finished in the iteration's data (NaN if none).
     pub mean_return: f32,
     /// Success rate of those episodes (NaN if none).
@@ -456,6 +480,21 @@ pub struct IterationMetrics {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn process_cpu_clock_advances_with_work() {
+        let t0 = process_cpu_ns();
+        assert!(t0 > 0, "CLOCK_PROCESS_CPUTIME_ID unavailable");
+        // Busy work advances it (the loop ends once it has, or fails after 20 s of wall time).
+        let (start, t1) = (std::time::Instant::now(), t0);
+        let mut x = 1u64;
+        while process_cpu_ns() - t1 < 20_000_000 {
+            for _ in 0..10_000 {
+                x = std::hint::black_box(x.wrapping_mul(6364136223846793005).wrapping_add(1));
+            }
+            assert!(start.elapsed().as_secs() < 20, "20 ms of busy work never showed on the CPU clock");
+        }
+    }
 
     #[test]
     fn step_views_tile_the_slice() {
