@@ -215,3 +215,112 @@ fn swaps_take_effect_from_the_next_batch_and_misfits_are_refused_while_the_run_g
     signal(serve.pid(), SIGINT);
     assert!(serve.wait(Duration::from_secs(60)).expect("serve stops").success(), "{}", serve.log());
 }
+
+/// A hundred bad checkpoints, each pushed with `liftrl swap` into one serving run: damaged files
+/// (truncated, bytes flipped, the header length rewritten), which `swap` refuses before
+/// sending anything, and well-formed checkpoints of other architectures pushed past that
+/// check, which the actor refuses. Every one is refused (or, for the rare damage that leaves a
+/// valid checkpoint of the run's model, accepted), and the actor answers all the while: it
+/// never restarts, batches keep coming, and their policy is the one last accepted.
+#[test]
+fn a_hundred_bad_checkpoints_are_refused_and_the_actor_never_stops_answering() {
+    use rand::{Rng, SeedableRng};
+    let dir = TempDir::new("swap-bad");
+    let good_path = checkpoint(dir.path(), "a", &["--seed", "1"]);
+    let good = std::fs::read(&good_path).unwrap();
+    let model = shared::nn::checkpoint::load_model(&good_path, None).unwrap();
+    // Other architectures, one field each (the last only moves the σ bounds: the same number
+    // of floats, another fingerprint).
+    let mut misfits = Vec::new();
+    for (i, edit) in [
+        |c: &mut shared::nn::ModelConfig| c.chunk_len = 2,
+        |c: &mut shared::nn::ModelConfig| c.chunk_len = 8,
+        |c: &mut shared::nn::ModelConfig| c.d_ff *= 2,
+        |c: &mut shared::nn::ModelConfig| c.enc_layers += 1,
+        |c: &mut shared::nn::ModelConfig| c.head_hidden /= 2,
+        |c: &mut shared::nn::ModelConfig| c.log_std_min -= 1.0,
+    ]
+    .into_iter()
+    .enumerate()
+    {
+        let mut cfg = model.config().clone();
+        edit(&mut cfg);
+        let path = dir.path().join(format!("misfit{i}.safetensors"));
+        shared::nn::checkpoint::save(&path, &ActorCritic::new(cfg, i as u64).unwrap(), None).unwrap();
+        misfits.push(path);
+    }
+
+    let runs = dir.path().join("serving");
+    let a = good_path.to_str().unwrap();
+    let r = runs.to_str().unwrap();
+    let mut serve = Proc::start(
+        dir.path(),
+        "serve",
+        &["serve", "--checkpoint", a, "--workers", "1", "--envs", "4", "--mean-action", "--runs-dir", r, "--name", "s"],
+    );
+    let run_dir = runs.join("s");
+    wait_for(LONG, || processes(&run_dir).contains_key("worker-0").then_some(())).expect("serve starts");
+    let run_s = run_dir.to_str().unwrap().to_string();
+    let mut w = Watcher::new(&run_dir);
+    let mut batches = Vec::new();
+    w.collect(0.5, &mut batches);
+
+    let header_len = u64::from_le_bytes(good[..8].try_into().unwrap()) as usize;
+    let mut rng = rand::rngs::StdRng::seed_from_u64(11);
+    let (mut refused_here, mut refused_by_actor, mut accepted) = (0, 0, Vec::new());
+    for i in 0..100 {
+        let (path, no_check) = if i % 4 == 3 {
+            (misfits[i / 4 % misfits.len()].clone(), true)
+        } else {
+            let mut bytes = good.clone();
+            match i % 4 {
+                0 => bytes.truncate(rng.random_range(0..good.len())),
+                1 => {
+                    // Flips in the header (names, shapes, offsets, metadata).
+                    for _ in 0..rng.random_range(1..4) {
+                        let at = rng.random_range(8..8 + header_len);
+                        bytes[at] ^= rng.random_range(1..=255u8);
+                    }
+                }
+                _ => bytes[..8].copy_from_slice(&rng.random::<u64>().to_le_bytes()),
+            }
+            let path = dir.path().join(format!("bad{i}.safetensors"));
+            std::fs::write(&path, &bytes).unwrap();
+            (path, false)
+        };
+        let p = path.to_str().unwrap();
+        let mut args = vec!["swap", "--run", run_s.as_str(), p, "--timeout", "20"];
+        if no_check {
+            args.push("--no-check");
+        }
+        let (ok, _, err) = w.collect_during(&args, &mut batches);
+        if ok {
+            // Only damage that left a checkpoint of the run's own model may be taken.
+            assert!(!no_check, "case {i}: the actor took a checkpoint of another architecture");
+            shared::nn::checkpoint::load_model(&path, Some(model.config()))
+                .unwrap_or_else(|e| panic!("case {i}: swap accepted a file that does not load: {e}"));
+            accepted.push(i);
+        } else if no_check {
+            assert!(err.contains("the actor refused"), "case {i}: {err}");
+            refused_by_actor += 1;
+        } else {
+            assert!(err.contains("refused") && err.contains("nothing was sent"), "case {i}: {err}");
+            refused_here += 1;
+        }
+    }
+    assert_eq!(refused_by_actor, 25);
+    assert!(refused_here + accepted.len() == 75 && accepted.len() <= 5, "accepted {accepted:?}");
+
+    // The actor answered throughout and still does, with the first (or last accepted) policy.
+    let mut after = Vec::new();
+    w.collect(1.0, &mut after);
+    assert!(!after.is_empty(), "no batches after the bad swaps: {}", serve.log());
+    assert_eq!(processes(&run_dir)["actor"].1, 0, "the actor restarted during the bad swaps");
+    if accepted.is_empty() {
+        assert!(after.iter().all(|b| b.version == 0 && same(&b.actions, &mean_actions(&model, &b.obs))));
+    }
+    eprintln!("100 bad checkpoints: {refused_here} refused by swap, {refused_by_actor} by the actor, {} accepted (valid)", accepted.len());
+
+    signal(serve.pid(), SIGINT);
+    assert!(serve.wait(Duration::from_secs(60)).expect("serve stops").success(), "{}", serve.log());
+}

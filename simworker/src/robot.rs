@@ -16,7 +16,8 @@
 //!    body (the TCP is such a frame).
 //! 3. **Validate** what the simulator relies on: a single tree, Franka joint and link names,
 //!    revolute arm joints forming one chain from the base, prismatic fingers on the hand, finite
-//!    limits and positive effort limits, positive masses, primitive shapes only (no meshes).
+//!    limits and positive effort and velocity limits, positive masses, primitive shapes only (no
+//!    meshes).
 //!
 //! What the URDF carries that rapier3d-urdf ignores — effort limits and `<mimic>` — is kept here
 //! and applied when the world is built ([`crate::world`]).
@@ -365,6 +366,10 @@ fn build(robot: &urdf_rs::Robot, source: &str) -> Result<RobotModel, UrdfError> 
             if !(effort.is_finite() && effort > 0.0) {
                 return Err(fail(joint_el(&uj.name), format!("<limit effort=\"{effort}\">: need a finite effort > 0")));
             }
+            let velocity = uj.limit.velocity as f32;
+            if !(velocity.is_finite() && velocity > 0.0) {
+                return Err(fail(joint_el(&uj.name), format!("<limit velocity=\"{velocity}\">: need a finite velocity > 0")));
+            }
             let child_body = bodies.len();
             joint_of_urdf[j] = Some(joints.len());
             bodies.push(Body { name: uj.child.link.clone(), mass_properties: MassProperties::default(), parent_joint: Some(joints.len()) });
@@ -378,7 +383,7 @@ fn build(robot: &urdf_rs::Robot, source: &str) -> Result<RobotModel, UrdfError> 
                 lower,
                 upper,
                 effort,
-                velocity: uj.limit.velocity as f32,
+                velocity,
                 mimic: None,
             });
             link_body[child] = Some((child_body, Pose::IDENTITY));
@@ -394,8 +399,11 @@ fn build(robot: &urdf_rs::Robot, source: &str) -> Result<RobotModel, UrdfError> 
             .get(mimic.joint.as_str())
             .and_then(|&u| joint_of_urdf[u])
             .ok_or_else(|| fail(joint_el(&uj.name), format!("<mimic joint=\"{}\">: no such movable joint", mimic.joint)))?;
-        joints[me].mimic =
-            Some(Mimic { joint: lead, multiplier: mimic.multiplier.unwrap_or(1.0) as f32, offset: mimic.offset.unwrap_or(0.0) as f32 });
+        let (multiplier, offset) = (mimic.multiplier.unwrap_or(1.0) as f32, mimic.offset.unwrap_or(0.0) as f32);
+        if !(multiplier.is_finite() && offset.is_finite()) {
+            return Err(fail(joint_el(&uj.name), format!("<mimic multiplier=\"{multiplier}\" offset=\"{offset}\">: need finite numbers")));
+        }
+        joints[me].mimic = Some(Mimic { joint: lead, multiplier, offset });
     }
 
     // Links: frames, shapes and mass.

@@ -32,7 +32,7 @@ use serde::{Deserialize, Serialize};
 use super::config::ModelConfig;
 use super::model::ActorCritic;
 use super::optim::{AdamW, AdamWConfig};
-use super::params::ParamGroup;
+use super::params::{ParamGroup, ParamLayout};
 use crate::layout::OBS_DIM;
 
 /// Version of the layout described above; bumped on any incompatible change.
@@ -341,6 +341,16 @@ pub fn decode(bytes: &[u8], expect: Option<&ModelConfig>) -> Result<Checkpoint> 
         Some(s) => Some(serde_json::from_str(s).map_err(|e| CheckpointErrorKind::Metadata { key: KEY_TRAIN, reason: e.to_string() })?),
     };
 
+    // The config comes from the file: the parameters it asks for must fit in the file before
+    // anything is allocated for them.
+    let needed = ParamLayout::build(&cfg).0.len() as u64 * 4;
+    if needed > bytes.len() as u64 {
+        return Err(CheckpointErrorKind::Corrupt {
+            bytes: bytes.len(),
+            reason: format!("its model config needs {needed} bytes of parameters, more than the whole file"),
+        }
+        .into());
+    }
     let mut model = ActorCritic::zeroed(cfg).map_err(|e| CheckpointErrorKind::Metadata { key: KEY_CONFIG, reason: e.to_string() })?;
     let mut known: Vec<String> = Vec::new();
     let layout = model.layout().clone();

@@ -9,6 +9,14 @@ use crate::layout::{ACT_DIM, OBS_DIM, OBS_GROUPS};
 /// this bounds it (decoder sequences are at most `MAX_CHUNK_LEN + 1` tokens).
 pub const MAX_CHUNK_LEN: usize = 16;
 
+/// Largest width (`d_model`, `d_ff`, `head_hidden`) a config may ask for: far above anything
+/// that trains on a CPU, low enough that sizes computed from a config (from a file, a TOML
+/// table or a weights sample) cannot overflow.
+pub const MAX_WIDTH: usize = 1 << 16;
+
+/// Largest `enc_layers` / `dec_layers`, for the same reason.
+pub const MAX_LAYERS: usize = 256;
+
 /// Number of encoder tokens: one per observation group ([`OBS_GROUPS`]).
 pub const ENC_TOKENS: usize = OBS_GROUPS.len();
 
@@ -146,6 +154,10 @@ impl ModelConfig {
         ] {
             if v == 0 {
                 return Err(bad(field, v, "expected a positive integer"));
+            }
+            let max = if field.ends_with("_layers") { MAX_LAYERS } else { MAX_WIDTH };
+            if v > max {
+                return Err(bad(field, v, format!("expected at most {max}")));
             }
         }
         if !self.d_model.is_multiple_of(self.n_heads) {
