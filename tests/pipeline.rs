@@ -12,15 +12,6 @@ use util::*;
 
 const LONG: Duration = Duration::from_secs(240);
 
-fn args(v: &[String]) -> Vec<&str> {
-    v.iter().map(|s| s.as_str()).collect()
-}
-
-/// segments.csv of a run.
-fn segments(run: &Path) -> Vec<HashMap<String, String>> {
-    read_csv(&run.join("segments.csv"))
-}
-
 /// Every trained segment of each worker incarnation arrives once, in order, with contiguous
 /// step sequence numbers.
 fn assert_segments_once_in_order(run: &Path) {

@@ -220,6 +220,42 @@ impl CsvLog {
     }
 }
 
+/// Keeps the rows of the CSV at `path` whose `column` passes `keep`, dropping the others and
+/// a torn last row (one without its newline: a write cut short by a crash or a full disk);
+/// rewrites the file atomically if anything was dropped and returns how many rows were. A
+/// missing file is left alone.
+///
+/// A resumed run calls this on its logs: rows written after the checkpoint it resumes from
+/// describe updates that were lost with the process, and the resumed run writes those
+/// iterations again, so the logs' iterations never go backwards.
+pub fn keep_rows(path: &Path, column: &str, keep: impl Fn(u64) -> bool) -> std::io::Result<usize> {
+    let text = match std::fs::read_to_string(path) {
+        Ok(t) => t,
+        Err(e) if e.kind() == std::io::ErrorKind::NotFound => return Ok(0),
+        Err(e) => return Err(e),
+    };
+    let mut lines = text.split_inclusive('\n');
+    let Some(header) = lines.next() else { return Ok(0) };
+    let col = header.trim_end().split(',').position(|c| c == column).ok_or_else(|| {
+        std::io::Error::new(std::io::ErrorKind::InvalidData, format!("{}: no `{column}` column", path.display()))
+    })?;
+    let mut kept = header.to_string();
+    let mut dropped = 0;
+    for line in lines {
+        let whole = line.ends_with('\n');
+        let value = line.trim_end().split(',').nth(col).and_then(|v| v.parse::<u64>().ok());
+        if whole && value.is_some_and(&keep) {
+            kept.push_str(line);
+        } else {
+            dropped += 1;
+        }
+    }
+    if dropped > 0 {
+        shared::fsutil::write_atomic(path, kept.as_bytes())?;
+    }
+    Ok(dropped)
+}
+
 /// The metrics CSV.
 pub struct MetricsCsv(CsvLog);
 
@@ -315,6 +351,25 @@ impl SegmentLog {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn keep_rows_drops_rows_after_the_checkpoint_and_a_torn_last_row() {
+        let dir = std::env::temp_dir().join(format!("liftrl-keep-rows-{}", std::process::id()));
+        std::fs::create_dir_all(&dir).unwrap();
+        let path = dir.join("m.csv");
+        std::fs::write(&path, "a,iteration\nx,1\ny,2\nz,3\nw,4").unwrap();
+        assert_eq!(keep_rows(&path, "iteration", |i| i <= 2).unwrap(), 2);
+        assert_eq!(std::fs::read_to_string(&path).unwrap(), "a,iteration\nx,1\ny,2\n");
+        // Nothing to drop: the file is left as it is.
+        assert_eq!(keep_rows(&path, "iteration", |i| i <= 2).unwrap(), 0);
+        // A torn row is dropped even if its value would pass.
+        std::fs::write(&path, "a,iteration\nx,1\ny,2").unwrap();
+        assert_eq!(keep_rows(&path, "iteration", |_| true).unwrap(), 1);
+        assert_eq!(std::fs::read_to_string(&path).unwrap(), "a,iteration\nx,1\n");
+        assert!(keep_rows(&path, "nosuch", |_| true).unwrap_err().to_string().contains("nosuch"));
+        assert_eq!(keep_rows(&dir.join("missing.csv"), "iteration", |_| true).unwrap(), 0);
+        std::fs::remove_dir_all(&dir).unwrap();
+    }
 
     #[test]
     fn rows_have_one_value_per_column_and_the_header_is_written_once() {

@@ -65,6 +65,17 @@ pub enum LearnerError {
     /// The algorithm failed (checkpoint, NaN, …).
     #[error(transparent)]
     Ppo(#[from] PpoError),
+    /// A checkpoint could not be written (a full or read-only disk): the run stops, and the
+    /// previous checkpoints are intact (writes are atomic).
+    #[error("learner: cannot save {cause}. The run stops here; the last complete checkpoint is {latest}. Make room and continue with `liftrl train --resume {run}`")]
+    Save {
+        /// What failed (it names the checkpoint).
+        cause: Box<PpoError>,
+        /// The newest checkpoint on disk (described for the message).
+        latest: String,
+        /// The run directory.
+        run: String,
+    },
     /// The metrics file could not be written.
     #[error("learner: cannot write {path}: {source}")]
     Metrics {
@@ -269,6 +280,14 @@ pub fn run(opts: LearnerOptions, stop: &AtomicBool) -> Result<LearnerSummary, Le
         let path = opts.run.latest_checkpoint().ok_or_else(|| PpoError::NoCheckpoint(opts.run.checkpoints()))?;
         let p = Ppo::resume(cfg, &path)?;
         eprintln!("learner: resumed from {} at iteration {}", path.display(), p.iteration());
+        // Rows logged after that checkpoint belong to updates that were lost with it.
+        let it = p.iteration();
+        let log_err = |path: PathBuf| move |source| LearnerError::Metrics { path, source };
+        let metrics = crate::metrics::keep_rows(&opts.run.metrics(), "iteration", |i| i <= it).map_err(log_err(opts.run.metrics()))?;
+        let segments = crate::metrics::keep_rows(&opts.run.segments(), "iteration", |i| i < it).map_err(log_err(opts.run.segments()))?;
+        if metrics + segments > 0 {
+            eprintln!("learner: dropped {metrics} metrics and {segments} segment rows logged after that checkpoint (their updates were not saved)");
+        }
         p
     } else if let Some(init) = &opts.init {
         let p = Ppo::from_pretrained(cfg, init)?;
@@ -389,7 +408,7 @@ pub fn run(opts: LearnerOptions, stop: &AtomicBool) -> Result<LearnerSummary, Le
         // episode when it sees iteration `version` finds its checkpoint on disk.
         let every = |n: u64| n > 0 && version.is_multiple_of(n);
         if opts.mode == LearnerMode::Train && (every(cfg.run.checkpoint_every) || every(cfg.run.record_every)) {
-            ppo.save(&opts.run.checkpoint(version))?;
+            save(&ppo, &opts.run, &opts.run.checkpoint(version))?;
         }
         ports.publish_metrics(IterationMetrics {
             iteration: version,
@@ -416,10 +435,19 @@ pub fn run(opts: LearnerOptions, stop: &AtomicBool) -> Result<LearnerSummary, Le
     summary.finished = ppo.iteration() >= cfg.run.iterations;
     if opts.mode == LearnerMode::Train {
         let path = opts.run.final_checkpoint();
-        ppo.save(&path)?;
+        save(&ppo, &opts.run, &path)?;
         eprintln!("learner: final checkpoint {} (iteration {})", path.display(), ppo.iteration());
     }
     Ok(summary)
+}
+
+/// Writes a checkpoint; a failure names the newest checkpoint left and how to continue.
+fn save(ppo: &Ppo, run: &RunDir, path: &std::path::Path) -> Result<(), LearnerError> {
+    ppo.save(path).map_err(|cause| LearnerError::Save {
+        cause: Box::new(cause),
+        latest: run.latest_checkpoint().map_or("none (the run has to start again)".into(), |p| p.display().to_string()),
+        run: run.root().display().to_string(),
+    })
 }
 
 /// Stage 1: receives until every live worker delivered segment `iteration` (older segments

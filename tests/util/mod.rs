@@ -178,6 +178,16 @@ pub fn column<T: std::str::FromStr>(rows: &[HashMap<String, String>], col: &str)
     rows.iter().filter_map(|r| r.get(col)?.parse().ok()).collect()
 }
 
+/// `segments.csv` of a run.
+pub fn segments(run: &Path) -> Vec<HashMap<String, String>> {
+    read_csv(&run.join("segments.csv"))
+}
+
+/// Owned arguments as the `&str`s [`run`] takes.
+pub fn args(v: &[String]) -> Vec<&str> {
+    v.iter().map(|s| s.as_str()).collect()
+}
+
 /// `processes.json` of a run: role → (pid, incarnation).
 pub fn processes(run: &Path) -> HashMap<String, (u32, u32)> {
     let text = std::fs::read_to_string(run.join("processes.json")).unwrap_or_default();
