@@ -278,7 +278,7 @@ impl MetricsCsv {
 
 /// Columns of `segments.csv`.
 pub const SEGMENT_COLUMNS: &[&str] =
-    &["iteration", "worker", "incarnation", "segment", "first_seq", "last_seq", "min_version", "max_version", "fate"];
+    &["iteration", "worker", "incarnation", "segment", "first_seq", "last_seq", "min_version", "max_version", "fate", "learner_start"];
 
 /// What became of a segment.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
@@ -318,18 +318,24 @@ pub struct SegmentRow {
 }
 
 /// The segments CSV.
-pub struct SegmentLog(CsvLog);
+pub struct SegmentLog {
+    csv: CsvLog,
+    learner_start: u64,
+}
 
 impl SegmentLog {
-    /// Opens (appends to) the segment log at `path`.
-    pub fn open(path: &Path) -> std::io::Result<Self> {
-        CsvLog::open(path, SEGMENT_COLUMNS).map(Self)
+    /// Opens (appends to) the segment log at `path` for a learner that started at iteration
+    /// `learner_start` (0, or the checkpoint it resumed from). Every row carries it: worker
+    /// incarnations count from 0 again in every launch, and with it (learner_start, worker,
+    /// incarnation) names one worker process across `--resume`s.
+    pub fn open(path: &Path, learner_start: u64) -> std::io::Result<Self> {
+        CsvLog::open(path, SEGMENT_COLUMNS).map(|csv| Self { csv, learner_start })
     }
 
     /// Appends one row.
     pub fn write(&mut self, r: &SegmentRow, fate: Fate) -> std::io::Result<()> {
         let opt = |v: Option<u64>| v.map(|x| x.to_string()).unwrap_or_default();
-        self.0.write_row(&[
+        self.csv.write_row(&[
             r.iteration.to_string(),
             r.worker.to_string(),
             r.incarnation.to_string(),
@@ -339,12 +345,13 @@ impl SegmentLog {
             opt(r.versions.map(|v| v.0)),
             opt(r.versions.map(|v| v.1)),
             fate.as_str().to_string(),
+            self.learner_start.to_string(),
         ])
     }
 
     /// The file.
     pub fn path(&self) -> &Path {
-        self.0.path()
+        self.csv.path()
     }
 }
 

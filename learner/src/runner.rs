@@ -307,7 +307,7 @@ pub fn run(opts: LearnerOptions, stop: &AtomicBool) -> Result<LearnerSummary, Le
 
     let mut streams: Vec<WorkerStream> = (0..workers).map(|w| WorkerStream::new(w, t_len)).collect();
     let segment_log =
-        SegmentLog::open(&opts.run.segments()).map_err(|source| LearnerError::Metrics { path: opts.run.segments(), source })?;
+        SegmentLog::open(&opts.run.segments(), ppo.iteration()).map_err(|source| LearnerError::Metrics { path: opts.run.segments(), source })?;
     let mut acc = Accounting { lost_segments: 0, dropped_segments: 0, log: segment_log, iteration: 0, log_error: None };
     let mut summary = LearnerSummary::default();
     let mut env_steps_total = ppo.env_steps();

@@ -162,6 +162,35 @@ impl RunServices {
         cleaned
     }
 
+    /// What of run `run` is still registered with iceoryx2: the names of its nodes (alive or
+    /// dead) and services. Empty once every process of the run ended and their leftovers were
+    /// cleaned (a stopped run leaves nothing; a SIGKILLed process's node is dead until the next
+    /// node creation, or [`cleanup_dead_nodes`](Self::cleanup_dead_nodes), removes it).
+    pub fn leftovers(run: &RunId) -> Vec<String> {
+        let prefix = format!("liftrl/{run}/");
+        let config = iceoryx2::config::Config::global_config();
+        let mut found = Vec::new();
+        let _ = Node::<Ipc>::list(config, |state| {
+            let details = match &state {
+                NodeState::Alive(v) => iceoryx2::node::NodeView::details(v).clone(),
+                NodeState::Dead(v) => iceoryx2::node::NodeView::details(v).clone(),
+                NodeState::Inaccessible(_) | NodeState::Undefined(_) => None,
+            };
+            if let Some(name) = details.map(|d| d.name().to_string()).filter(|n| n.starts_with(&prefix)) {
+                found.push(format!("node {name}"));
+            }
+            CallbackProgression::Continue
+        });
+        let _ = <Ipc as iceoryx2::service::Service>::list(config, |s| {
+            let name = s.static_details.name().to_string();
+            if name.starts_with(&prefix) {
+                found.push(format!("service {name}"));
+            }
+            CallbackProgression::Continue
+        });
+        found
+    }
+
     /// The run id.
     pub fn run(&self) -> &RunId {
         &self.run
