@@ -23,3 +23,4 @@ pub mod metrics;
 pub mod ppo;
 pub mod rollout;
 pub mod runner;
+pub mod tensorboard;

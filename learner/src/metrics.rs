@@ -52,6 +52,8 @@ pub const COLUMNS: &[&str] = &[
     "perf/learner_cpu_s",
     "perf/bound_env_steps_per_s",
     "perf/of_bound",
+    "train/mean_length",
+    "policy/std_mean",
 ];
 
 /// Time spent in each pipeline stage by the processes that produced an iteration's data,
@@ -92,6 +94,8 @@ pub struct Row {
     pub stages: StageSums,
     pub episodes: u64,
     pub mean_return: f64,
+    /// Mean length of the episodes in the window, control steps.
+    pub mean_length: f64,
     pub step_reward: f64,
     pub success_rate: f64,
     pub lift_rate: f64,
@@ -130,7 +134,7 @@ impl Row {
 }
 
 impl Row {
-    fn values(&self) -> [String; 45] {
+    fn values(&self) -> [String; 47] {
         let f = |x: f64| if x.is_finite() { format!("{x:.6}") } else { String::new() };
         let u = &self.update;
         [
@@ -179,7 +183,50 @@ impl Row {
             format!("{:.6}", self.learner_cpu_s),
             f(self.bound_env_steps_per_s()),
             f(self.env_steps_per_s / self.bound_env_steps_per_s()),
+            f(self.mean_length),
+            f(u.policy_std_mean),
         ]
+    }
+
+    /// The row as TensorBoard scalars: rsl_rl's tags (so its users' dashboards carry over),
+    /// then ours. rsl_rl's `Train/mean_reward` is the mean episode return; its `/time`
+    /// variants are the same values against whole seconds of wall-clock, which
+    /// [`tensorboard_time_scalars`](Self::tensorboard_time_scalars) gives.
+    pub fn tensorboard_scalars(&self) -> Vec<(&'static str, f64)> {
+        let u = &self.update;
+        vec![
+            ("Loss/value_function", u.value_loss),
+            ("Loss/surrogate", u.policy_loss),
+            ("Loss/entropy", u.entropy),
+            ("Loss/learning_rate", u.actor_lr),
+            ("Policy/mean_noise_std", u.policy_std_mean),
+            ("Perf/total_fps", self.env_steps_per_s),
+            ("Perf/collection time", self.collect_s),
+            ("Perf/learning_time", self.update_s),
+            ("Train/mean_reward", self.mean_return),
+            ("Train/mean_episode_length", self.mean_length),
+            ("Metrics/success", self.success_rate),
+            ("Metrics/lift", self.lift_rate),
+            ("Metrics/raise", self.raise_rate),
+            ("Metrics/step_reward", self.step_reward),
+            ("Loss/approx_kl", u.approx_kl),
+            ("Loss/clip_fraction", u.clip_fraction),
+            ("Loss/update_kl", u.update_kl),
+            ("Loss/critic_learning_rate", u.critic_lr),
+            ("Critic/explained_variance", u.explained_variance),
+            ("Critic/value_loss_rel", u.value_loss_rel),
+            ("Policy/lag_mean", self.lag_mean),
+            ("Policy/lag_max", self.lag_max),
+            ("Perf/of_bound", self.env_steps_per_s / self.bound_env_steps_per_s()),
+            ("Data/lost_segments", self.lost_segments as f64),
+            ("Data/dropped_segments", self.dropped_segments as f64),
+        ]
+    }
+
+    /// rsl_rl's `Train/mean_reward/time` and `Train/mean_episode_length/time`, to be written at
+    /// step = whole seconds since the run started.
+    pub fn tensorboard_time_scalars(&self) -> [(&'static str, f64); 2] {
+        [("Train/mean_reward/time", self.mean_return), ("Train/mean_episode_length/time", self.mean_length)]
     }
 }
 

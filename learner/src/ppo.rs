@@ -130,6 +130,9 @@ pub struct UpdateStats {
     /// and every minibatch row's observation and actions (per epoch, plus the update-KL probe
     /// and, with `recompute_logp_old`, one more pass).
     pub rollout_bytes_copied: u64,
+    /// Mean σ of the policy's Gaussians, over the update-KL probe's samples (up to 256 chunks,
+    /// every step and action dimension), before the update: rsl_rl's `mean_noise_std`.
+    pub policy_std_mean: f64,
 }
 
 /// One PPO minibatch as plain slices; B samples, k = the model's chunk length.
@@ -250,6 +253,8 @@ pub struct Ppo {
     rng: rand_pcg::Pcg64,
     iteration: u64,
     env_steps: u64,
+    /// Milliseconds of training wall-clock so far, over every launch of the run.
+    wall_ms: u64,
     /// Adaptive-KL factor on both learning rates.
     kl_scale: f32,
     envs: usize,
@@ -279,6 +284,7 @@ pub struct Ppo {
 
 const COUNTER_ITERATION: &str = "ppo.iteration";
 const COUNTER_ENV_STEPS: &str = "ppo.env_steps";
+const COUNTER_WALL_MS: &str = "ppo.wall_ms";
 const EXTRA_KL_SCALE: &str = "ppo.kl_scale";
 /// Samples of the update-KL probe.
 const PROBE: usize = 256;
@@ -340,7 +346,7 @@ impl Ppo {
         let opt_cfg = AdamWConfig { lr: cfg.ppo.actor_lr, max_grad_norm: Some(cfg.ppo.max_grad_norm), ..Default::default() };
         let mut opt = AdamW::new(model.layout(), opt_cfg);
         let mut rng = rand_pcg::Pcg64::seed_from_u64(cfg.run.seed ^ 0x9e37_79b9);
-        let (mut iteration, mut env_steps, mut kl_scale) = (0, 0, 1.0);
+        let (mut iteration, mut env_steps, mut wall_ms, mut kl_scale) = (0, 0, 0, 1.0);
         if let Some(t) = train {
             if let Some(o) = t.optimizer {
                 opt = o;
@@ -350,6 +356,7 @@ impl Ppo {
             }
             iteration = t.counters.get(COUNTER_ITERATION).copied().unwrap_or(0);
             env_steps = t.counters.get(COUNTER_ENV_STEPS).copied().unwrap_or(0);
+            wall_ms = t.counters.get(COUNTER_WALL_MS).copied().unwrap_or(0);
             kl_scale = t.extra.get(EXTRA_KL_SCALE).and_then(|v| v.first().copied()).unwrap_or(1.0);
         }
         opt.set_max_grad_norm(Some(cfg.ppo.max_grad_norm));
@@ -372,6 +379,7 @@ impl Ppo {
             rng,
             iteration,
             env_steps,
+            wall_ms,
             kl_scale,
             envs,
             step_layout: StepLayout::new(envs),
@@ -416,6 +424,17 @@ impl Ppo {
         self.env_steps = n;
     }
 
+    /// Seconds of training wall-clock so far, over every launch (saved in checkpoints, so a
+    /// resumed run's time axis goes on from its checkpoint).
+    pub fn wall_s(&self) -> f64 {
+        self.wall_ms as f64 * 1e-3
+    }
+
+    /// Sets the wall-clock counter (the runner keeps the time).
+    pub fn set_wall_s(&mut self, s: f64) {
+        self.wall_ms = (s.max(0.0) * 1e3) as u64;
+    }
+
     /// The model.
     pub fn model(&self) -> &ActorCritic {
         &self.net.model
@@ -451,6 +470,7 @@ impl Ppo {
         let mut train = TrainState { optimizer: Some(self.net.opt.clone()), rng: Some(self.rng.clone()), ..Default::default() };
         train.counters.insert(COUNTER_ITERATION.into(), self.iteration);
         train.counters.insert(COUNTER_ENV_STEPS.into(), self.env_steps);
+        train.counters.insert(COUNTER_WALL_MS.into(), self.wall_ms);
         train.extra.insert(EXTRA_KL_SCALE.into(), vec![self.kl_scale]);
         checkpoint::save(path, &self.net.model, Some(&train))?;
         Ok(())
@@ -646,6 +666,8 @@ impl Ppo {
             self.recompute_logp_old(data, n)?;
         }
         let p = self.probe(data, n)?;
+        let probed = &self.probe_log_std[..p * self.mb.ka];
+        st.policy_std_mean = probed.iter().map(|&l| f64::from(l).exp()).sum::<f64>() / probed.len().max(1) as f64;
         let actor_trains = self.set_rates();
         let mb = n.div_ceil(self.cfg.minibatches);
         let mut count = 0usize;

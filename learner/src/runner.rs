@@ -30,6 +30,7 @@ use shared::rundir::RunDir;
 use crate::metrics::{Fate, MetricsCsv, Row, SegmentLog, SegmentRow, StageSums};
 use crate::ppo::{Ppo, PpoError, UpdateStats};
 use crate::rollout::{Pushed, Segment, WorkerStream};
+use crate::tensorboard::EventWriter;
 
 /// What the learner does with the segments.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
@@ -302,6 +303,20 @@ pub fn run(opts: LearnerOptions, stop: &AtomicBool) -> Result<LearnerSummary, Le
     ppo.export_flat(&mut flat);
     ports.publish_weights(&flat, ppo.iteration(), ppo.fingerprint())?;
     let mut csv = MetricsCsv::open(&opts.run.metrics()).map_err(|source| LearnerError::Metrics { path: opts.run.metrics(), source })?;
+    // TensorBoard: `tb/` by iteration, `tb/time/` by seconds of training (rsl_rl's `/time`
+    // charts; their own folder, because a resumed file's session START drops later steps of
+    // earlier files, and the two axes count different things).
+    let tb_dir = opts.run.tensorboard();
+    let tb_err = |path: PathBuf| move |source| LearnerError::Metrics { path, source };
+    let mut tb = match opts.mode {
+        LearnerMode::Train => Some((
+            // Steps after the checkpoint's were lost with the process that logged them.
+            EventWriter::create(&tb_dir, opts.resume.then(|| ppo.iteration() + 1)).map_err(tb_err(tb_dir.clone()))?,
+            EventWriter::create(&tb_dir.join("time"), opts.resume.then(|| ppo.wall_s() as u64 + 1)).map_err(tb_err(tb_dir.join("time")))?,
+        )),
+        LearnerMode::ConsumeOnly => None,
+    };
+    let wall_before = ppo.wall_s();
     ports.launcher_bell.ring(event::LEARNER_READY)?;
     eprintln!("learner: ready at iteration {} ({:?}, {} workers, segments of {t_len} chunk steps)", ppo.iteration(), opts.mode, workers);
 
@@ -387,6 +402,7 @@ pub fn run(opts: LearnerOptions, stop: &AtomicBool) -> Result<LearnerSummary, Le
             stages,
             episodes: ep.episodes,
             mean_return: ep.mean_return(),
+            mean_length: ep.mean_length(),
             step_reward: ep.step_reward(),
             success_rate: ep.success_rate(),
             lift_rate: ep.lift_rate(),
@@ -404,6 +420,11 @@ pub fn run(opts: LearnerOptions, stop: &AtomicBool) -> Result<LearnerSummary, Le
             iteration_env_steps: env_steps_iter,
         };
         csv.write(&row).map_err(|source| LearnerError::Metrics { path: csv.path().to_path_buf(), source })?;
+        ppo.set_wall_s(wall_before + wall_s);
+        if let Some((by_iteration, by_time)) = &mut tb {
+            by_iteration.scalars(version, &row.tensorboard_scalars()).map_err(tb_err(by_iteration.path().to_path_buf()))?;
+            by_time.scalars(ppo.wall_s() as u64, &row.tensorboard_time_scalars()).map_err(tb_err(by_time.path().to_path_buf()))?;
+        }
         // The checkpoint comes before the metrics: a launcher that records an evaluation
         // episode when it sees iteration `version` finds its checkpoint on disk.
         let every = |n: u64| n > 0 && version.is_multiple_of(n);
@@ -560,6 +581,7 @@ struct EpisodeTally {
 /// One finished episode in the window.
 struct Ended {
     ret: f32,
+    length: f32,
     success: bool,
     lifted: bool,
     raised: bool,
@@ -591,6 +613,7 @@ impl EpisodeTally {
                 }
                 self.window.push_back(Ended {
                     ret: v.ep_return[e],
+                    length: v.ep_length[e],
                     success: v.ep_success[e] > 0.5,
                     lifted: v.ep_lifted[e] > 0.5,
                     raised: v.ep_raised[e] > 0.5,
@@ -609,6 +632,11 @@ impl EpisodeTally {
 
     fn mean_return(&self) -> f64 {
         self.mean(|e| f64::from(e.ret))
+    }
+
+    /// Mean episode length in control steps.
+    fn mean_length(&self) -> f64 {
+        self.mean(|e| f64::from(e.length))
     }
 
     fn success_rate(&self) -> f64 {

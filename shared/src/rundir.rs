@@ -62,6 +62,11 @@ impl RunDir {
         self.root.join("segments.csv")
     }
 
+    /// TensorBoard event files: `tb/` (by iteration) and `tb/time/` (by seconds).
+    pub fn tensorboard(&self) -> PathBuf {
+        self.root.join("tb")
+    }
+
     /// `checkpoints/`.
     pub fn checkpoints(&self) -> PathBuf {
         self.root.join("checkpoints")
