@@ -8,6 +8,7 @@
 mod cmd;
 mod launch;
 mod progress;
+mod provenance;
 mod viz;
 
 use std::process::ExitCode;

@@ -67,14 +67,18 @@ fn a_run_under_random_kills_stops_and_resumes_loses_nothing() {
     let (mut launches, mut restarts) = (1u64, 0u64);
     let mut launcher = Proc::start(dir.path(), "launch1", &args(&first));
     let t0 = Instant::now();
-    while t0.elapsed() < Duration::from_secs(secs) {
-        // Let the run get going (and be up) before the next fault.
+    // Waits until the run makes progress (a relaunched one is up), failing if it ended.
+    let wait_up = |launcher: &mut Proc| {
         let at = iterations(&run_dir);
         let up = wait_for(LONG, || (iterations(&run_dir) > at || launcher.wait(Duration::ZERO).is_some()).then_some(()));
         assert!(up.is_some(), "the run made no progress: {}", launcher.log());
         if let Some(status) = launcher.wait(Duration::ZERO) {
             panic!("the run ended without a fault that ends it ({status}): {}", launcher.log());
         }
+    };
+    while t0.elapsed() < Duration::from_secs(secs) {
+        // Let the run get going (and be up) before the next fault.
+        wait_up(&mut launcher);
         std::thread::sleep(Duration::from_millis(rng.random_range(100..1500)));
         let procs = processes(&run_dir);
         let workers: Vec<String> = procs.keys().filter(|r| r.starts_with("worker-")).cloned().collect();
@@ -124,7 +128,10 @@ fn a_run_under_random_kills_stops_and_resumes_loses_nothing() {
         *faults.entry(kind).or_default() += 1;
     }
 
-    // Stop the chaos: a clean stop, then finish the run to its iteration count.
+    // Stop the chaos: a clean stop (of a run that is up: a signal before the launcher has
+    // installed its handler just terminates it, as for any program), then finish the run to
+    // its iteration count.
+    wait_up(&mut launcher);
     signal(launcher.pid(), libc::SIGINT);
     let status = launcher.wait(LONG).expect("the last launch stops");
     assert!(status.success(), "the clean stop after the chaos failed: {}", launcher.log());

@@ -155,6 +155,29 @@ fn ctrl_c_writes_a_final_checkpoint_and_resume_continues_from_it() {
     assert_eq!(its, (1..=done + 2).collect::<Vec<_>>(), "the resumed run continues the iteration count");
     let steps: Vec<u64> = column(&metrics, "env_steps");
     assert!(steps.windows(2).all(|w| w[1] > w[0]), "env steps continue: {steps:?}");
+
+    // Provenance: one entry per launch, with the build and the command line; the final
+    // checkpoint names the same build and the run; `eval` reports it.
+    let prov: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(run_dir.join("provenance.json")).unwrap()).unwrap();
+    let launches = prov["launches"].as_array().unwrap();
+    assert_eq!(launches.len(), 2, "{prov}");
+    let commit = launches[0]["git_commit"].as_str().unwrap();
+    assert!(commit == "unknown" || (commit.len() == 40 && commit.chars().all(|c| c.is_ascii_hexdigit())), "{commit}");
+    assert_eq!(launches[0]["cargo_lock_sha256"].as_str().unwrap().len(), 64);
+    assert!(launches[0]["cores"].as_u64().unwrap() > 0);
+    let cmd: Vec<&str> = launches[1]["command_line"].as_array().unwrap().iter().map(|v| v.as_str().unwrap()).collect();
+    assert!(cmd.contains(&"--resume") && cmd.contains(&"train"), "{cmd:?}");
+    if launches[0]["git_dirty"] == true {
+        let diff = run_dir.join(launches[0]["git_diff"].as_str().unwrap());
+        assert!(std::fs::metadata(&diff).unwrap().len() > 0, "a dirty build's diff is kept");
+    }
+    let ck = run_dir.join("checkpoints/final.safetensors");
+    let out = run(&["eval", "--checkpoint", ck.to_str().unwrap(), "--envs", "2", "--episodes-per-env", "1", "--quiet", "--json"], LONG);
+    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    let report: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
+    let p = &report["checkpoint_provenance"];
+    assert_eq!((p["git_commit"].as_str(), p["run"].as_str()), (Some(commit), Some("run")), "{report}");
+    assert_eq!(report["evaluated_by"]["git_commit"].as_str(), Some(commit));
 }
 
 /// SIGINT or SIGTERM to the launcher alone, to its whole process group (what a terminal's

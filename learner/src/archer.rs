@@ -361,9 +361,9 @@ impl Archer {
 
     /// Saves [`export_model`](Self::export_model) atomically, with the counters
     /// `pretrain.steps`, `pretrain.archer = 1` and `pretrain.critic = 1`, and the critic's
-    /// reward scale ([`EXTRA_REWARD_SCALE`]).
-    pub fn save(&self, path: &Path) -> Result<(), ArcherError> {
-        let mut train = TrainState::default();
+    /// reward scale ([`EXTRA_REWARD_SCALE`]), and `provenance`.
+    pub fn save(&self, path: &Path, provenance: Option<&str>) -> Result<(), ArcherError> {
+        let mut train = TrainState { provenance: provenance.map(str::to_string), ..Default::default() };
         train.counters.insert(COUNTER_STEPS.into(), self.steps);
         train.counters.insert(COUNTER_ARCHER.into(), 1);
         train.counters.insert(COUNTER_CRITIC.into(), 1);

@@ -177,9 +177,9 @@ impl Bc {
     }
 
     /// Saves the model atomically, with the counters `pretrain.steps` and `pretrain.bc = 1`
-    /// (no `pretrain.critic`: `train --init` re-initialises the V head).
-    pub fn save(&self, path: &Path) -> Result<(), BcError> {
-        let mut train = TrainState::default();
+    /// (no `pretrain.critic`: `train --init` re-initialises the V head), and `provenance`.
+    pub fn save(&self, path: &Path, provenance: Option<&str>) -> Result<(), BcError> {
+        let mut train = TrainState { provenance: provenance.map(str::to_string), ..Default::default() };
         train.counters.insert(COUNTER_STEPS.into(), self.steps);
         train.counters.insert(COUNTER_BC.into(), 1);
         checkpoint::save(path, &self.model, Some(&train))?;

@@ -255,6 +255,8 @@ pub struct Ppo {
     env_steps: u64,
     /// Milliseconds of training wall-clock so far, over every launch of the run.
     wall_ms: u64,
+    /// Written into every checkpoint (`TrainState::provenance`).
+    provenance: Option<String>,
     /// Adaptive-KL factor on both learning rates.
     kl_scale: f32,
     envs: usize,
@@ -380,6 +382,7 @@ impl Ppo {
             iteration,
             env_steps,
             wall_ms,
+            provenance: None,
             kl_scale,
             envs,
             step_layout: StepLayout::new(envs),
@@ -422,6 +425,11 @@ impl Ppo {
     /// Sets the env-step counter (the runner counts the data).
     pub fn set_env_steps(&mut self, n: u64) {
         self.env_steps = n;
+    }
+
+    /// What checkpoints record about where they were made (JSON).
+    pub fn set_provenance(&mut self, provenance: Option<String>) {
+        self.provenance = provenance;
     }
 
     /// Seconds of training wall-clock so far, over every launch (saved in checkpoints, so a
@@ -467,7 +475,12 @@ impl Ppo {
 
     /// Saves model, optimiser, counters and RNG atomically.
     pub fn save(&self, path: &Path) -> Result<(), PpoError> {
-        let mut train = TrainState { optimizer: Some(self.net.opt.clone()), rng: Some(self.rng.clone()), ..Default::default() };
+        let mut train = TrainState {
+            optimizer: Some(self.net.opt.clone()),
+            rng: Some(self.rng.clone()),
+            provenance: self.provenance.clone(),
+            ..Default::default()
+        };
         train.counters.insert(COUNTER_ITERATION.into(), self.iteration);
         train.counters.insert(COUNTER_ENV_STEPS.into(), self.env_steps);
         train.counters.insert(COUNTER_WALL_MS.into(), self.wall_ms);

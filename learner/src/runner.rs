@@ -55,6 +55,8 @@ pub struct LearnerOptions {
     pub init: Option<PathBuf>,
     /// Train or only consume.
     pub mode: LearnerMode,
+    /// Where the checkpoints come from (JSON, `liftrl.provenance` in their metadata).
+    pub provenance: Option<String>,
 }
 
 /// Why the learner stopped working.
@@ -297,6 +299,7 @@ pub fn run(opts: LearnerOptions, stop: &AtomicBool) -> Result<LearnerSummary, Le
     } else {
         Ppo::new(cfg)?
     };
+    ppo.set_provenance(opts.provenance.clone());
     let flat_len = ppo.flat_len();
     let ports = Ports::open(&opts, flat_len)?;
     let mut flat = vec![0.0f32; flat_len];

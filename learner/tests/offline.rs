@@ -196,13 +196,13 @@ fn checkpoints_carry_the_counters_train_init_reads_and_archer_saves_raw_values()
     let b = batch(&d, &[0, 1], 8);
     let mut bc = Bc::new(tiny(), BcConfig::default(), 8, 1);
     bc.update(&b).unwrap();
-    bc.save(&dir.join("bc.safetensors")).unwrap();
+    bc.save(&dir.join("bc.safetensors"), None).unwrap();
     let ck = checkpoint::load(&dir.join("bc.safetensors"), None).unwrap();
     let c = ck.train.unwrap().counters;
     assert_eq!((c.get("pretrain.steps"), c.get("pretrain.critic")), (Some(&1), None));
 
     let (a, b) = train_critic(0.8, 50);
-    a.save(&dir.join("ar.safetensors")).unwrap();
+    a.save(&dir.join("ar.safetensors"), None).unwrap();
     let ck = checkpoint::load(&dir.join("ar.safetensors"), None).unwrap();
     let c = ck.train.unwrap().counters;
     assert_eq!((c.get("pretrain.steps"), c.get("pretrain.critic")), (Some(&50), Some(&1)));

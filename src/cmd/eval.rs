@@ -310,10 +310,16 @@ pub fn run(args: Args) -> anyhow::Result<()> {
         bail!("--episodes-per-env must be at least 1");
     }
     let cfg = RunConfig::resolve("default", None, &args.set)?;
+    // Where the checkpoint came from (its `liftrl.provenance`), reported with the result.
+    let mut provenance = serde_json::Value::Null;
     let model = match &args.checkpoint {
         Some(p) => {
             let ck = checkpoint::load_std_scaled(p, None, args.std_scale);
-            Some(ck.with_context(|| format!("--checkpoint {}: cannot evaluate it (--std-scale {})", p.display(), args.std_scale))?.model)
+            let ck = ck.with_context(|| format!("--checkpoint {}: cannot evaluate it (--std-scale {})", p.display(), args.std_scale))?;
+            if let Some(text) = ck.train.as_ref().and_then(|t| t.provenance.as_deref()) {
+                provenance = serde_json::from_str(text).unwrap_or_else(|_| text.into());
+            }
+            Some(ck.model)
         }
         None => None,
     };
@@ -353,10 +359,16 @@ pub fn run(args: Args) -> anyhow::Result<()> {
         o.insert("seed".into(), args.seed.into());
         o.insert("threads".into(), threads.into());
         o.insert("loadavg_1min".into(), serde_json::json!({"start": load_start, "end": loadavg()}));
+        o.insert("checkpoint_provenance".into(), provenance);
+        o.insert("evaluated_by".into(), crate::provenance::build());
         println!("{}", serde_json::to_string_pretty(&v)?);
     } else {
         let r = &report;
         println!("policy        {name} ({actions} actions, k = {k})");
+        if let Some(p) = provenance.as_object() {
+            let s = |k: &str| p.get(k).map_or("?".to_string(), |v| v.as_str().map_or(v.to_string(), str::to_string));
+            println!("made by       liftrl {} (commit {}, dirty {}) in run {}", s("liftrl_version"), s("git_commit"), s("git_dirty"), s("run"));
+        }
         println!("episodes      {} ({} envs × {})", r.episodes, r.envs, r.episodes_per_env);
         println!(
             "success rate  {:.1} % ({} episodes), 95 % CI [{:.1}, {:.1}] % (Wilson); threshold {:.3} m",

@@ -237,9 +237,10 @@ impl Offline {
     }
 
     fn save(&self, path: &Path) -> anyhow::Result<()> {
+        let provenance = crate::provenance::for_checkpoint(None);
         match self {
-            Self::Bc(a) => a.save(path)?,
-            Self::Archer(a) => a.save(path)?,
+            Self::Bc(a) => a.save(path, Some(&provenance))?,
+            Self::Archer(a) => a.save(path, Some(&provenance))?,
         }
         Ok(())
     }

@@ -118,7 +118,8 @@ pub fn learner(args: LearnerArgs) -> anyhow::Result<()> {
     let (run, config) = args.common.load()?;
     let stop = stop_flag()?;
     let mode = if args.consume_only { learner::runner::LearnerMode::ConsumeOnly } else { learner::runner::LearnerMode::Train };
-    let opts = learner::runner::LearnerOptions { run, config, resume: args.resume, init: args.init, mode };
+    let provenance = Some(crate::provenance::for_checkpoint(Some(run.root())));
+    let opts = learner::runner::LearnerOptions { run, config, resume: args.resume, init: args.init, mode, provenance };
     let s = learner::runner::run(opts, &stop)?;
     eprintln!(
         "learner: {} at iteration {} ({} segments trained, {} lost, {} dropped)",

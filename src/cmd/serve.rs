@@ -63,6 +63,7 @@ pub fn run(args: Args) -> anyhow::Result<()> {
     run.create().with_context(|| format!("cannot create {}", run.root().display()))?;
     let _lock = lock_run(&run)?;
     cfg.save(&run.config())?;
+    crate::provenance::record_launch(&run)?;
     let ckpt = std::path::absolute(&args.checkpoint)?;
     let mut actor_args = vec!["--checkpoint".into(), ckpt.into_os_string()];
     if args.mean_action {

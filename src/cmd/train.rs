@@ -83,6 +83,7 @@ pub struct Args {
 pub fn run(args: Args) -> anyhow::Result<()> {
     let stop = stop_flag()?;
     let (run, cfg, resume, _lock) = prepare(&args)?;
+    crate::provenance::record_launch(&run)?;
     let mut learner_args: Vec<OsString> = Vec::new();
     if resume {
         learner_args.push("--resume".into());

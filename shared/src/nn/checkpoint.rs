@@ -43,6 +43,7 @@ const KEY_KIND: &str = "liftrl.kind";
 const KEY_CONFIG: &str = "liftrl.model_config";
 const KEY_OBS_NORM: &str = "liftrl.obs_norm";
 const KEY_TRAIN: &str = "liftrl.train_state";
+const KEY_PROVENANCE: &str = "liftrl.provenance";
 const KIND: &str = "actor_critic";
 
 /// Training state saved next to the model.
@@ -56,6 +57,9 @@ pub struct TrainState {
     pub rng: Option<rand_pcg::Pcg64>,
     /// Extra 1-D tensors, saved as `extra.<name>`.
     pub extra: BTreeMap<String, Vec<f32>>,
+    /// Where the checkpoint was made (a JSON object: liftrl version, git commit, dirty tree,
+    /// Cargo.lock hash, run, time), saved as the `liftrl.provenance` metadata string.
+    pub provenance: Option<String>,
 }
 
 /// A loaded checkpoint.
@@ -242,6 +246,9 @@ pub fn encode(model: &ActorCritic, train: Option<&TrainState>) -> Result<Vec<u8>
     tensors.push(("obs_norm.mean".into(), Dtype::F32, vec![OBS_DIM], f32_bytes(norm.mean())));
     tensors.push(("obs_norm.var".into(), Dtype::F32, vec![OBS_DIM], f32_bytes(norm.var())));
 
+    if let Some(p) = train.and_then(|t| t.provenance.as_ref()) {
+        meta.insert(KEY_PROVENANCE.to_string(), p.clone());
+    }
     if let Some(t) = train {
         let optimizer = match &t.optimizer {
             None => None,
@@ -415,7 +422,7 @@ pub fn decode(bytes: &[u8], expect: Option<&ModelConfig>) -> Result<Checkpoint> 
                 known.push(full);
                 extra.insert(name, buf);
             }
-            Some(TrainState { optimizer, counters: tm.counters, rng: tm.rng, extra })
+            Some(TrainState { optimizer, counters: tm.counters, rng: tm.rng, extra, provenance: meta.get(KEY_PROVENANCE).cloned() })
         }
     };
     let mut names = st.names();

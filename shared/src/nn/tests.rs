@@ -461,6 +461,7 @@ fn trained_fixture() -> (ActorCritic, TrainState, Vec<f32>) {
         counters: [("iteration".to_string(), 3u64), ("env_steps".to_string(), 123_456_789_012)].into(),
         rng: Some(rand_pcg::Pcg64::seed_from_u64(34)),
         extra: [("target_params".to_string(), model.params().to_vec())].into(),
+        provenance: Some(r#"{"git_commit":"abc","git_dirty":false}"#.to_string()),
     };
     (model, train, obs)
 }
@@ -501,6 +502,7 @@ fn save_load_round_trip_is_bit_identical() {
     assert_eq!(t.counters, train.counters);
     assert_eq!(t.rng, train.rng);
     assert_eq!(t.extra, train.extra);
+    assert_eq!(t.provenance, train.provenance);
     // Without training state too, and from memory.
     let bytes = checkpoint::encode(&model, None).unwrap();
     let ck = checkpoint::decode(&bytes, None).unwrap();
