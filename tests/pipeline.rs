@@ -182,8 +182,9 @@ fn ctrl_c_writes_a_final_checkpoint_and_resume_continues_from_it() {
 
 /// SIGINT or SIGTERM to the launcher alone, to its whole process group (what a terminal's
 /// Ctrl-C, `timeout` or a job scheduler send) or to one child alone (which then exits 0 before
-/// the launcher knows of any stop — the order a group signal can also produce), at different
-/// moments of a run: always exit 0 with "stopped", and a final checkpoint that loads.
+/// the launcher knows of any stop — the order a group signal can also produce), at chosen and
+/// at random moments of a run, once or twice: always exit 0 with "stopped", and every
+/// checkpoint written loads.
 #[test]
 fn signals_to_the_launcher_or_its_group_are_clean_stops() {
     let dir = TempDir::new("signals");
@@ -204,9 +205,24 @@ fn signals_to_the_launcher_or_its_group_are_clean_stops() {
         (SIGINT, "group", 1, Some(150)),
         (SIGTERM, "launcher", 2, Some(50)),
     ];
-    for (trial, (sig, to, after, twice)) in trials.into_iter().enumerate() {
+    // Then at random moments (seeded): 0–2.5 s after the learner is spawned, which falls in
+    // start-up, collection, updates or one of the checkpoint writes (every 2 iterations here).
+    use rand::{Rng, SeedableRng};
+    let mut rng = rand::rngs::StdRng::seed_from_u64(3);
+    let random: Vec<_> = (0..12)
+        .map(|_| {
+            let sig = if rng.random_bool(0.5) { SIGINT } else { SIGTERM };
+            let to = if rng.random_bool(0.5) { "group" } else { "launcher" };
+            (sig, to, rng.random_range(0..2500u64), rng.random_bool(0.3).then(|| rng.random_range(0..300u64)))
+        })
+        .collect();
+    let trials = trials.into_iter().map(|(sig, to, after, twice)| (sig, to, after, 0, twice)).chain(random.into_iter().map(|(sig, to, ms, twice)| (sig, to, 0, ms, twice)));
+    for (trial, (sig, to, after, delay_ms, twice)) in trials.enumerate() {
         let name = format!("run{trial}");
-        let a = small_train_args(dir.path(), &name, "100000");
+        let mut a = small_train_args(dir.path(), &name, "100000");
+        if delay_ms > 0 {
+            a.extend(["--set".into(), "run.checkpoint_every=2".into()]);
+        }
         let mut p = Proc::start_group(dir.path(), &name, &args(&a));
         let run_dir = dir.path().join(&name);
         if after == 0 {
@@ -214,6 +230,7 @@ fn signals_to_the_launcher_or_its_group_are_clean_stops() {
         } else {
             wait_for(LONG, || (iterations(&run_dir) >= after).then_some(())).expect("iterations");
         }
+        std::thread::sleep(Duration::from_millis(delay_ms));
         let send = || match to {
             "group" => p.signal_group(sig),
             "launcher" => signal(p.pid(), sig),
@@ -225,7 +242,7 @@ fn signals_to_the_launcher_or_its_group_are_clean_stops() {
             send();
         }
         let status = p.wait(Duration::from_secs(60)).expect("train stops after the signal");
-        let what = format!("trial {trial}: signal {sig} to the {to}{}", if twice.is_some() { " twice" } else { "" });
+        let what = format!("trial {trial}: signal {sig} to the {to} after {after} iterations + {delay_ms} ms{}", if twice.is_some() { ", twice" } else { "" });
         assert!(status.success(), "{what}: {status}\n{}", p.log());
         assert!(p.log().contains("stopped"), "{what}: {}", p.log());
         let ck = run_dir.join("checkpoints/final.safetensors");
@@ -234,10 +251,15 @@ fn signals_to_the_launcher_or_its_group_are_clean_stops() {
             shared::nn::checkpoint::load(&ck, None).unwrap_or_else(|e| panic!("{what}: the final checkpoint does not load: {e}"));
         }
         // The metrics are flushed: whole rows only, at least the iterations seen.
-        if after > 0 {
-            let text = std::fs::read_to_string(run_dir.join("metrics.csv")).unwrap();
-            assert!(text.ends_with('\n'), "{what}: metrics.csv ends in a partial row");
-            assert!(read_csv(&run_dir.join("metrics.csv")).len() >= after, "{what}");
+        let text = std::fs::read_to_string(run_dir.join("metrics.csv")).unwrap_or_default();
+        assert!(text.is_empty() || text.ends_with('\n'), "{what}: metrics.csv ends in a partial row");
+        assert!(read_csv(&run_dir.join("metrics.csv")).len() >= after, "{what}");
+        // Every checkpoint written loads (a stop during a periodic write leaves it whole).
+        for entry in std::fs::read_dir(run_dir.join("checkpoints")).into_iter().flatten() {
+            let path = entry.unwrap().path();
+            let name = path.file_name().unwrap().to_string_lossy().into_owned();
+            assert!(!name.starts_with('.'), "{what}: a temp file was left: {name}");
+            shared::nn::checkpoint::load(&path, None).unwrap_or_else(|e| panic!("{what}: {name} does not load: {e}"));
         }
         // Every process of the run has ended with it.
         for (role, (pid, _)) in processes(&run_dir) {
