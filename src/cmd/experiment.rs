@@ -303,7 +303,15 @@ pub fn run(args: Args) -> anyhow::Result<()> {
         }
     }
     // results.md: every table written so far in this folder.
-    let mut all = String::from("# liftrl experiment results\n\n");
+    let b = crate::provenance::build();
+    let mut all = format!(
+        "# liftrl experiment results\n\nMade with liftrl {} (commit {}, uncommitted changes: {}, Cargo.lock SHA-256 {}); each evaluated \
+         checkpoint's own provenance is in `steps/<name>.json` (`checkpoint_provenance`).\n\n",
+        b["liftrl_version"].as_str().unwrap_or("?"),
+        b["git_commit"].as_str().unwrap_or("?"),
+        b["git_dirty"],
+        b["cargo_lock_sha256"].as_str().unwrap_or("?")
+    );
     for name in ["table2", "table1", "chunks"] {
         if let Ok(t) = std::fs::read_to_string(r.path(&format!("{name}.md"))) {
             all.push_str(&t);
