@@ -390,7 +390,7 @@ fn record_every_writes_evaluation_episodes_into_the_run() {
     assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
     let rec = dir.path().join("run/recordings");
     for it in ["000002", "000004"] {
-        for ext in ["mcap", "png"] {
+        for ext in ["mcap", "png", "gif"] {
             let f = rec.join(format!("iter_{it}.{ext}"));
             let len = std::fs::metadata(&f).map(|m| m.len()).unwrap_or(0);
             assert!(len > 1000, "{} missing or empty", f.display());

@@ -368,6 +368,30 @@ fn filmstrip_has_its_size_is_not_blank_and_depends_on_the_seed() {
 }
 
 #[test]
+fn a_gif_of_an_episode_opens_with_imageio_and_plays_in_real_time() {
+    let dir = temp_dir();
+    // 1 s episodes: 50 control steps; at 10 fps every 5th step, plus the last: 11 frames.
+    std::fs::write(dir.path().join("short.toml"), "[env]\nepisode_length_s = 1.0\n").unwrap();
+    let out = ok(dir.path(), &["render", "--policy", "expert", "--seed", "3", "--config", "short.toml", "--out", "ep.gif", "--fps", "10"]);
+    assert!(String::from_utf8_lossy(&out.stdout).contains("GIF of 11 frames, 100 ms each"), "{}", String::from_utf8_lossy(&out.stdout));
+    let python = util::python_venv("img-venv", &["imageio==2.38.2", "pillow==13.0.0"]);
+    let script = "import json, sys, imageio.v3 as iio\n\
+                  f = iio.imread(sys.argv[1], index=None); m = iio.immeta(sys.argv[1])\n\
+                  print(json.dumps({'shape': list(f.shape), 'distinct': len({x.tobytes() for x in f}), 'version': m['version'].decode(), 'loop': m.get('loop'), 'duration': m.get('duration'), 'mean': float(f.mean())}))";
+    let read = Command::new(python).args(["-c", script]).arg(dir.path().join("ep.gif")).output().unwrap();
+    assert!(read.status.success(), "imageio: {}", String::from_utf8_lossy(&read.stderr));
+    let v: Value = serde_json::from_slice(&read.stdout).unwrap();
+    assert_eq!(v["shape"], serde_json::json!([11, 28 + 40 + 260, 2 * 260, 3]), "{v}");
+    assert_eq!((v["version"].as_str(), v["loop"].as_u64(), v["duration"].as_f64()), (Some("GIF89a"), Some(0), Some(100.0)), "{v}");
+    assert!(v["distinct"].as_u64().unwrap() >= 10, "the robot does not move: {v}");
+    assert!(v["mean"].as_f64().unwrap() < 250.0, "blank frames: {v}");
+    // A bad rate is refused, naming the flag, before anything is written.
+    let err = fails(dir.path(), &["render", "--policy", "expert", "--out", "x.gif", "--fps", "0"]);
+    assert!(err.contains("--fps"), "{err}");
+    assert!(!dir.path().join("x.gif").exists());
+}
+
+#[test]
 fn unknown_policy_fails_clearly_and_writes_nothing() {
     let dir = temp_dir();
     for cmd in ["record", "render"] {

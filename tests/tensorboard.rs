@@ -6,34 +6,18 @@
 mod util;
 
 use std::collections::BTreeMap;
-use std::path::{Path, PathBuf};
+use std::path::Path;
 use std::process::Command;
 use std::time::Duration;
 
 use util::*;
 
 const LONG: Duration = Duration::from_secs(240);
-const TENSORBOARD: &str = "tensorboard==2.22.0";
-
-/// The venv's python, creating the venv on first use.
-fn tensorboard_python() -> PathBuf {
-    let venv = Path::new(env!("CARGO_TARGET_TMPDIR")).join("tb-venv");
-    let python = venv.join("bin/python");
-    let ready = venv.join(".installed");
-    if !ready.exists() {
-        let ok = Command::new("python3").args(["-m", "venv"]).arg(&venv).status().is_ok_and(|s| s.success());
-        assert!(ok, "cannot create a Python venv at {} (python3 -m venv)", venv.display());
-        let out = Command::new(&python).args(["-m", "pip", "install", "--quiet", "--disable-pip-version-check", TENSORBOARD]).output().unwrap();
-        assert!(out.status.success(), "pip install {TENSORBOARD} failed (PyPI needed):\n{}", String::from_utf8_lossy(&out.stderr));
-        std::fs::write(&ready, TENSORBOARD).unwrap();
-    }
-    python
-}
 
 /// `{tb dir: {tag: [(step, value)]}}` as TensorBoard's loader sees the run.
 fn read_tensorboard(run: &Path) -> BTreeMap<String, BTreeMap<String, Vec<(u64, f64)>>> {
     let script = Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/python/read_tensorboard.py");
-    let out = Command::new(tensorboard_python()).arg(&script).arg(run).output().unwrap();
+    let out = Command::new(python_venv("tb-venv", &["tensorboard==2.22.0"])).arg(&script).arg(run).output().unwrap();
     assert!(out.status.success(), "read_tensorboard.py: {}", String::from_utf8_lossy(&out.stderr));
     serde_json::from_slice(&out.stdout).unwrap()
 }
@@ -41,12 +25,19 @@ fn read_tensorboard(run: &Path) -> BTreeMap<String, BTreeMap<String, Vec<(u64, f
 fn assert_matches_metrics(run: &Path, what: &str) {
     let tb = read_tensorboard(run);
     let metrics = read_csv(&run.join("metrics.csv"));
-    // (iteration, value) of a metrics.csv column where the value is finite: TensorBoard gets
-    // no point where the CSV has none (no episode ended yet, say).
-    let finite = |col: &str| -> Vec<(u64, f64)> {
+    // (iteration, value, half a unit of its last printed digit) of a metrics.csv column where
+    // the value is finite: TensorBoard gets no point where the CSV has none (no episode ended
+    // yet, say), and the CSV prints a rounded value.
+    let finite = |col: &str| -> Vec<(u64, f64, f64)> {
         metrics
             .iter()
-            .filter_map(|r| Some((r["iteration"].parse().ok()?, r.get(col)?.parse::<f64>().ok().filter(|v| v.is_finite())?)))
+            .filter_map(|r| {
+                let text = r.get(col)?;
+                let v = text.parse::<f64>().ok().filter(|v| v.is_finite())?;
+                let (mantissa, exp) = text.split_once('e').map_or((text.as_str(), 0), |(m, e)| (m, e.parse().unwrap_or(0)));
+                let decimals = mantissa.split_once('.').map_or(0, |(_, d)| d.len() as i32);
+                Some((r["iteration"].parse().ok()?, v, 0.5 * 10f64.powi(exp - decimals)))
+            })
             .collect()
     };
     let by_it = &tb["tb"];
@@ -66,14 +57,19 @@ fn assert_matches_metrics(run: &Path, what: &str) {
         let got = by_it.get(tag).unwrap_or_else(|| panic!("{what}: no tag {tag} in {:?}", by_it.keys()));
         let (gs, ws): (Vec<u64>, Vec<u64>) = (got.iter().map(|p| p.0).collect(), want.iter().map(|p| p.0).collect());
         assert_eq!(gs, ws, "{what}: {tag}'s steps are not metrics.csv's iterations");
-        for (&(step, g), &(_, w)) in got.iter().zip(&want) {
-            assert!((g - w).abs() <= 1e-4 * w.abs() + 1e-6, "{what}: {tag} at {step}: {g} in TensorBoard, {w} in metrics.csv");
+        for (&(step, g), &(_, w, half_unit)) in got.iter().zip(&want) {
+            // The CSV's rounding, plus f32's.
+            assert!((g - w).abs() <= half_unit + 1e-6 * w.abs(), "{what}: {tag} at {step}: {g} in TensorBoard, {w} in metrics.csv");
         }
     }
-    let returns = finite("train/mean_return").len();
+    // The time axis has whole seconds: a resume drops the points of its checkpoint's second
+    // and later from earlier files, so no orphan survives (there are never more points than
+    // rows with a value) and the axis never goes back. (This run lasts about a second, so
+    // the resume may leave few or none.)
+    let returns = finite("train/mean_return");
     for tag in ["Train/mean_reward/time", "Train/mean_episode_length/time"] {
-        let series = &tb["tb/time"][tag];
-        assert_eq!(series.len(), returns, "{what}: {tag}");
+        let series = tb["tb/time"].get(tag).cloned().unwrap_or_default();
+        assert!(series.len() <= returns.len(), "{what}: {tag}: {} points for {} rows", series.len(), returns.len());
         assert!(series.windows(2).all(|w| w[1].0 >= w[0].0), "{what}: {tag}'s time axis goes back: {series:?}");
     }
 }
@@ -83,8 +79,9 @@ fn tensorboard_reads_what_metrics_csv_says_across_a_killed_learner_and_resume() 
     let dir = TempDir::new("tensorboard");
     let run_dir = dir.path().join("run");
     let mut a = small_train_args(dir.path(), "run", "100000");
-    // Episodes that end (at spread steps) give the return and length charts points too.
-    a.extend(["--set".into(), "run.checkpoint_every=3".into(), "--set".into(), "pipeline.spread_episode_ends=true".into()]);
+    // Short episodes (25 control steps) end within every few iterations: the return and length
+    // charts get points too.
+    a.extend(["--set".into(), "run.checkpoint_every=3".into(), "--set".into(), "env.episode_length_s=0.5".into()]);
     let mut p = Proc::start(dir.path(), "train", &args(&a));
     wait_for(LONG, || (iterations(&run_dir) >= 8).then_some(())).expect("8 iterations");
     // Kill the learner: its events after its last checkpoint (every 3 iterations) are orphans.

@@ -315,7 +315,9 @@ pub fn run(opts: LearnerOptions, stop: &AtomicBool) -> Result<LearnerSummary, Le
         LearnerMode::Train => Some((
             // Steps after the checkpoint's were lost with the process that logged them.
             EventWriter::create(&tb_dir, opts.resume.then(|| ppo.iteration() + 1)).map_err(tb_err(tb_dir.clone()))?,
-            EventWriter::create(&tb_dir.join("time"), opts.resume.then(|| ppo.wall_s() as u64 + 1)).map_err(tb_err(tb_dir.join("time")))?,
+            // By whole seconds: the checkpoint's own second goes too (no orphan survives; up to a
+            // second of valid points before the checkpoint may go with it).
+            EventWriter::create(&tb_dir.join("time"), opts.resume.then(|| ppo.wall_s() as u64)).map_err(tb_err(tb_dir.join("time")))?,
         )),
         LearnerMode::ConsumeOnly => None,
     };

@@ -58,7 +58,7 @@ pub struct Args {
     #[arg(long)]
     pub max_policy_lag: Option<u64>,
     /// Every N iterations record one evaluation episode of the current policy (mean action)
-    /// into `<run>/recordings/` as MCAP (for Foxglove) and a PNG filmstrip (overrides
+    /// into `<run>/recordings/` as MCAP (for Foxglove), a PNG filmstrip and a GIF (overrides
     /// `run.record_every`; 0 = never).
     #[arg(long, value_name = "N")]
     pub record_every: Option<u64>,
@@ -230,11 +230,10 @@ impl Recorder {
 
     fn start(&self, iteration: u64) -> std::thread::JoinHandle<()> {
         let ckpt = self.run.checkpoint(iteration);
-        let mcap = self.run.recordings().join(format!("iter_{iteration:06}.mcap"));
-        let png = self.run.recordings().join(format!("iter_{iteration:06}.png"));
+        let stem = self.run.recordings().join(format!("iter_{iteration:06}"));
         let (env, seed) = (self.env.clone(), self.seed);
         std::thread::spawn(move || {
-            if let Err(e) = crate::viz::record_checkpoint(&ckpt, &env, seed, &mcap, &png) {
+            if let Err(e) = crate::viz::record_checkpoint(&ckpt, &env, seed, &stem) {
                 eprintln!("liftrl: recording iteration {iteration} failed: {e:#}");
             }
         })

@@ -80,7 +80,7 @@ pub fn render(episode: &Episode, cfg: &EnvConfig, title: &str) -> anyhow::Result
 }
 
 /// How the episode ended, in words.
-fn ending(episode: &Episode) -> &'static str {
+pub(super) fn ending(episode: &Episode) -> &'static str {
     let e = &episode.end;
     match (e.terminated, e.success, e.lifted) {
         (true, _, _) => "cube dropped",
@@ -90,15 +90,19 @@ fn ending(episode: &Episode) -> &'static str {
     }
 }
 
+/// Whether the step's action closes the gripper with the TCP within [`GRASP_DISTANCE`] of the
+/// cube centre (the *grasp*).
+pub(super) fn closes_on_the_cube(f: &Frame) -> bool {
+    let d: f32 = (0..3).map(|i| (f.scene.cube.pose.pos[i] - f.tcp[i]).powi(2)).sum::<f32>().sqrt();
+    f.action[GRIPPER_ACTION] < 0.0 && d < GRASP_DISTANCE
+}
+
 /// The frames to show, in step order, with their tags. See the module docs.
 fn pick_frames(episode: &Episode) -> Vec<(usize, Option<&'static str>)> {
     let frames = &episode.frames;
     let n = frames.len();
     let want = n.min(MAX_FRAMES);
-    let grasp = frames.iter().position(|f| {
-        let d: f32 = (0..3).map(|i| (f.scene.cube.pose.pos[i] - f.tcp[i]).powi(2)).sum::<f32>().sqrt();
-        f.action[GRIPPER_ACTION] < 0.0 && d < GRASP_DISTANCE
-    });
+    let grasp = frames.iter().position(closes_on_the_cube);
     let rested = frames.iter().position(|f| f.terms.lift == 0.0);
     let lift = rested.and_then(|r| frames[r..].iter().position(|f| f.terms.lift > 0.0).map(|i| r + i));
     let mut tags: Vec<_> = [(grasp, "grasp"), (lift, "lift")].into_iter().filter_map(|(i, t)| Some((i?, t))).collect();
@@ -122,7 +126,7 @@ fn pick_frames(episode: &Episode) -> Vec<(usize, Option<&'static str>)> {
     picks.into_iter().collect()
 }
 
-type Area<'a> = DrawingArea<BitMapBackend<'a>, plotters::coord::Shift>;
+pub(super) type Area<'a> = DrawingArea<BitMapBackend<'a>, plotters::coord::Shift>;
 
 /// One column: caption, side view, top view.
 fn draw_frame(root: &Area, font: FontFamily, f: &Frame, tag: Option<&str>, cfg: &EnvConfig, x0: i32) -> anyhow::Result<()> {
@@ -143,7 +147,7 @@ fn draw_frame(root: &Area, font: FontFamily, f: &Frame, tag: Option<&str>, cfg: 
 }
 
 /// An orthographic view: which world axes go right and up, and which one is depth.
-struct View {
+pub(super) struct View {
     label: &'static str,
     /// World axis drawn to the right, and its lowest value (m).
     right: (usize, f32),
@@ -155,9 +159,9 @@ struct View {
 
 impl View {
     /// Looking along +y: far is large y.
-    const SIDE: View = View { label: "side (x–z)", right: (0, -0.25), up: (2, -0.15), depth: (1, -1.0) };
+    pub(super) const SIDE: View = View { label: "side (x–z)", right: (0, -0.25), up: (2, -0.15), depth: (1, -1.0) };
     /// Looking down −z: far is low z.
-    const TOP: View = View { label: "top (x–y)", right: (0, -0.25), up: (1, -0.6), depth: (2, 1.0) };
+    pub(super) const TOP: View = View { label: "top (x–y)", right: (0, -0.25), up: (1, -0.6), depth: (2, 1.0) };
 
     /// Pixel of a world point, for a view whose top-left corner is `origin`.
     fn pixel(&self, origin: (i32, i32), p: (f32, f32)) -> (i32, i32) {
@@ -189,7 +193,7 @@ struct Outline {
     color: RGBColor,
 }
 
-fn draw_view(
+pub(super) fn draw_view(
     root: &Area,
     font: FontFamily,
     view: &View,

@@ -9,7 +9,8 @@
 //! - [`foxglove`]: the JSON messages (`foxglove.SceneUpdate`, `foxglove.FrameTransforms`,
 //!   `liftrl.Step`) and their embedded schemas (`schemas/`); [`mcap_out`] puts them in an MCAP
 //!   file, one message per topic per step, log time = simulated time.
-//! - [`filmstrip`]: one episode as a row of side and top views, as PNG.
+//! - [`filmstrip`]: one episode as a row of side and top views, as PNG; [`video`]: the same
+//!   views as an animated GIF.
 //! - [`geom`]: quaternion helpers on snapshot poses; [`output`]: files written atomically.
 //!
 //! `liftrl record` and `liftrl render` are thin wrappers; [`record_checkpoint`] is what
@@ -25,6 +26,7 @@ pub mod geom;
 pub mod mcap_out;
 pub mod output;
 pub mod policy;
+pub mod video;
 
 use std::path::Path;
 
@@ -37,17 +39,23 @@ pub use policy::{ActionChoice, PolicySpec};
 
 use mcap_out::{McapRecording, RecordingInfo};
 
-/// Records one evaluation episode of a checkpoint with the mean action into `mcap_out` (MCAP
-/// for Foxglove) and `png_out` (filmstrip): what `liftrl train --record-every N` does every N
-/// iterations.
+/// Frames per second of the GIFs `train --record-every` writes.
+pub const RECORDING_FPS: f32 = 25.0;
+
+/// Records one evaluation episode of a checkpoint with the mean action into `<stem>.mcap`
+/// (MCAP for Foxglove), `<stem>.png` (filmstrip) and `<stem>.gif` (video at
+/// [`RECORDING_FPS`]): what `liftrl train --record-every N` does every N iterations.
 ///
 /// The episode is env 0 of a batch seeded with `seed` under `env_cfg`; rewards use the
-/// curriculum's initial weights. Both files are written atomically; if anything fails neither
-/// is left behind (a file that already existed at a path may have been replaced when the
-/// failure comes after its rename). Errors name the checkpoint or the output path.
-pub fn record_checkpoint(checkpoint: &Path, env_cfg: &EnvConfig, seed: u64, mcap_out: &Path, png_out: &Path) -> anyhow::Result<()> {
-    output::check(mcap_out)?;
-    output::check(png_out)?;
+/// curriculum's initial weights. The files are written atomically; if anything fails none is
+/// left behind (a file that already existed at a path may have been replaced when the failure
+/// comes after its rename). Errors name the checkpoint or the output path.
+pub fn record_checkpoint(checkpoint: &Path, env_cfg: &EnvConfig, seed: u64, stem: &Path) -> anyhow::Result<()> {
+    let (mcap_out, png_out, gif_out) = (stem.with_extension("mcap"), stem.with_extension("png"), stem.with_extension("gif"));
+    let (mcap_out, png_out, gif_out) = (mcap_out.as_path(), png_out.as_path(), gif_out.as_path());
+    for p in [mcap_out, png_out, gif_out] {
+        output::check(p)?;
+    }
     let spec = PolicySpec::Checkpoint(checkpoint.to_path_buf());
     let choice = ActionChoice::Mean;
     let mut player = Player::new(env_cfg, &spec, choice, seed)?;
@@ -58,13 +66,17 @@ pub fn record_checkpoint(checkpoint: &Path, env_cfg: &EnvConfig, seed: u64, mcap
         frames.push(f.clone());
         Ok(())
     })?;
-    let png = filmstrip::render(&episode::Episode { frames, end }, env_cfg, &title(&spec, choice, seed))?;
+    let episode = episode::Episode { frames, end };
+    let png = filmstrip::render(&episode, env_cfg, &title(&spec, choice, seed))?;
+    let gif = video::render_gif(&episode, env_cfg, &title(&spec, choice, seed), RECORDING_FPS)?;
     mcap.finish()?;
-    if let Err(e) = output::write(png_out, &png) {
-        let _ = std::fs::remove_file(mcap_out);
-        return Err(e);
+    let written = output::write(png_out, &png).and_then(|()| output::write(gif_out, &gif));
+    if written.is_err() {
+        for p in [mcap_out, png_out] {
+            let _ = std::fs::remove_file(p);
+        }
     }
-    Ok(())
+    written
 }
 
 /// The metadata of a recording of `spec`.
@@ -142,12 +154,13 @@ mod tests {
     }
 
     #[test]
-    fn record_checkpoint_writes_both_files() {
+    fn record_checkpoint_writes_all_three_files() {
         let dir = tempfile::tempdir().unwrap();
         let ck = dir.path().join("iter_000010.safetensors");
         checkpoint::save(&ck, &ActorCritic::new(ModelConfig::preset("small", 4).unwrap(), 1).unwrap(), None).unwrap();
         let (mcap, png) = (dir.path().join("iter_000010.mcap"), dir.path().join("iter_000010.png"));
-        record_checkpoint(&ck, &short_task(), 4, &mcap, &png).unwrap();
+        record_checkpoint(&ck, &short_task(), 4, &dir.path().join("iter_000010")).unwrap();
+        assert!(std::fs::read(dir.path().join("iter_000010.gif")).unwrap().starts_with(b"GIF89a"));
         let bytes = std::fs::read(&mcap).unwrap();
         let steps = mcap::MessageStream::new(&bytes).unwrap().filter(|m| m.as_ref().unwrap().channel.topic == "/step").count();
         assert_eq!(steps, 20);
@@ -158,10 +171,9 @@ mod tests {
     fn record_checkpoint_writes_nothing_on_error() {
         let dir = tempfile::tempdir().unwrap();
         let ck = dir.path().join("missing.safetensors");
-        let (mcap, png) = (dir.path().join("a.mcap"), dir.path().join("a.png"));
-        let err = record_checkpoint(&ck, &short_task(), 4, &mcap, &png).unwrap_err();
+        let err = record_checkpoint(&ck, &short_task(), 4, &dir.path().join("a")).unwrap_err();
         assert!(format!("{err:#}").contains("missing.safetensors"), "{err:#}");
-        let err = record_checkpoint(&ck, &short_task(), 4, &mcap, &dir.path().join("no/dir/a.png")).unwrap_err();
+        let err = record_checkpoint(&ck, &short_task(), 4, &dir.path().join("no/dir/a")).unwrap_err();
         assert!(format!("{err:#}").contains("does not exist"), "{err:#}");
         assert_eq!(std::fs::read_dir(dir.path()).unwrap().count(), 0);
     }

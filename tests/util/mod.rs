@@ -178,6 +178,24 @@ pub fn column<T: std::str::FromStr>(rows: &[HashMap<String, String>], col: &str)
     rows.iter().filter_map(|r| r.get(col)?.parse().ok()).collect()
 }
 
+/// The python of a virtual environment `target/tmp/<name>` with `packages` (pinned
+/// `name==version`) from PyPI, made on first use: what the tests read our files with
+/// (TensorBoard's loader, imageio). Fails naming what could not be installed.
+pub fn python_venv(name: &str, packages: &[&str]) -> PathBuf {
+    let venv = Path::new(env!("CARGO_TARGET_TMPDIR")).join(name);
+    let python = venv.join("bin/python");
+    let ready = venv.join(".installed");
+    let want = packages.join(" ");
+    if std::fs::read_to_string(&ready).ok().as_deref() != Some(want.as_str()) {
+        let ok = Command::new("python3").args(["-m", "venv"]).arg(&venv).status().is_ok_and(|s| s.success());
+        assert!(ok, "cannot create a Python venv at {} (python3 -m venv)", venv.display());
+        let out = Command::new(&python).args(["-m", "pip", "install", "--quiet", "--disable-pip-version-check"]).args(packages).output().unwrap();
+        assert!(out.status.success(), "pip install {want} failed (PyPI needed):\n{}", String::from_utf8_lossy(&out.stderr));
+        std::fs::write(&ready, &want).unwrap();
+    }
+    python
+}
+
 /// `segments.csv` of a run.
 pub fn segments(run: &Path) -> Vec<HashMap<String, String>> {
     read_csv(&run.join("segments.csv"))
