@@ -5,6 +5,7 @@
 //! - its poses and observations equal the simulator's for the same seed (`BatchEnv` + expert);
 //! - a checkpoint policy records deterministically with `--mean-action`, and renders;
 //! - the filmstrip PNG: size, not blank, different seeds give different pictures;
+//! - the GIF: read back with imageio (frames, size, delay, loop, motion);
 //! - bad input (unknown policy, unreadable or incompatible checkpoint, missing output folder,
 //!   misplaced flag):
 //!   a clear error, a non-zero exit, and nothing written.
