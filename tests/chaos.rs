@@ -175,6 +175,10 @@ fn a_run_under_random_kills_stops_and_resumes_loses_nothing() {
         rs.sort_by_key(|r| num(r, "segment"));
         let segs: Vec<u64> = rs.iter().map(|r| num(r, "segment")).collect();
         assert!(segs.windows(2).all(|w| w[1] == w[0] + 1), "worker process {key:?}: segments missing or twice: {segs:?}");
+        // A restarted worker may re-collect the one segment the learner already had; a worker
+        // that joined far behind the run would deliver many (each of them wasted work).
+        let stale = rs.iter().filter(|r| r["fate"] == "stale").count();
+        assert!(stale <= 2, "worker process {key:?} delivered {stale} stale segments: it did not start where the run was");
         // A lost segment has no steps on record; every other one continues where the last ended.
         let mut last_seq: Option<u64> = None;
         for r in rs.iter() {

@@ -79,6 +79,8 @@ pub struct WorkerSummary {
 }
 
 const HANDSHAKE_TIMEOUT: Duration = Duration::from_secs(120);
+/// How long a starting worker waits for the actor's status (its policy version).
+const STATUS_TIMEOUT: Duration = Duration::from_secs(30);
 
 /// Runs worker slot `opts.worker` until `stop` is set or a STOP arrives.
 ///
@@ -115,11 +117,26 @@ fn run_in_pool(opts: WorkerOptions, stop: &AtomicBool) -> Result<WorkerSummary, 
 
     // 1. handshake
     handshake(&inbox, &actor_bell, learner_bell.as_ref(), w, stop)?;
-    // 2. start where the run is
-    let mut segment = 0u64;
-    while let Some(s) = status_sub.receive().map_err(|e| IpcError::new("receive", "actor_status", e))? {
-        segment = s.user_header().version;
+    // 2. start where the run is: the actor's policy version, from its status's history. The
+    // history reaches this subscriber only once the actor has updated its connections, which
+    // an ACTOR_READY rung for another worker does not promise, so wait for it (the actor
+    // updates them on every wake-up, at least every 100 ms); a worker that started at 0 in a
+    // run at iteration N would collect N stale segments before its data counted.
+    let mut segment = None;
+    let t0 = Instant::now();
+    actor_bell.ring(event::WORKER_READY)?; // wake the actor now
+    while segment.is_none() && t0.elapsed() < STATUS_TIMEOUT && !stop.load(Ordering::Relaxed) {
+        while let Some(s) = status_sub.receive().map_err(|e| IpcError::new("receive", "actor_status", e))? {
+            segment = Some(s.user_header().version);
+        }
+        if segment.is_none() {
+            std::thread::sleep(Duration::from_millis(10));
+        }
     }
+    let mut segment = segment.unwrap_or_else(|| {
+        eprintln!("simworker {w}: no actor status within {} s; starting at segment 0", STATUS_TIMEOUT.as_secs());
+        0
+    });
     drop(status_sub);
     // The envs' randomness depends on where this process joins the run, so a restarted or
     // resumed worker does not replay the episodes its predecessor began with.
