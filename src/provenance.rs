@@ -29,13 +29,10 @@ pub fn build() -> Value {
 /// This process: the build plus the machine, the command line and the time.
 pub fn this_launch() -> Value {
     let mut v = build();
-    let cpu = std::fs::read_to_string("/proc/cpuinfo")
-        .ok()
-        .and_then(|s| s.lines().find(|l| l.starts_with("model name")).and_then(|l| l.split(':').nth(1)).map(|m| m.trim().to_string()));
-    v["cpu_model"] = json!(cpu);
+    v["cpu_model"] = json!(crate::cmd::machine::cpuinfo("model name"));
     v["cores"] = json!(std::thread::available_parallelism().map_or(0, |n| n.get()));
     v["command_line"] = json!(std::env::args().collect::<Vec<_>>());
-    v["started_at"] = json!(humantime::format_rfc3339_seconds(std::time::SystemTime::now()).to_string());
+    v["started_at"] = json!(now_rfc3339());
     v
 }
 
@@ -44,8 +41,13 @@ pub fn for_checkpoint(run: Option<&Path>) -> String {
     let mut v = build();
     v["run"] = json!(run.and_then(|r| r.file_name()).map(|n| n.to_string_lossy().into_owned()));
     v["written_by"] = json!(std::env::args().nth(1));
-    v["process_started_at"] = json!(humantime::format_rfc3339_seconds(std::time::SystemTime::now()).to_string());
+    v["process_started_at"] = json!(now_rfc3339());
     v.to_string()
+}
+
+/// The time now, UTC, RFC 3339 to the second.
+fn now_rfc3339() -> String {
+    humantime::format_rfc3339_seconds(std::time::SystemTime::now()).to_string()
 }
 
 /// Appends this launch to the run's `provenance.json` (atomically) and writes the diff of a

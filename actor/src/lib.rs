@@ -39,7 +39,7 @@ use iceoryx2::sample::Sample;
 use rand::SeedableRng;
 use shared::config::RunConfig;
 use shared::ipc::payload::{
-    now_ns, process_cpu_ns, weights_source, ActionHeader, ActionLayout, ActorStatus, IterationMetrics, StepHeader, StepLayout, Text256, WeightsHeader,
+    now_ns, weights_source, ActionHeader, ActionLayout, ActorStatus, CpuLap, IterationMetrics, StepHeader, StepLayout, Text256, WeightsHeader,
 };
 use shared::ipc::{event, stream_publisher, stream_subscriber, Backpressure, Doorbell, Ipc, IpcError, RunServices};
 use shared::nn::{ActMode, ActorCritic, InferWorkspace};
@@ -177,7 +177,7 @@ pub fn run(opts: ActorOptions, stop: &AtomicBool) -> Result<ActorSummary, ActorE
 
     let mut pending: VecDeque<StepSample> = VecDeque::with_capacity(2 * workers + 2);
     let mut summary = ActorSummary::default();
-    let mut cpu_at_send = process_cpu_ns();
+    let mut cpu = CpuLap::start();
     let mut serve = ServeTally::default();
     loop {
         if stop.load(Ordering::Relaxed) {
@@ -235,7 +235,6 @@ pub fn run(opts: ActorOptions, stop: &AtomicBool) -> Result<ActorSummary, ActorE
                 model.act(&mut ws, view.obs, mode, a.actions, a.logp, a.value).map_err(ActorError::Model)?;
             }
             let infer_ns = t0.elapsed().as_nanos() as u64;
-            let cpu = process_cpu_ns();
             *out.user_header_mut() = ActionHeader {
                 worker: h.worker,
                 incarnation: h.incarnation,
@@ -252,9 +251,8 @@ pub fn run(opts: ActorOptions, stop: &AtomicBool) -> Result<ActorSummary, ActorE
                 // act() computes in its own buffers and copies actions, log π and V into the
                 // loaned sample: those bytes are the actor's copies on the per-step path.
                 payload_copied_bytes: ws.take_copied_bytes(),
-                cpu_ns: cpu.saturating_sub(cpu_at_send),
+                cpu_ns: cpu.lap(),
             };
-            cpu_at_send = cpu;
             drop(step);
             out.send().map_err(|e| IpcError::new("send", "actions", e))?;
             worker_bells[w].ring(event::ACTIONS)?;

@@ -131,9 +131,12 @@ impl Row {
             f64::NAN
         }
     }
-}
 
-impl Row {
+    /// The share of [`bound_env_steps_per_s`](Self::bound_env_steps_per_s) reached.
+    pub fn of_bound(&self) -> f64 {
+        self.env_steps_per_s / self.bound_env_steps_per_s()
+    }
+
     fn values(&self) -> [String; 47] {
         let f = |x: f64| if x.is_finite() { format!("{x:.6}") } else { String::new() };
         let u = &self.update;
@@ -182,7 +185,7 @@ impl Row {
             format!("{:.6}", self.stages.actor_cpu_s),
             format!("{:.6}", self.learner_cpu_s),
             f(self.bound_env_steps_per_s()),
-            f(self.env_steps_per_s / self.bound_env_steps_per_s()),
+            f(self.of_bound()),
             f(self.mean_length),
             f(u.policy_std_mean),
         ]
@@ -217,7 +220,7 @@ impl Row {
             ("Critic/value_loss_rel", u.value_loss_rel),
             ("Policy/lag_mean", self.lag_mean),
             ("Policy/lag_max", self.lag_max),
-            ("Perf/of_bound", self.env_steps_per_s / self.bound_env_steps_per_s()),
+            ("Perf/of_bound", self.of_bound()),
             ("Data/lost_segments", self.lost_segments as f64),
             ("Data/dropped_segments", self.dropped_segments as f64),
         ]

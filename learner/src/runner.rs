@@ -23,7 +23,7 @@ use iceoryx2::port::publisher::Publisher;
 use iceoryx2::port::subscriber::Subscriber;
 use iceoryx2::port::update_connections::UpdateConnections;
 use shared::config::RunConfig;
-use shared::ipc::payload::{now_ns, process_cpu_ns, weights_source, ActionHeader, IterationMetrics, StepHeader, StepLayout, Text256, WeightsHeader};
+use shared::ipc::payload::{now_ns, weights_source, CpuLap, ActionHeader, IterationMetrics, StepHeader, StepLayout, Text256, WeightsHeader};
 use shared::ipc::{event, stream_subscriber, Doorbell, Inbox, Ipc, IpcError, RunServices};
 use shared::rundir::RunDir;
 
@@ -265,7 +265,7 @@ impl Accounting {
 
     fn check(&mut self) -> Result<(), LearnerError> {
         match self.log_error.take() {
-            Some(source) => Err(LearnerError::Metrics { path: self.log.path().to_path_buf(), source }),
+            Some(source) => Err(log_error(self.log.path(), source)),
             None => Ok(()),
         }
     }
@@ -285,9 +285,8 @@ pub fn run(opts: LearnerOptions, stop: &AtomicBool) -> Result<LearnerSummary, Le
         eprintln!("learner: resumed from {} at iteration {}", path.display(), p.iteration());
         // Rows logged after that checkpoint belong to updates that were lost with it.
         let it = p.iteration();
-        let log_err = |path: PathBuf| move |source| LearnerError::Metrics { path, source };
-        let metrics = crate::metrics::keep_rows(&opts.run.metrics(), "iteration", |i| i <= it).map_err(log_err(opts.run.metrics()))?;
-        let segments = crate::metrics::keep_rows(&opts.run.segments(), "iteration", |i| i < it).map_err(log_err(opts.run.segments()))?;
+        let metrics = crate::metrics::keep_rows(&opts.run.metrics(), "iteration", |i| i <= it).map_err(|e| log_error(&opts.run.metrics(), e))?;
+        let segments = crate::metrics::keep_rows(&opts.run.segments(), "iteration", |i| i < it).map_err(|e| log_error(&opts.run.segments(), e))?;
         if metrics + segments > 0 {
             eprintln!("learner: dropped {metrics} metrics and {segments} segment rows logged after that checkpoint (their updates were not saved)");
         }
@@ -305,19 +304,18 @@ pub fn run(opts: LearnerOptions, stop: &AtomicBool) -> Result<LearnerSummary, Le
     let mut flat = vec![0.0f32; flat_len];
     ppo.export_flat(&mut flat);
     ports.publish_weights(&flat, ppo.iteration(), ppo.fingerprint())?;
-    let mut csv = MetricsCsv::open(&opts.run.metrics()).map_err(|source| LearnerError::Metrics { path: opts.run.metrics(), source })?;
+    let mut csv = MetricsCsv::open(&opts.run.metrics()).map_err(|e| log_error(&opts.run.metrics(), e))?;
     // TensorBoard: `tb/` by iteration, `tb/time/` by seconds of training (rsl_rl's `/time`
     // charts; their own folder, because a resumed file's session START drops later steps of
     // earlier files, and the two axes count different things).
     let tb_dir = opts.run.tensorboard();
-    let tb_err = |path: PathBuf| move |source| LearnerError::Metrics { path, source };
     let mut tb = match opts.mode {
         LearnerMode::Train => Some((
             // Steps after the checkpoint's were lost with the process that logged them.
-            EventWriter::create(&tb_dir, opts.resume.then(|| ppo.iteration() + 1)).map_err(tb_err(tb_dir.clone()))?,
+            EventWriter::create(&tb_dir, opts.resume.then(|| ppo.iteration() + 1)).map_err(|e| log_error(&tb_dir, e))?,
             // By whole seconds: the checkpoint's own second goes too (no orphan survives; up to a
             // second of valid points before the checkpoint may go with it).
-            EventWriter::create(&tb_dir.join("time"), opts.resume.then(|| ppo.wall_s() as u64)).map_err(tb_err(tb_dir.join("time")))?,
+            EventWriter::create(&tb_dir.join("time"), opts.resume.then(|| ppo.wall_s() as u64)).map_err(|e| log_error(&tb_dir.join("time"), e))?,
         )),
         LearnerMode::ConsumeOnly => None,
     };
@@ -327,12 +325,12 @@ pub fn run(opts: LearnerOptions, stop: &AtomicBool) -> Result<LearnerSummary, Le
 
     let mut streams: Vec<WorkerStream> = (0..workers).map(|w| WorkerStream::new(w, t_len)).collect();
     let segment_log =
-        SegmentLog::open(&opts.run.segments(), ppo.iteration()).map_err(|source| LearnerError::Metrics { path: opts.run.segments(), source })?;
+        SegmentLog::open(&opts.run.segments(), ppo.iteration()).map_err(|e| log_error(&opts.run.segments(), e))?;
     let mut acc = Accounting { lost_segments: 0, dropped_segments: 0, log: segment_log, iteration: 0, log_error: None };
     let mut summary = LearnerSummary::default();
     let mut env_steps_total = ppo.env_steps();
     let wall0 = Instant::now();
-    let mut last_iter_end_cpu = process_cpu_ns();
+    let mut cpu = CpuLap::start();
     let cores = std::thread::available_parallelism().map_or(1, |n| n.get());
     let worker_timeout = Duration::from_secs_f32(cfg.pipeline.worker_timeout_s);
     let step_layout = StepLayout::new(cfg.pipeline.envs_per_worker);
@@ -393,9 +391,7 @@ pub fn run(opts: LearnerOptions, stop: &AtomicBool) -> Result<LearnerSummary, Le
         // of this iteration was gathered while the previous update ran.
         let iter_s = (wall_s - last_iter_end_s).max(1e-9);
         last_iter_end_s = wall_s;
-        let cpu = process_cpu_ns();
-        let learner_cpu_s = cpu.saturating_sub(last_iter_end_cpu) as f64 * 1e-9;
-        last_iter_end_cpu = cpu;
+        let learner_cpu_s = cpu.lap() as f64 * 1e-9;
         let env_steps_iter = ep.env_steps;
         let row = Row {
             iteration: version,
@@ -424,11 +420,11 @@ pub fn run(opts: LearnerOptions, stop: &AtomicBool) -> Result<LearnerSummary, Le
             cores,
             iteration_env_steps: env_steps_iter,
         };
-        csv.write(&row).map_err(|source| LearnerError::Metrics { path: csv.path().to_path_buf(), source })?;
+        csv.write(&row).map_err(|e| log_error(csv.path(), e))?;
         ppo.set_wall_s(wall_before + wall_s);
         if let Some((by_iteration, by_time)) = &mut tb {
-            by_iteration.scalars(version, &row.tensorboard_scalars()).map_err(tb_err(by_iteration.path().to_path_buf()))?;
-            by_time.scalars(ppo.wall_s() as u64, &row.tensorboard_time_scalars()).map_err(tb_err(by_time.path().to_path_buf()))?;
+            by_iteration.scalars(version, &row.tensorboard_scalars()).map_err(|e| log_error(by_iteration.path(), e))?;
+            by_time.scalars(ppo.wall_s() as u64, &row.tensorboard_time_scalars()).map_err(|e| log_error(by_time.path(), e))?;
         }
         // The checkpoint comes before the metrics: a launcher that records an evaluation
         // episode when it sees iteration `version` finds its checkpoint on disk.
@@ -465,6 +461,11 @@ pub fn run(opts: LearnerOptions, stop: &AtomicBool) -> Result<LearnerSummary, Le
         eprintln!("learner: final checkpoint {} (iteration {})", path.display(), ppo.iteration());
     }
     Ok(summary)
+}
+
+/// The error for a log (metrics, segments, TensorBoard) at `path` that cannot be written.
+fn log_error(path: &std::path::Path, source: std::io::Error) -> LearnerError {
+    LearnerError::Metrics { path: path.to_path_buf(), source }
 }
 
 /// Writes a checkpoint; a failure names the newest checkpoint left and how to continue.

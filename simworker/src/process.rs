@@ -19,7 +19,7 @@ use std::time::{Duration, Instant};
 
 use iceoryx2::port::update_connections::UpdateConnections;
 use shared::config::RunConfig;
-use shared::ipc::payload::{now_ns, process_cpu_ns, ActionLayout, StepHeader, StepLayout};
+use shared::ipc::payload::{now_ns, ActionLayout, CpuLap, StepHeader, StepLayout};
 use shared::ipc::{event, stream_publisher, stream_subscriber, Backpressure, IpcError, RunServices};
 use shared::rundir::RunDir;
 
@@ -172,11 +172,9 @@ fn run_in_pool(opts: WorkerOptions, stop: &AtomicBool) -> Result<WorkerSummary, 
         }
         Ok(())
     };
-    let mut cpu_at_send = process_cpu_ns();
+    let mut cpu = CpuLap::start();
     'outer: loop {
-        let cpu = process_cpu_ns();
-        header.cpu_ns = cpu.saturating_sub(cpu_at_send);
-        cpu_at_send = cpu;
+        header.cpu_ns = cpu.lap();
         header.sent_at_ns = now_ns();
         *sample.user_header_mut() = header;
         sample.send().map_err(|e| IpcError::new("send", "steps", e))?;

@@ -121,9 +121,7 @@ fn measure(what: &str, units: usize, seconds: f64, repeat: usize, mut step: impl
 
 /// Core clock in GHz from `/proc/cpuinfo`, when available.
 fn clock_ghz() -> Option<f64> {
-    let info = std::fs::read_to_string("/proc/cpuinfo").ok()?;
-    let mhz = info.lines().find(|l| l.starts_with("cpu MHz"))?.split(':').nth(1)?.trim().parse::<f64>().ok()?;
-    Some(mhz / 1000.0)
+    Some(super::machine::cpuinfo("cpu MHz")?.parse::<f64>().ok()? / 1000.0)
 }
 
 /// Runs the command.

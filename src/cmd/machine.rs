@@ -5,3 +5,10 @@
 pub fn load_average() -> Option<f64> {
     std::fs::read_to_string("/proc/loadavg").ok()?.split_whitespace().next()?.parse().ok()
 }
+
+/// The value of the first `/proc/cpuinfo` line named `field` (`model name`, `cpu MHz`), if any.
+pub fn cpuinfo(field: &str) -> Option<String> {
+    let info = std::fs::read_to_string("/proc/cpuinfo").ok()?;
+    let line = info.lines().find(|l| l.split(':').next().is_some_and(|k| k.trim() == field))?;
+    Some(line.split_once(':')?.1.trim().to_string())
+}

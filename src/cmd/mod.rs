@@ -6,7 +6,7 @@ mod bench_sim;
 mod demos;
 mod eval;
 mod experiment;
-mod machine;
+pub(crate) mod machine;
 mod plot;
 mod pretrain;
 mod record;

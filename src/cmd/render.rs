@@ -67,10 +67,9 @@ pub fn run(args: Args) -> anyhow::Result<()> {
             (filmstrip::size(episode.frames.len()), "filmstrip".to_string())
         }
         Format::Gif => {
-            viz::output::write(&args.out, &video::render_gif(&episode, &cfg, &title, args.fps)?)?;
-            let control_hz = 1.0 / (cfg.physics_dt * cfg.decimation as f32);
-            let (shown, delay) = video::frame_plan(episode.frames.len(), control_hz, args.fps);
-            (video::SIZE, format!("GIF of {} frames, {} ms each", shown.len(), 10 * delay as u32))
+            let gif = video::render_gif(&episode, &cfg, &title, args.fps)?;
+            viz::output::write(&args.out, &gif.bytes)?;
+            (video::SIZE, format!("GIF of {} frames, {} ms each", gif.frames, 10 * gif.delay_cs as u32))
         }
     };
     println!("wrote {} ({what}, {w}×{h} px; episode of {} steps, return {:.2})", args.out.display(), episode.frames.len(), episode.end.ep_return);

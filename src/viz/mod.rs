@@ -70,7 +70,7 @@ pub fn record_checkpoint(checkpoint: &Path, env_cfg: &EnvConfig, seed: u64, stem
     let png = filmstrip::render(&episode, env_cfg, &title(&spec, choice, seed))?;
     let gif = video::render_gif(&episode, env_cfg, &title(&spec, choice, seed), RECORDING_FPS)?;
     mcap.finish()?;
-    let written = output::write(png_out, &png).and_then(|()| output::write(gif_out, &gif));
+    let written = output::write(png_out, &png).and_then(|()| output::write(gif_out, &gif.bytes));
     if written.is_err() {
         for p in [mcap_out, png_out] {
             let _ = std::fs::remove_file(p);

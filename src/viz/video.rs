@@ -27,7 +27,7 @@ use super::filmstrip::{closes_on_the_cube, draw_view, ending, View, HEADER, PANE
 pub const SIZE: (u32, u32) = (2 * PANEL, TITLE + HEADER + PANEL);
 
 /// Which control steps a GIF of `steps` steps at `fps` shows, and each frame's delay in 1/100 s.
-pub fn frame_plan(steps: usize, control_hz: f32, fps: f32) -> (Vec<usize>, u16) {
+fn frame_plan(steps: usize, control_hz: f32, fps: f32) -> (Vec<usize>, u16) {
     let stride = (control_hz / fps).round().max(1.0) as usize;
     let mut shown: Vec<usize> = (0..steps).step_by(stride).collect();
     if steps > 0 && shown.last() != Some(&(steps - 1)) {
@@ -37,11 +37,21 @@ pub fn frame_plan(steps: usize, control_hz: f32, fps: f32) -> (Vec<usize>, u16) 
     (shown, delay)
 }
 
-/// Renders `episode` as GIF bytes at `fps` frames per second; `title` heads every frame.
-pub fn render_gif(episode: &Episode, cfg: &EnvConfig, title: &str, fps: f32) -> anyhow::Result<Vec<u8>> {
+/// A rendered GIF and how it plays.
+pub struct Gif {
+    /// The file's bytes.
+    pub bytes: Vec<u8>,
+    /// Frames in it.
+    pub frames: usize,
+    /// Delay of each frame, 1/100 s.
+    pub delay_cs: u16,
+}
+
+/// Renders `episode` as a GIF at `fps` frames per second; `title` heads every frame.
+pub fn render_gif(episode: &Episode, cfg: &EnvConfig, title: &str, fps: f32) -> anyhow::Result<Gif> {
     ensure!(!episode.frames.is_empty(), "an episode without steps has no video");
     ensure!(fps.is_finite() && fps > 0.0, "--fps must be a positive number, not {fps}");
-    let control_hz = 1.0 / (cfg.physics_dt * cfg.decimation as f32);
+    let control_hz = 1.0 / cfg.control_dt();
     let (shown, delay) = frame_plan(episode.frames.len(), control_hz, fps);
     let font = font()?;
     let (w, h) = SIZE;
@@ -80,7 +90,7 @@ pub fn render_gif(episode: &Episode, cfg: &EnvConfig, title: &str, fps: f32) -> 
             enc.write_frame(&frame).context("encoding the GIF")?;
         }
     }
-    Ok(out)
+    Ok(Gif { bytes: out, frames: shown.len(), delay_cs: delay })
 }
 
 #[cfg(test)]

@@ -36,6 +36,27 @@ pub fn process_cpu_ns() -> u64 {
     ts.tv_sec as u64 * 1_000_000_000 + ts.tv_nsec as u64
 }
 
+/// This process's CPU time in laps: each [`lap`](Self::lap) returns the CPU nanoseconds since
+/// the previous one (or since [`start`](Self::start)). What the `cpu_ns` header fields and the
+/// learner's `perf/learner_cpu_s` are made of.
+#[derive(Clone, Copy, Debug)]
+pub struct CpuLap(u64);
+
+impl CpuLap {
+    /// A lap that begins now.
+    pub fn start() -> Self {
+        Self(process_cpu_ns())
+    }
+
+    /// CPU nanoseconds since the last lap; the next lap begins now.
+    pub fn lap(&mut self) -> u64 {
+        let now = process_cpu_ns();
+        let ns = now.saturating_sub(self.0);
+        self.0 = now;
+        ns
+    }
+}
+
 /// Fixed-size, NUL-padded UTF-8 text for headers (a refusal reason, a checkpoint name).
 #[repr(C)]
 #[derive(Clone, Copy, ZeroCopySend)]
