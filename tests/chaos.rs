@@ -34,21 +34,15 @@ fn env_u64(key: &str, default: u64) -> u64 {
     std::env::var(key).ok().and_then(|v| v.parse().ok()).unwrap_or(default)
 }
 
-fn alive(pid: u32) -> bool {
-    // SAFETY: kill(2) with signal 0 only checks that the process exists.
-    unsafe { libc::kill(pid as libc::pid_t, 0) == 0 }
-}
-
 /// Waits until no process listed in the run's `processes.json` is alive.
 fn wait_all_gone(run: &Path) {
     let pids: Vec<u32> = processes(run).values().map(|p| p.0).collect();
     wait_for(LONG, || pids.iter().all(|&p| !alive(p)).then_some(())).expect("the run's processes end after their launcher");
 }
 
-fn checkpoint_files(run: &Path) -> Vec<PathBuf> {
-    std::fs::read_dir(run.join("checkpoints"))
-        .map(|d| d.filter_map(|e| e.ok()).map(|e| e.path()).filter(|p| p.extension().is_some_and(|x| x == "safetensors")).collect())
-        .unwrap_or_default()
+/// The complete checkpoints in the run (a learner killed mid-write may leave a temp file).
+fn checkpoints(run: &Path) -> Vec<PathBuf> {
+    checkpoint_files(run).into_iter().filter(|p| p.extension().is_some_and(|x| x == "safetensors")).collect()
 }
 
 #[test]
@@ -120,7 +114,7 @@ fn a_run_under_random_kills_stops_and_resumes_loses_nothing() {
                     assert_eq!(status.code(), Some(1), "a killed learner fails the run: {}", launcher.log());
                 }
                 wait_all_gone(&run_dir);
-                seen_checkpoints.extend(checkpoint_files(&run_dir));
+                seen_checkpoints.extend(checkpoints(&run_dir));
                 launches += 1;
                 launcher = Proc::start(dir.path(), &format!("launch{launches}"), &args(&resume("1000000")));
             }
@@ -136,12 +130,12 @@ fn a_run_under_random_kills_stops_and_resumes_loses_nothing() {
     let status = launcher.wait(LONG).expect("the last launch stops");
     assert!(status.success(), "the clean stop after the chaos failed: {}", launcher.log());
     wait_all_gone(&run_dir);
-    seen_checkpoints.extend(checkpoint_files(&run_dir));
+    seen_checkpoints.extend(checkpoints(&run_dir));
     let target = iterations(&run_dir) + 3;
     launches += 1;
     let out = run(&args(&resume(&target.to_string())), LONG);
     assert!(out.status.success(), "the run does not finish after the chaos: {}", String::from_utf8_lossy(&out.stderr));
-    seen_checkpoints.extend(checkpoint_files(&run_dir));
+    seen_checkpoints.extend(checkpoints(&run_dir));
 
     // Iterations and env steps never go back; the run reached its count.
     let metrics = read_csv(&run_dir.join("metrics.csv"));

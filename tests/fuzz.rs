@@ -163,10 +163,7 @@ fn bounded(what: &str, input_len: usize, largest: usize) -> Result<(), TestCaseE
 fn checkpoint_bytes() -> Vec<u8> {
     let cfg = shared::nn::ModelConfig::preset("small", 4).unwrap();
     let model = shared::nn::ActorCritic::new(cfg, 7).unwrap();
-    let dir = tempfile::tempdir().unwrap();
-    let path = dir.path().join("ck.safetensors");
-    shared::nn::checkpoint::save(&path, &model, None).unwrap();
-    std::fs::read(&path).unwrap()
+    shared::nn::checkpoint::encode(&model, None).unwrap()
 }
 
 /// Structured damage to a safetensors file: its JSON header rewritten.

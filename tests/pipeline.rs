@@ -255,18 +255,9 @@ fn signals_to_the_launcher_or_its_group_are_clean_stops() {
         assert!(text.is_empty() || text.ends_with('\n'), "{what}: metrics.csv ends in a partial row");
         assert!(read_csv(&run_dir.join("metrics.csv")).len() >= after, "{what}");
         // Every checkpoint written loads (a stop during a periodic write leaves it whole).
-        for entry in std::fs::read_dir(run_dir.join("checkpoints")).into_iter().flatten() {
-            let path = entry.unwrap().path();
-            let name = path.file_name().unwrap().to_string_lossy().into_owned();
-            assert!(!name.starts_with('.'), "{what}: a temp file was left: {name}");
-            shared::nn::checkpoint::load(&path, None).unwrap_or_else(|e| panic!("{what}: {name} does not load: {e}"));
-        }
+        assert_checkpoints_load(&run_dir, &what);
         // Every process of the run has ended with it.
-        for (role, (pid, _)) in processes(&run_dir) {
-            // SAFETY: kill(2) with signal 0 only checks that the process exists.
-            let alive = unsafe { libc::kill(pid as libc::pid_t, 0) } == 0;
-            assert!(!alive, "{what}: {role} (pid {pid}) outlived the run");
-        }
+        assert_no_process_left(&run_dir, &what);
     }
 }
 

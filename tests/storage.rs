@@ -41,12 +41,6 @@ impl Drop for Tmpfs {
     }
 }
 
-fn checkpoints(run: &Path) -> Vec<PathBuf> {
-    let mut v: Vec<PathBuf> = std::fs::read_dir(run.join("checkpoints")).unwrap().map(|e| e.unwrap().path()).collect();
-    v.sort();
-    v
-}
-
 #[test]
 fn a_full_disk_stops_the_run_with_its_checkpoints_intact_and_resume_continues() {
     // SAFETY: geteuid has no preconditions.
@@ -67,18 +61,9 @@ fn a_full_disk_stops_the_run_with_its_checkpoints_intact_and_resume_continues() 
         assert!(stderr.contains(needle), "the error does not say `{needle}`: {stderr}");
     }
     // Every process of the run has ended with it.
-    for (role, (pid, _)) in processes(&run_dir) {
-        // SAFETY: kill(2) with signal 0 only checks that the process exists.
-        assert!(unsafe { libc::kill(pid as libc::pid_t, 0) } != 0, "{role} (pid {pid}) outlived the run");
-    }
-    let left = checkpoints(&run_dir);
-    assert!(!left.is_empty(), "no checkpoint was written before the disk filled");
-    for ck in &left {
-        let name = ck.file_name().unwrap().to_string_lossy();
-        assert!(!name.starts_with('.'), "a temp file was left: {name}");
-        shared::nn::checkpoint::load(ck, None).unwrap_or_else(|e| panic!("{name} does not load: {e}"));
-    }
-    let saved = left.len() as u64;
+    assert_no_process_left(&run_dir, "the full disk");
+    let saved = assert_checkpoints_load(&run_dir, "the full disk") as u64;
+    assert!(saved > 0, "no checkpoint was written before the disk filled");
 
     // Room again: --resume continues from the last complete checkpoint.
     disk.resize("64m");

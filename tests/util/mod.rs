@@ -196,6 +196,38 @@ pub fn python_venv(name: &str, packages: &[&str]) -> PathBuf {
     python
 }
 
+/// Whether process `pid` exists.
+pub fn alive(pid: u32) -> bool {
+    // SAFETY: kill(2) with signal 0 only checks that the process exists.
+    unsafe { libc::kill(pid as libc::pid_t, 0) == 0 }
+}
+
+/// Fails (`what` heads the message) if a process listed in the run's `processes.json` is alive.
+pub fn assert_no_process_left(run: &Path, what: &str) {
+    for (role, (pid, _)) in processes(run) {
+        assert!(!alive(pid), "{what}: {role} (pid {pid}) outlived the run");
+    }
+}
+
+/// Everything in the run's `checkpoints/`, sorted (temp files of an unfinished write too).
+pub fn checkpoint_files(run: &Path) -> Vec<PathBuf> {
+    let mut v: Vec<PathBuf> = std::fs::read_dir(run.join("checkpoints")).map(|d| d.filter_map(|e| Some(e.ok()?.path())).collect()).unwrap_or_default();
+    v.sort();
+    v
+}
+
+/// Fails (`what` heads the message) unless every file in the run's `checkpoints/` is a
+/// complete checkpoint that loads: no temp file is left. Returns how many there are.
+pub fn assert_checkpoints_load(run: &Path, what: &str) -> usize {
+    let files = checkpoint_files(run);
+    for path in &files {
+        let name = path.file_name().unwrap().to_string_lossy();
+        assert!(!name.starts_with('.'), "{what}: a temp file was left: {name}");
+        shared::nn::checkpoint::load(path, None).unwrap_or_else(|e| panic!("{what}: {name} does not load: {e}"));
+    }
+    files.len()
+}
+
 /// `segments.csv` of a run.
 pub fn segments(run: &Path) -> Vec<HashMap<String, String>> {
     read_csv(&run.join("segments.csv"))
