@@ -7,6 +7,7 @@
 
 mod cmd;
 mod launch;
+mod onnx;
 mod progress;
 mod provenance;
 mod viz;

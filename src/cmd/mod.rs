@@ -6,6 +6,7 @@ mod bench_sim;
 mod demos;
 mod eval;
 mod experiment;
+mod export;
 pub(crate) mod machine;
 mod plot;
 mod pretrain;
@@ -51,6 +52,8 @@ enum Command {
     Pretrain(pretrain::Args),
     /// Evaluate a checkpoint: success rate (threshold, 95 % CI), lift rate, mean return.
     Eval(eval::Args),
+    /// Export a checkpoint's deterministic policy (greedy chunk and V) as an ONNX graph.
+    Export(export::Args),
     /// Draw a training run's learning curves (success, lift rate, return) as PNG.
     Plot(plot::Args),
     /// Run seed 1's comparisons (Table 1, Table 2, chunk length) and write tables and curves.
@@ -87,6 +90,7 @@ pub fn run(cli: Cli) -> anyhow::Result<()> {
         Command::Demos(a) => demos::run(a),
         Command::Pretrain(a) => pretrain::run(a),
         Command::Eval(a) => eval::run(a),
+        Command::Export(a) => export::run(a),
         Command::Plot(a) => plot::run(a),
         Command::Experiment(a) => experiment::run(a),
         Command::Simworker(a) => roles::simworker(a),
