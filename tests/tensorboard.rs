@@ -51,6 +51,12 @@ fn assert_matches_metrics(run: &Path, what: &str) {
         ("Train/mean_reward", "train/mean_return"),
         ("Train/mean_episode_length", "train/mean_length"),
         ("Critic/explained_variance", "loss/explained_variance"),
+        ("Reward/reach", "reward/reach"),
+        ("Reward/lift", "reward/lift"),
+        ("Reward/goal", "reward/goal"),
+        ("Reward/precise", "reward/precise"),
+        ("Reward/action_rate", "reward/action_rate"),
+        ("Reward/joint_vel", "reward/joint_vel"),
     ] {
         let want = finite(col);
         assert!(!want.is_empty(), "{what}: {col} has no value to compare");

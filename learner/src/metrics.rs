@@ -54,7 +54,18 @@ pub const COLUMNS: &[&str] = &[
     "perf/of_bound",
     "train/mean_length",
     "policy/std_mean",
+    "reward/reach",
+    "reward/lift",
+    "reward/goal",
+    "reward/precise",
+    "reward/action_rate",
+    "reward/joint_vel",
 ];
+
+/// TensorBoard tags of the reward terms, in [`REWARD_TERMS`] order.
+///
+/// [`REWARD_TERMS`]: shared::layout::REWARD_TERMS
+const REWARD_TAGS: [&str; 6] = ["Reward/reach", "Reward/lift", "Reward/goal", "Reward/precise", "Reward/action_rate", "Reward/joint_vel"];
 
 /// Time spent in each pipeline stage by the processes that produced an iteration's data,
 /// summed over all its chunks (seconds of process time, so with W workers the physics sum can
@@ -97,6 +108,10 @@ pub struct Row {
     /// Mean length of the episodes in the window, control steps.
     pub mean_length: f64,
     pub step_reward: f64,
+    /// Each weighted reward term (`scale · weight · term`) per control step of this
+    /// iteration's data, undiscounted, in `REWARD_TERMS` order: they add up to the
+    /// undiscounted step reward.
+    pub reward_terms: [f64; 6],
     pub success_rate: f64,
     pub lift_rate: f64,
     pub lag_min: f64,
@@ -137,8 +152,10 @@ impl Row {
         self.env_steps_per_s / self.bound_env_steps_per_s()
     }
 
-    fn values(&self) -> [String; 47] {
+    fn values(&self) -> [String; 53] {
         let f = |x: f64| if x.is_finite() { format!("{x:.6}") } else { String::new() };
+        // The penalty terms are small (1e-5 per step): 7 significant digits, not 6 decimals.
+        let e = |x: f64| if x.is_finite() { format!("{x:.6e}") } else { String::new() };
         let u = &self.update;
         [
             self.iteration.to_string(),
@@ -188,6 +205,12 @@ impl Row {
             f(self.of_bound()),
             f(self.mean_length),
             f(u.policy_std_mean),
+            e(self.reward_terms[0]),
+            e(self.reward_terms[1]),
+            e(self.reward_terms[2]),
+            e(self.reward_terms[3]),
+            e(self.reward_terms[4]),
+            e(self.reward_terms[5]),
         ]
     }
 
@@ -197,7 +220,7 @@ impl Row {
     /// [`tensorboard_time_scalars`](Self::tensorboard_time_scalars) gives.
     pub fn tensorboard_scalars(&self) -> Vec<(&'static str, f64)> {
         let u = &self.update;
-        vec![
+        let mut v = vec![
             ("Loss/value_function", u.value_loss),
             ("Loss/surrogate", u.policy_loss),
             ("Loss/entropy", u.entropy),
@@ -223,7 +246,9 @@ impl Row {
             ("Perf/of_bound", self.of_bound()),
             ("Data/lost_segments", self.lost_segments as f64),
             ("Data/dropped_segments", self.dropped_segments as f64),
-        ]
+        ];
+        v.extend(REWARD_TAGS.into_iter().zip(self.reward_terms));
+        v
     }
 
     /// rsl_rl's `Train/mean_reward/time` and `Train/mean_episode_length/time`, to be written at
@@ -426,6 +451,17 @@ mod tests {
         assert!(keep_rows(&path, "nosuch", |_| true).unwrap_err().to_string().contains("nosuch"));
         assert_eq!(keep_rows(&dir.join("missing.csv"), "iteration", |_| true).unwrap(), 0);
         std::fs::remove_dir_all(&dir).unwrap();
+    }
+
+    #[test]
+    fn reward_term_columns_and_tags_follow_the_shared_term_order() {
+        for (i, name) in shared::layout::REWARD_TERMS.iter().enumerate() {
+            assert_eq!(REWARD_TAGS[i], format!("Reward/{name}"));
+            let col = COLUMNS.iter().position(|c| *c == format!("reward/{name}")).unwrap();
+            let row = Row { reward_terms: std::array::from_fn(|j| if j == i { -1.5e-5 } else { 0.0 }), ..Default::default() };
+            assert_eq!(row.values()[col], "-1.500000e-5", "{name}");
+            assert!(row.tensorboard_scalars().contains(&(REWARD_TAGS[i], -1.5e-5)));
+        }
     }
 
     #[test]

@@ -23,6 +23,7 @@ use iceoryx2::port::publisher::Publisher;
 use iceoryx2::port::subscriber::Subscriber;
 use iceoryx2::port::update_connections::UpdateConnections;
 use shared::config::RunConfig;
+use shared::layout::REWARD_TERMS;
 use shared::ipc::payload::{now_ns, weights_source, CpuLap, ActionHeader, IterationMetrics, StepHeader, StepLayout, Text256, WeightsHeader};
 use shared::ipc::{event, stream_subscriber, Doorbell, Inbox, Ipc, IpcError, RunServices};
 use shared::rundir::RunDir;
@@ -405,6 +406,7 @@ pub fn run(opts: LearnerOptions, stop: &AtomicBool) -> Result<LearnerSummary, Le
             mean_return: ep.mean_return(),
             mean_length: ep.mean_length(),
             step_reward: ep.step_reward(),
+            reward_terms: ep.reward_terms_per_step(),
             success_rate: ep.success_rate(),
             lift_rate: ep.lift_rate(),
             lag_min: lag.min,
@@ -556,6 +558,9 @@ fn tally(segments: &[Segment], layout: &StepLayout, ep: &mut EpisodeTally) -> St
         for step in &seg.steps[1..] {
             ep.add(&layout.view(step.payload()));
             let h = step.user_header();
+            for (s, t) in ep.reward_terms.iter_mut().zip(h.reward_terms) {
+                *s += t;
+            }
             stages.sim_s += s(h.sim_ns);
             stages.wait_s += s(h.wait_ns);
             stages.transport_s += s(h.actions_received_at_ns.saturating_sub(h.actions_sent_at_ns));
@@ -582,6 +587,9 @@ struct EpisodeTally {
     episodes: u64,
     env_steps: u64,
     reward: f64,
+    /// Each weighted reward term summed over this iteration's data (the step headers'
+    /// `reward_terms`).
+    reward_terms: [f64; REWARD_TERMS.len()],
 }
 
 /// One finished episode in the window.
@@ -598,7 +606,7 @@ const EPISODE_WINDOW: usize = 100;
 
 impl EpisodeTally {
     fn new() -> Self {
-        Self { window: std::collections::VecDeque::with_capacity(EPISODE_WINDOW), episodes: 0, env_steps: 0, reward: 0.0 }
+        Self { window: std::collections::VecDeque::with_capacity(EPISODE_WINDOW), episodes: 0, env_steps: 0, reward: 0.0, reward_terms: [0.0; REWARD_TERMS.len()] }
     }
 
     /// Starts a new iteration (the window carries over).
@@ -606,6 +614,7 @@ impl EpisodeTally {
         self.episodes = 0;
         self.env_steps = 0;
         self.reward = 0.0;
+        self.reward_terms = [0.0; REWARD_TERMS.len()];
     }
 
     fn add(&mut self, v: &shared::ipc::payload::StepView<'_>) {
@@ -657,6 +666,12 @@ impl EpisodeTally {
     /// Episodes whose cube rose above the lift height at some step (tosses included).
     fn raise_rate(&self) -> f64 {
         self.mean(|e| f64::from(u8::from(e.raised)))
+    }
+
+    /// Each weighted reward term per control step of this iteration's data, undiscounted
+    /// (NaN without data).
+    fn reward_terms_per_step(&self) -> [f64; REWARD_TERMS.len()] {
+        self.reward_terms.map(|s| if self.env_steps == 0 { f64::NAN } else { s / self.env_steps as f64 })
     }
 
     /// Mean reward per control step of this iteration's data (the chunk rewards are

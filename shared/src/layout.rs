@@ -44,6 +44,10 @@ pub const OBS_GROUPS: [ObsGroup; 5] = [
     ObsGroup { name: "last_action", offset: 28, len: ACT_DIM },
 ];
 
+/// The reward terms, in the order every per-term array uses (`simworker::reward::RewardTerms`,
+/// the step header's `reward_terms`, the metrics' `reward/<name>` columns).
+pub const REWARD_TERMS: [&str; 6] = ["reach", "lift", "goal", "precise", "action_rate", "joint_vel"];
+
 /// Index of the gripper value inside an action.
 pub const GRIPPER_ACTION: usize = 7;
 

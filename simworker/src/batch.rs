@@ -97,6 +97,8 @@ struct ChunkOut {
     reward: f32,
     steps: u32,
     terms: RewardTerms,
+    /// Each weighted term summed over the steps played ([`RewardTerms::weighted`]).
+    weighted: [f32; NUM_REWARD_TERMS],
     end: Option<EpisodeEnd>,
     /// Bytes the observation copied unchanged from the env's state ([`LiftEnv::observe`]).
     obs_copied: usize,
@@ -110,6 +112,8 @@ pub struct BatchEnv {
     out: Vec<ChunkOut>,
     buffers: BatchBuffers,
     common_step_counter: u64,
+    /// Each weighted reward term of the last chunk, summed over envs and steps.
+    chunk_terms: [f64; NUM_REWARD_TERMS],
     bad_action_resets: u64,
     bad_state_resets: u64,
     /// Bytes copied into callers' step slices ([`step_chunk_into`](Self::step_chunk_into),
@@ -144,6 +148,7 @@ impl BatchEnv {
             out: vec![ChunkOut::default(); num_envs],
             buffers: BatchBuffers::new(num_envs),
             common_step_counter: 0,
+            chunk_terms: [0.0; NUM_REWARD_TERMS],
             bad_action_resets: 0,
             bad_state_resets: 0,
             copied_bytes: 0,
@@ -258,11 +263,22 @@ impl BatchEnv {
                 out.obs_copied = env.observe(obs);
             });
         self.common_step_counter += k as u64;
+        self.chunk_terms = [0.0; NUM_REWARD_TERMS];
         for o in &self.out {
+            for (s, &w) in self.chunk_terms.iter_mut().zip(&o.weighted) {
+                *s += f64::from(w);
+            }
             let e = o.end.unwrap_or_default();
             self.bad_action_resets += e.bad_action as u64;
             self.bad_state_resets += e.bad_state as u64;
         }
+    }
+
+    /// Each weighted reward term ([`RewardTerms::weighted`]) of the last chunk, summed over the
+    /// envs and the control steps they played, undiscounted: the six add up to the chunk's
+    /// undiscounted reward summed over envs.
+    pub fn chunk_reward_terms(&self) -> [f64; NUM_REWARD_TERMS] {
+        self.chunk_terms
     }
 
     /// One control step per env (`actions`: `N×8`): `step_chunk(actions, 1, 1.0)`.
@@ -342,6 +358,9 @@ fn play_chunk(env: &mut LiftEnv, chunk: &[f32], weights: &RewardWeights, gamma: 
         discount *= gamma;
         out.steps += 1;
         out.terms = r.terms;
+        for (s, w) in out.weighted.iter_mut().zip(r.terms.weighted(weights)) {
+            *s += w;
+        }
         if r.end.is_some() {
             out.end = r.end;
             break;
@@ -409,10 +428,14 @@ mod tests {
             let actions = random_actions(n, k, c);
             batch.step_chunk(&actions, k, gamma);
             let b = batch.buffers();
+            // The chunk's weighted terms, summed over envs and steps, undiscounted.
+            let (mut undiscounted, mut reach) = (0.0f64, 0.0f64);
             for (i, env) in singles.iter_mut().enumerate() {
                 let (mut reward, mut discount, mut steps, mut ended) = (0.0f32, 1.0f32, 0u32, false);
                 for a in actions[i * k * ACT_DIM..(i + 1) * k * ACT_DIM].chunks_exact(ACT_DIM) {
                     let r = env.step(a.try_into().unwrap(), &weights);
+                    undiscounted += f64::from(r.reward);
+                    reach += f64::from(weights.scale * weights.reach * r.terms.reach);
                     reward += discount * r.reward;
                     discount *= gamma;
                     steps += 1;
@@ -429,6 +452,11 @@ mod tests {
                 assert_eq!(&b.obs[i * OBS_DIM..(i + 1) * OBS_DIM], &obs[..]);
                 short_chunks += (steps < k as u32) as u32;
             }
+            let terms = batch.chunk_reward_terms();
+            let sum: f64 = terms.iter().sum();
+            assert!((sum - undiscounted).abs() <= 1e-5 * undiscounted.abs().max(1.0), "chunk {c}: terms add up to {sum}, the rewards to {undiscounted}");
+            assert!((terms[0] - reach).abs() <= 1e-6 * reach.abs().max(1.0), "chunk {c}: reach {} vs {reach}", terms[0]);
+            assert!(terms[0] > 0.0 && terms[4] <= 0.0 && terms[5] <= 0.0, "reach is a reward, action rate and joint velocity penalties: {terms:?}");
         }
         assert!(short_chunks > 0, "5-step episodes must cut some 4-step chunks short");
     }

@@ -37,7 +37,7 @@ pub struct RewardTerms {
 }
 
 /// Number of reward terms (the width of `BatchBuffers::reward_terms`).
-pub const NUM_REWARD_TERMS: usize = 6;
+pub const NUM_REWARD_TERMS: usize = shared::layout::REWARD_TERMS.len();
 
 impl RewardTerms {
     /// Computes every term. Positions in the robot base frame (m); `action` is the action
@@ -61,6 +61,14 @@ impl RewardTerms {
             action_rate: action.iter().zip(prev_action).map(|(a, b)| (a - b) * (a - b)).sum(),
             joint_vel: joint_vel.iter().map(|v| v * v).sum(),
         }
+    }
+
+    /// Each term's share of the step reward, `scale · weight · term`, in
+    /// [`to_array`](Self::to_array) order; they add up to [`total`](Self::total).
+    pub fn weighted(&self, w: &RewardWeights) -> [f32; NUM_REWARD_TERMS] {
+        let ws = [w.reach, w.lift, w.goal, w.precise, w.action_rate, w.joint_vel];
+        let t = self.to_array();
+        std::array::from_fn(|i| w.scale * ws[i] * t[i])
     }
 
     /// The step reward: `scale · Σ weight · term`.

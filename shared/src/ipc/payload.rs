@@ -163,6 +163,12 @@ pub struct StepHeader {
     /// worker did for it (waiting on events, loaning, sending). 0 in an incarnation's first
     /// sample.
     pub cpu_ns: u64,
+    /// Each weighted reward term (`scale · weight · term`, in [`REWARD_TERMS`] order) summed
+    /// over the envs and the control steps of the chunk this sample closes, undiscounted: the
+    /// six add up to the chunk's undiscounted reward. Zero where `has_reward` is 0.
+    ///
+    /// [`REWARD_TERMS`]: crate::layout::REWARD_TERMS
+    pub reward_terms: [f64; 6],
 }
 
 /// Slice layout of a step batch with E envs (struct of arrays, each field E × width floats).
