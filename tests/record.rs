@@ -393,6 +393,38 @@ fn a_gif_of_an_episode_opens_with_imageio_and_plays_in_real_time() {
 }
 
 #[test]
+fn an_mp4_of_an_episode_decodes_cleanly_in_ffmpeg_and_shows_the_gifs_frames() {
+    let dir = temp_dir();
+    std::fs::write(dir.path().join("short.toml"), "[env]\nepisode_length_s = 1.0\n").unwrap();
+    let common = ["render", "--policy", "expert", "--seed", "3", "--config", "short.toml", "--fps", "10"];
+    let out = ok(dir.path(), &[&common[..], &["--out", "ep.mp4"]].concat());
+    assert!(String::from_utf8_lossy(&out.stdout).contains("MP4 (H.264) of 11 frames, 100 ms each"), "{}", String::from_utf8_lossy(&out.stdout));
+    assert!(String::from_utf8_lossy(&out.stderr).is_empty(), "the encoder printed: {}", String::from_utf8_lossy(&out.stderr));
+    ok(dir.path(), &[&common[..], &["--out", "ep.gif"]].concat());
+    let python = util::python_venv("video-venv", &["imageio==2.38.2", "pillow==13.0.0", "imageio-ffmpeg==0.8.2", "numpy==2.4.6"]);
+    let script = Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/python/read_mp4.py");
+    let read = Command::new(python).arg(script).arg(dir.path().join("ep.mp4")).arg(dir.path().join("ep.gif")).output().unwrap();
+    assert!(read.status.success(), "read_mp4.py: {}", String::from_utf8_lossy(&read.stderr));
+    let v: Value = serde_json::from_slice(&read.stdout).unwrap();
+    assert_eq!(v["codec"], "h264", "{v}");
+    assert_eq!(v["errors"], "", "ffmpeg found errors decoding the stream");
+    assert_eq!((v["size"].clone(), v["frames"].as_u64(), v["gif_frames"].as_u64()), (serde_json::json!([2 * 260, 28 + 40 + 260]), Some(11), Some(11)), "{v}");
+    // 11 frames of 0.1 s: real time, like the GIF.
+    assert_eq!(v["fps"].as_f64(), Some(10.0), "{v}");
+    assert!((v["duration"].as_f64().unwrap() - 1.1).abs() < 0.01, "{v}");
+    assert!(v["distinct"].as_u64().unwrap() >= 10, "the robot does not move: {v}");
+    // Frame by frame the picture is the GIF's: only compression and colour quantisation differ.
+    for (i, d) in v["diff_to_gif"].as_array().unwrap().iter().enumerate() {
+        assert!(d.as_f64().unwrap() < 4.0, "frame {i}: mean |MP4 − GIF| = {d} of 255: {v}");
+    }
+    // --format overrides the extension.
+    let out = ok(dir.path(), &[&common[..], &["--out", "video.bin", "--format", "mp4"]].concat());
+    assert!(String::from_utf8_lossy(&out.stdout).contains("MP4"));
+    let bytes = std::fs::read(dir.path().join("video.bin")).unwrap();
+    assert_eq!(&bytes[4..8], b"ftyp", "an ISO base media file");
+}
+
+#[test]
 fn unknown_policy_fails_clearly_and_writes_nothing() {
     let dir = temp_dir();
     for cmd in ["record", "render"] {
@@ -458,7 +490,7 @@ fn help_explains_the_commands() {
         assert!(record.contains(word), "record --help lacks {word}:\n{record}");
     }
     let render = String::from_utf8(ok(dir.path(), &["render", "--help"]).stdout).unwrap();
-    for word in ["--policy", "--seed", "--out", "side view", "top view", "grasp", "lift"] {
+    for word in ["--policy", "--seed", "--out", "side view", "top view", "grasp", "lift", "gif", "mp4", "H.264"] {
         assert!(render.contains(word), "render --help lacks {word}:\n{render}");
     }
     let top = String::from_utf8(ok(dir.path(), &["--help"]).stdout).unwrap();

@@ -44,7 +44,7 @@ enum Command {
     Bench(Bench),
     /// Record episodes of a policy as MCAP for Foxglove (scene, transforms, per-step data).
     Record(record::Args),
-    /// Render one episode of a policy as a PNG filmstrip (side and top views).
+    /// Render one episode of a policy: PNG filmstrip, GIF or MP4 video (side and top views).
     Render(render::Args),
     /// Generate scripted-expert demonstrations (MCAP) for offline pretraining.
     Demos(demos::Args),
