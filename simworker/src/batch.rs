@@ -461,6 +461,32 @@ mod tests {
         assert!(short_chunks > 0, "5-step episodes must cut some 4-step chunks short");
     }
 
+    /// The final observation is the state the ending step reached: the same as an env with a
+    /// longer episode (same seed, same actions) observes after that step, not the reset one.
+    #[test]
+    fn final_observation_is_the_ending_state_not_the_reset_one() {
+        let short = Arc::new(EnvConfig { episode_length_s: 0.1, ..EnvConfig::default() }); // 5 steps
+        let long = Arc::new(EnvConfig { episode_length_s: 1.0, ..EnvConfig::default() });
+        let model = Arc::new(crate::robot::RobotModel::embedded().unwrap());
+        let mut a = LiftEnv::new(short.clone(), model.clone(), 4, 0).unwrap();
+        let mut b = LiftEnv::new(long, model, 4, 0).unwrap();
+        let weights = RewardWeights::at_step(&short.reward, 0);
+        let actions = random_actions(1, 5, 9);
+        for (t, act) in actions.chunks_exact(ACT_DIM).enumerate() {
+            let act: &[f32; ACT_DIM] = act.try_into().unwrap();
+            let ended = a.step(act, &weights).end.is_some();
+            assert!(b.step(act, &weights).end.is_none());
+            assert_eq!(ended, t == 4, "the short episode ends at its 5th step");
+        }
+        let mut reached = [0.0; OBS_DIM];
+        b.observe(&mut reached);
+        assert_eq!(a.final_observation(), &reached, "the final observation is the state after the ending step");
+        let mut first = [0.0; OBS_DIM];
+        a.observe(&mut first);
+        assert_ne!(first, reached, "the env itself is already in its next episode");
+        assert_eq!(&first[28..36], &[0.0; ACT_DIM], "the next episode starts with no last action");
+    }
+
     /// Writing into a step sample's layout gives exactly what `step_chunk` puts in the
     /// buffers, flags as 0/1 floats.
     #[test]

@@ -173,6 +173,10 @@ pub struct LiftEnv {
     /// Raised / held-lift bookkeeping of the episode.
     ep_lift: LiftTracker,
     last_terms: RewardTerms,
+    /// The last observation of the episode that ended last (see [`final_observation`]).
+    ///
+    /// [`final_observation`]: Self::final_observation
+    final_obs: [f32; OBS_DIM],
     times: StageTimes,
 }
 
@@ -214,6 +218,7 @@ impl LiftEnv {
             ep_return: 0.0,
             ep_lift: LiftTracker::default(),
             last_terms: RewardTerms::default(),
+            final_obs: [0.0; OBS_DIM],
             times: StageTimes::default(),
         };
         env.reset();
@@ -279,9 +284,20 @@ impl LiftEnv {
 
         // 6. reset
         if end.is_some() {
+            let mut last = [0.0; OBS_DIM];
+            self.observe(&mut last);
+            self.final_obs = last;
             self.reset();
         }
         StepResult { reward, terms, end }
+    }
+
+    /// The last observation of the episode that ended last — what [`observe`](Self::observe)
+    /// would have written after the ending step had the env not reset (gymnasium's
+    /// `final_obs`). For an episode cut short by a non-finite action or state it is the next
+    /// episode's first observation instead. Zeros before any episode ended.
+    pub fn final_observation(&self) -> &[f32; OBS_DIM] {
+        &self.final_obs
     }
 
     /// Writes the current observation (36 floats, [`shared::layout`] order).
@@ -416,6 +432,10 @@ impl LiftEnv {
             bad_state,
         };
         self.reset();
+        // The state that ended it is not a number: the new episode's first observation stands in.
+        let mut first = [0.0; OBS_DIM];
+        self.observe(&mut first);
+        self.final_obs = first;
         StepResult { reward: 0.0, terms: RewardTerms::default(), end: Some(end) }
     }
 
