@@ -54,25 +54,6 @@ fn random_observations(like: &[f32], rows: usize, seed: u64) -> Vec<f32> {
     (0..rows * OBS_DIM).map(|j| mean[j % OBS_DIM] + noise.sample(&mut rng)).collect()
 }
 
-/// A model whose outputs are far from trivial, as a trained one's are: initialised, then every
-/// matrix `[out, in]` moved by N(0, 1/in) and every vector by N(0, 0.1²) (attention that
-/// prefers some tokens, GELU in its curved part, actions of order 1), and a normaliser fitted
-/// to `obs`.
-fn model(cfg: ModelConfig, obs: &[f32], seed: u64) -> ActorCritic {
-    let mut m = ActorCritic::new(cfg, seed).unwrap();
-    let mut rng = rand_pcg::Pcg64::seed_from_u64(seed + 100);
-    let entries = m.layout().entries().to_vec();
-    for e in entries {
-        let std = if e.shape.len() == 2 { 1.0 / (e.shape[1] as f32).sqrt() } else { 0.1 };
-        let noise = Normal::new(0.0f32, std).unwrap();
-        for p in &mut m.params_mut()[e.range()] {
-            *p += noise.sample(&mut rng);
-        }
-    }
-    m.obs_norm_mut().update(obs);
-    m
-}
-
 /// What onnxruntime computed (tests/python/run_onnx.py).
 fn run_onnx(onnx: &Path, obs: &[f32]) -> Value {
     let obs_path = onnx.with_extension("obs.f32");
@@ -143,7 +124,7 @@ fn onnxruntime_gives_the_rust_models_greedy_chunks_and_values() {
         ("base-k8", ModelConfig::preset("base", 8).unwrap()),
     ];
     for (i, (name, cfg)) in configs.into_iter().enumerate() {
-        let m = model(cfg, &recorded, i as u64);
+        let m = util::nontrivial_model(cfg, &recorded, i as u64);
         let scale = {
             let n = recorded.len() / OBS_DIM;
             let k = m.config().chunk_len;

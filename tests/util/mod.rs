@@ -288,3 +288,24 @@ pub fn read_png(path: &Path) -> (u32, u32, Vec<u8>) {
     buf.truncate(info.buffer_size());
     (info.width, info.height, buf)
 }
+
+/// A model whose outputs are far from trivial, as a trained one's are: initialised, then every
+/// matrix `[out, in]` moved by N(0, 1/in) and every vector by N(0, 0.1²) (attention that
+/// prefers some tokens, GELU in its curved part, actions of order 1), and a normaliser fitted
+/// to `obs`.
+pub fn nontrivial_model(cfg: shared::nn::ModelConfig, obs: &[f32], seed: u64) -> shared::nn::ActorCritic {
+    use rand::SeedableRng;
+    use rand_distr::{Distribution, Normal};
+    let mut m = shared::nn::ActorCritic::new(cfg, seed).unwrap();
+    let mut rng = rand_pcg::Pcg64::seed_from_u64(seed + 100);
+    let entries = m.layout().entries().to_vec();
+    for e in entries {
+        let std = if e.shape.len() == 2 { 1.0 / (e.shape[1] as f32).sqrt() } else { 0.1 };
+        let noise = Normal::new(0.0f32, std).unwrap();
+        for p in &mut m.params_mut()[e.range()] {
+            *p += noise.sample(&mut rng);
+        }
+    }
+    m.obs_norm_mut().update(obs);
+    m
+}
