@@ -94,8 +94,9 @@ def _check_actions(actions: Any, n: int) -> np.ndarray:
 
 
 class FrankaLiftVectorEnv(VectorEnv):
-    """``num_envs`` lift envs stepped together in Rust on ``threads`` threads (see the module
-    docs for spaces, autoreset and infos).
+    """``num_envs`` lift envs stepped together in Rust on ``threads`` threads: the calling
+    thread plays one shard of the envs, ``threads - 1`` helper threads the others (see the
+    module docs for spaces, autoreset and infos).
 
     Args:
         num_envs: envs in the batch.

@@ -46,12 +46,28 @@ fn resolve_env(config_file: Option<PathBuf>, overrides: &[String]) -> PyResult<E
     RunConfig::resolve("default", config_file.as_deref(), overrides).map(|c| c.env).map_err(value_error)
 }
 
+fn pool(threads: usize) -> PyResult<rayon::ThreadPool> {
+    rayon::ThreadPoolBuilder::new()
+        .num_threads(threads)
+        .thread_name(|i| format!("liftrl-sim-{i}"))
+        .build()
+        .map_err(|e| PyRuntimeError::new_err(format!("cannot start the thread pool: {e}")))
+}
+
+/// `num_envs` envs built on a pool of `threads` threads that lives as long as the building.
+fn build(cfg: &EnvConfig, num_envs: usize, seed: u64, threads: usize) -> PyResult<BatchEnv> {
+    pool(threads)?.install(|| BatchEnv::new(cfg, num_envs, seed)).map_err(value_error)
+}
+
 /// A batch of lift envs stepped one control step at a time (see the module docs).
 #[pyclass(module = "liftrl._liftrl")]
 struct Envs {
     env: BatchEnv,
     cfg: EnvConfig,
-    pool: rayon::ThreadPool,
+    threads: usize,
+    /// `threads − 1` threads that play one shard of the envs each while the calling thread
+    /// plays the first (`BatchEnv::step_chunk_into_here`); none for one thread.
+    helpers: Option<rayon::ThreadPool>,
     /// One step sample's floats: the envs write their outcome here, then into the caller's
     /// typed arrays (the observation goes straight into the caller's array).
     scratch: Vec<f32>,
@@ -72,14 +88,10 @@ impl Envs {
             return Err(PyValueError::new_err("threads must be at least 1"));
         }
         let cfg = resolve_env(config_file, &overrides)?;
-        let pool = rayon::ThreadPoolBuilder::new()
-            .num_threads(threads)
-            .thread_name(|i| format!("liftrl-sim-{i}"))
-            .build()
-            .map_err(|e| PyRuntimeError::new_err(format!("cannot start the thread pool: {e}")))?;
-        let env = pool.install(|| BatchEnv::new(&cfg, num_envs, seed)).map_err(value_error)?;
+        let helpers = (threads > 1).then(|| pool(threads - 1)).transpose()?;
+        let env = build(&cfg, num_envs, seed, threads).map_err(value_error)?;
         let layout = StepLayout::new(num_envs);
-        Ok(Self { env, cfg, pool, scratch: vec![0.0; layout.len()], layout })
+        Ok(Self { env, cfg, threads, helpers, scratch: vec![0.0; layout.len()], layout })
     }
 
     /// Envs in the batch.
@@ -113,16 +125,15 @@ impl Envs {
         let n = self.env.num_envs();
         check_shape("obs", obs.shape(), n, OBS_DIM)?;
         let out = obs.as_slice_mut().map_err(value_error)?;
-        let (env, cfg, pool) = (&mut self.env, &self.cfg, &self.pool);
+        let (env, cfg, threads) = (&mut self.env, &self.cfg, self.threads);
         py.detach(|| {
             match seed {
-                Some(s) => *env = pool.install(|| BatchEnv::new(cfg, n, s))?,
+                Some(s) => *env = build(cfg, n, s, threads)?,
                 None => (0..n).for_each(|i| env.env_mut(i).reset()),
             }
             env.observe_into(out);
-            Ok::<(), simworker::error::EnvError>(())
+            Ok::<(), PyErr>(())
         })
-        .map_err(value_error)
     }
 
     /// One control step of every env with `actions` `(num_envs, 8)` float32, finite. Writes
@@ -170,12 +181,12 @@ impl Envs {
             check_len(what, len, n)?;
         }
         let obs = obs.as_slice_mut().map_err(value_error)?;
-        let (env, pool, layout, scratch) = (&mut self.env, &self.pool, self.layout, &mut self.scratch);
+        let (env, helpers, layout, scratch) = (&mut self.env, self.helpers.as_ref(), self.layout, &mut self.scratch);
         py.detach(|| {
             let mut view = layout.view_mut(scratch);
             // The observation goes straight into the caller's array.
             view.obs = &mut *obs;
-            pool.install(|| env.step_chunk_into(a, 1, 1.0, view));
+            env.step_chunk_into_here(a, 1, 1.0, view, helpers);
         });
         let v = self.layout.view(&self.scratch);
         let (reward, terminated, truncated) = (reward.as_slice_mut().map_err(value_error)?, terminated.as_slice_mut().map_err(value_error)?, truncated.as_slice_mut().map_err(value_error)?);

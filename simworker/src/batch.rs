@@ -168,7 +168,7 @@ impl BatchEnv {
     /// discounted by `gamma`, and fills [`BatchEnv::buffers`]. See the module docs.
     pub fn step_chunk(&mut self, actions: &[f32], k: usize, gamma: f32) {
         let mut obs = std::mem::take(&mut self.buffers.obs);
-        self.play(actions, k, gamma, &mut obs);
+        self.play(actions, k, gamma, &mut obs, Runner::Rayon);
         self.buffers.obs = obs;
         let b = &mut self.buffers;
         for (i, o) in self.out.iter().enumerate() {
@@ -197,7 +197,22 @@ impl BatchEnv {
     /// If the view was laid out for another number of envs.
     pub fn step_chunk_into(&mut self, actions: &[f32], k: usize, gamma: f32, out: StepViewMut<'_>) -> u64 {
         assert_eq!(out.reward.len(), self.envs.len(), "the step view has another number of envs");
-        self.play(actions, k, gamma, out.obs);
+        self.play(actions, k, gamma, out.obs, Runner::Rayon);
+        self.write_outcome(out)
+    }
+
+    /// [`step_chunk_into`](Self::step_chunk_into) for a caller outside any rayon pool (a Python
+    /// thread): the calling thread plays one contiguous shard of the envs itself and each
+    /// thread of `helpers` one more, instead of handing the whole batch to a pool and sleeping
+    /// until it is done (two thread wake-ups per call). `None`: all envs on the calling thread.
+    /// Results are the same as `step_chunk_into`'s, bit for bit.
+    pub fn step_chunk_into_here(&mut self, actions: &[f32], k: usize, gamma: f32, out: StepViewMut<'_>, helpers: Option<&rayon::ThreadPool>) -> u64 {
+        assert_eq!(out.reward.len(), self.envs.len(), "the step view has another number of envs");
+        self.play(actions, k, gamma, out.obs, Runner::Here(helpers));
+        self.write_outcome(out)
+    }
+
+    fn write_outcome(&mut self, out: StepViewMut<'_>) -> u64 {
         let mut steps = 0u64;
         for (i, o) in self.out.iter().enumerate() {
             let e = o.end.unwrap_or_default();
@@ -247,21 +262,50 @@ impl BatchEnv {
 
     /// The parallel part of a chunk: every env plays its actions and writes its observation
     /// into its row of `obs`; per-env results land in `self.out`.
-    fn play(&mut self, actions: &[f32], k: usize, gamma: f32, obs: &mut [f32]) {
+    fn play(&mut self, actions: &[f32], k: usize, gamma: f32, obs: &mut [f32], runner: Runner<'_>) {
         let n = self.envs.len();
         assert!(k >= 1, "a chunk has at least one action");
         assert_eq!(actions.len(), n * k * ACT_DIM, "actions must be num_envs × k × {ACT_DIM}");
         assert_eq!(obs.len(), n * OBS_DIM, "obs must be num_envs × {OBS_DIM}");
         let weights = RewardWeights::at_step(&self.cfg.reward, self.common_step_counter);
-        self.envs
-            .par_iter_mut()
-            .zip(actions.par_chunks(k * ACT_DIM))
-            .zip(obs.par_chunks_mut(OBS_DIM))
-            .zip(self.out.par_iter_mut())
-            .for_each(|(((env, chunk), obs), out)| {
-                *out = play_chunk(env, chunk, &weights, gamma);
-                out.obs_copied = env.observe(obs);
-            });
+        let one = |env: &mut LiftEnv, chunk: &[f32], obs: &mut [f32], out: &mut ChunkOut| {
+            *out = play_chunk(env, chunk, &weights, gamma);
+            out.obs_copied = env.observe(obs);
+        };
+        match runner {
+            Runner::Rayon => self
+                .envs
+                .par_iter_mut()
+                .zip(actions.par_chunks(k * ACT_DIM))
+                .zip(obs.par_chunks_mut(OBS_DIM))
+                .zip(self.out.par_iter_mut())
+                .for_each(|(((env, chunk), obs), out)| one(env, chunk, obs, out)),
+            Runner::Here(helpers) => {
+                let shards = 1 + helpers.map_or(0, |p| p.current_num_threads());
+                let per = n.div_ceil(shards).max(1);
+                let shard = |(((envs, acts), obs), outs): Shard<'_>| {
+                    for (((env, chunk), obs), out) in envs.iter_mut().zip(acts.chunks(k * ACT_DIM)).zip(obs.chunks_mut(OBS_DIM)).zip(outs) {
+                        one(env, chunk, obs, out);
+                    }
+                };
+                let mut parts = self
+                    .envs
+                    .chunks_mut(per)
+                    .zip(actions.chunks(per * k * ACT_DIM))
+                    .zip(obs.chunks_mut(per * OBS_DIM))
+                    .zip(self.out.chunks_mut(per));
+                let mine = parts.next().expect("at least one env");
+                match helpers {
+                    None => shard(mine),
+                    Some(pool) => pool.in_place_scope(|s| {
+                        for part in parts {
+                            s.spawn(move |_| shard(part));
+                        }
+                        shard(mine);
+                    }),
+                }
+            }
+        }
         self.common_step_counter += k as u64;
         self.chunk_terms = [0.0; NUM_REWARD_TERMS];
         for o in &self.out {
@@ -345,6 +389,18 @@ impl BatchEnv {
         }
         total
     }
+}
+
+/// One contiguous shard of a batch: envs, their chunks, their observation rows, their results.
+type Shard<'a> = (((&'a mut [LiftEnv], &'a [f32]), &'a mut [f32]), &'a mut [ChunkOut]);
+
+/// Who plays a chunk's envs ([`BatchEnv::step_chunk_into_here`]).
+#[derive(Clone, Copy)]
+enum Runner<'p> {
+    /// `par_iter` on the current rayon pool.
+    Rayon,
+    /// The calling thread one shard, each thread of the pool (if any) one more.
+    Here(Option<&'p rayon::ThreadPool>),
 }
 
 /// Plays one env's chunk; stops at the end of an episode.
@@ -459,6 +515,31 @@ mod tests {
             assert!(terms[0] > 0.0 && terms[4] <= 0.0 && terms[5] <= 0.0, "reach is a reward, action rate and joint velocity penalties: {terms:?}");
         }
         assert!(short_chunks > 0, "5-step episodes must cut some 4-step chunks short");
+    }
+
+    /// Playing the envs on the calling thread (alone or with helper threads, shards of uneven
+    /// size) gives exactly what the rayon pool gives.
+    #[test]
+    fn stepping_here_matches_stepping_on_the_pool_bit_for_bit() {
+        use shared::ipc::payload::StepLayout;
+        let cfg = EnvConfig { episode_length_s: 0.1, ..EnvConfig::default() };
+        let (n, k) = (5, 3);
+        let layout = StepLayout::new(n);
+        let helpers = [None, Some(rayon::ThreadPoolBuilder::new().num_threads(1).build().unwrap()), Some(rayon::ThreadPoolBuilder::new().num_threads(3).build().unwrap())];
+        let mut reference = BatchEnv::new(&cfg, n, 8).unwrap();
+        let mut here: Vec<BatchEnv> = helpers.iter().map(|_| BatchEnv::new(&cfg, n, 8).unwrap()).collect();
+        for c in 0..6u64 {
+            let actions = random_actions(n, k, c);
+            let mut want = vec![0.0; layout.len()];
+            let steps = reference.step_chunk_into(&actions, k, 0.9, layout.view_mut(&mut want));
+            for (env, pool) in here.iter_mut().zip(&helpers) {
+                let mut got = vec![f32::NAN; layout.len()];
+                assert_eq!(env.step_chunk_into_here(&actions, k, 0.9, layout.view_mut(&mut got), pool.as_ref()), steps);
+                let bits = |v: &[f32]| v.iter().map(|x| x.to_bits()).collect::<Vec<_>>();
+                assert_eq!(bits(&got), bits(&want), "chunk {c}, {:?} helper threads", pool.as_ref().map(|p| p.current_num_threads()));
+                assert_eq!(env.chunk_reward_terms(), reference.chunk_reward_terms());
+            }
+        }
     }
 
     /// The final observation is the state the ending step reached: the same as an env with a
