@@ -45,6 +45,15 @@ pub fn for_checkpoint(run: Option<&Path>) -> String {
     v.to_string()
 }
 
+/// What a loaded checkpoint says about where it was made: its `liftrl.provenance` as JSON (the
+/// text itself if it is not JSON), null if it has none.
+pub fn of_checkpoint(ck: &shared::nn::checkpoint::Checkpoint) -> Value {
+    match ck.train.as_ref().and_then(|t| t.provenance.as_deref()) {
+        Some(text) => serde_json::from_str(text).unwrap_or_else(|_| text.into()),
+        None => Value::Null,
+    }
+}
+
 /// The time now, UTC, RFC 3339 to the second.
 fn now_rfc3339() -> String {
     humantime::format_rfc3339_seconds(std::time::SystemTime::now()).to_string()

@@ -65,7 +65,7 @@ pub const COLUMNS: &[&str] = &[
 /// TensorBoard tags of the reward terms, in [`REWARD_TERMS`] order.
 ///
 /// [`REWARD_TERMS`]: shared::layout::REWARD_TERMS
-const REWARD_TAGS: [&str; 6] = ["Reward/reach", "Reward/lift", "Reward/goal", "Reward/precise", "Reward/action_rate", "Reward/joint_vel"];
+const REWARD_TAGS: [&str; shared::layout::REWARD_TERMS.len()] = ["Reward/reach", "Reward/lift", "Reward/goal", "Reward/precise", "Reward/action_rate", "Reward/joint_vel"];
 
 /// Time spent in each pipeline stage by the processes that produced an iteration's data,
 /// summed over all its chunks (seconds of process time, so with W workers the physics sum can
@@ -111,7 +111,7 @@ pub struct Row {
     /// Each weighted reward term (`scale · weight · term`) per control step of this
     /// iteration's data, undiscounted, in `REWARD_TERMS` order: they add up to the
     /// undiscounted step reward.
-    pub reward_terms: [f64; 6],
+    pub reward_terms: [f64; shared::layout::REWARD_TERMS.len()],
     pub success_rate: f64,
     pub lift_rate: f64,
     pub lag_min: f64,

@@ -84,12 +84,13 @@ def _default_threads() -> int:
         return os.cpu_count() or 1
 
 
-def _check_actions(actions: Any, n: int) -> np.ndarray:
+def _check_actions(actions: Any, shape: tuple, what: str = "actions") -> np.ndarray:
+    """``actions`` as a contiguous float32 array of ``shape``, or a TypeError / ValueError."""
     a = np.asarray(actions)
     if a.dtype.kind != "f":
-        raise TypeError(f"actions must be floating point (float32), not {a.dtype}")
-    if a.shape != (n, _liftrl.ACT_DIM):
-        raise ValueError(f"actions must have shape ({n}, {_liftrl.ACT_DIM}), not {a.shape}")
+        raise TypeError(f"{what} must be floating point (float32), not {a.dtype}")
+    if a.shape != shape:
+        raise ValueError(f"{what} must have shape {shape}, not {a.shape}")
     return np.ascontiguousarray(a, dtype=np.float32)
 
 
@@ -166,7 +167,7 @@ class FrankaLiftVectorEnv(VectorEnv):
             TypeError: actions that are not floating point.
             ValueError: the wrong shape, or a NaN or infinite action (naming the first).
         """
-        a = _check_actions(actions, self.num_envs)
+        a = _check_actions(actions, (self.num_envs, _liftrl.ACT_DIM))
         self._envs.step(a, self._obs, self._reward, self._terminated, self._truncated, self._ep_return, self._ep_length, self._ep_success, self._ep_lifted, self._final_obs)
         done = self._terminated | self._truncated
         infos: dict[str, Any] = {}
@@ -212,11 +213,7 @@ class FrankaLiftEnv(gym.Env):
         return obs[0], {}
 
     def step(self, action):
-        a = np.asarray(action)
-        if a.dtype.kind != "f":
-            raise TypeError(f"action must be floating point (float32), not {a.dtype}")
-        if a.shape != (_liftrl.ACT_DIM,):
-            raise ValueError(f"action must have shape ({_liftrl.ACT_DIM},), not {a.shape}")
+        a = _check_actions(action, (_liftrl.ACT_DIM,), "action")
         obs, reward, terminated, truncated, infos = self._v.step(a.reshape(1, -1))
         info: dict[str, Any] = {}
         if "final_obs" in infos:

@@ -316,9 +316,7 @@ pub fn run(args: Args) -> anyhow::Result<()> {
         Some(p) => {
             let ck = checkpoint::load_std_scaled(p, None, args.std_scale);
             let ck = ck.with_context(|| format!("--checkpoint {}: cannot evaluate it (--std-scale {})", p.display(), args.std_scale))?;
-            if let Some(text) = ck.train.as_ref().and_then(|t| t.provenance.as_deref()) {
-                provenance = serde_json::from_str(text).unwrap_or_else(|_| text.into());
-            }
+            provenance = crate::provenance::of_checkpoint(&ck);
             Some(ck.model)
         }
         None => None,

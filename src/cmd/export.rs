@@ -55,18 +55,16 @@ pub fn run(args: Args) -> anyhow::Result<()> {
         ("liftrl.model_config".to_string(), serde_json::to_string(model.config())?),
         ("liftrl.fingerprint".to_string(), format!("{:#018x}", model.fingerprint())),
     ];
-    let provenance = ck.train.as_ref().and_then(|t| t.provenance.clone());
-    if let Some(p) = &provenance {
-        metadata.push(("liftrl.provenance".to_string(), p.clone()));
+    if let Some(p) = ck.train.as_ref().and_then(|t| t.provenance.clone()) {
+        metadata.push(("liftrl.provenance".to_string(), p));
     }
     let (bytes, summary) = crate::onnx::export(model, &metadata);
     output::write(&args.out, &bytes)?;
     if args.json {
-        let provenance: serde_json::Value = provenance.as_deref().map(|p| serde_json::from_str(p).unwrap_or_else(|_| p.into())).unwrap_or_default();
         let j = serde_json::json!({
             "out": args.out,
             "checkpoint": args.checkpoint,
-            "checkpoint_provenance": provenance,
+            "checkpoint_provenance": crate::provenance::of_checkpoint(&ck),
             "opset": crate::onnx::OPSET,
             "chunk_len": model.config().chunk_len,
             "summary": summary,

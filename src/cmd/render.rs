@@ -40,7 +40,7 @@ pub enum Format {
     Mp4,
 }
 
-/// Render one episode as a PNG filmstrip or an animated GIF; see [`HELP`].
+/// Render one episode as a PNG filmstrip, an animated GIF or an MP4; see [`HELP`].
 #[derive(clap::Args, Debug)]
 #[command(after_long_help = HELP)]
 pub struct Args {

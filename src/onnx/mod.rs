@@ -21,7 +21,7 @@
 
 mod proto;
 
-use std::collections::BTreeMap;
+use std::collections::{BTreeMap, BTreeSet};
 
 use prost::Message;
 use shared::layout::{ACT_DIM, OBS_DIM, OBS_GROUPS};
@@ -101,6 +101,10 @@ pub fn export(model: &ActorCritic, metadata: &[(String, String)]) -> (Vec<u8>, S
     (bytes, summary)
 }
 
+fn le_bytes(data: &[f32]) -> Vec<u8> {
+    data.iter().flat_map(|v| v.to_le_bytes()).collect()
+}
+
 enum Dim {
     Batch,
     Fixed(i64),
@@ -135,8 +139,9 @@ struct Builder<'m> {
     m: &'m ActorCritic,
     nodes: Vec<NodeProto>,
     inits: Vec<TensorProto>,
-    /// Constants already made, by name (shape vectors and scalars are shared).
-    made: BTreeMap<String, ()>,
+    /// Constants already made, by name (shape vectors, scalars and the decoder's weights,
+    /// which every step reads, are shared).
+    made: BTreeSet<String>,
     next: usize,
     c: i64,
     heads: i64,
@@ -147,7 +152,7 @@ impl<'m> Builder<'m> {
     fn new(m: &'m ActorCritic) -> Self {
         let cfg = m.config();
         let (c, heads) = (cfg.d_model as i64, cfg.n_heads as i64);
-        Self { m, nodes: Vec::new(), inits: Vec::new(), made: BTreeMap::new(), next: 0, c, heads, dh: c / heads }
+        Self { m, nodes: Vec::new(), inits: Vec::new(), made: BTreeSet::new(), next: 0, c, heads, dh: c / heads }
     }
 
     /// A model tensor: its shape and floats.
@@ -156,25 +161,28 @@ impl<'m> Builder<'m> {
         (&e.shape, &self.m.params()[e.range()])
     }
 
-    fn constant(&mut self, name: String, dims: &[i64], data_type: i32, raw: Vec<u8>) -> String {
-        if self.made.insert(name.clone(), ()).is_none() {
-            self.inits.push(TensorProto { dims: dims.to_vec(), data_type, name: name.clone(), raw_data: raw });
+    /// The constant `name`, made by `raw` (its little-endian bytes) the first time only.
+    fn constant(&mut self, name: String, dims: &[i64], data_type: i32, raw: impl FnOnce(&Self) -> Vec<u8>) -> String {
+        if !self.made.contains(&name) {
+            let raw_data = raw(self);
+            self.made.insert(name.clone());
+            self.inits.push(TensorProto { dims: dims.to_vec(), data_type, name: name.clone(), raw_data });
         }
         name
     }
     fn floats(&mut self, name: String, dims: &[i64], data: &[f32]) -> String {
         debug_assert_eq!(dims.iter().product::<i64>() as usize, data.len(), "{name}");
-        self.constant(name, dims, proto::FLOAT, data.iter().flat_map(|v| v.to_le_bytes()).collect())
+        self.constant(name, dims, proto::FLOAT, |_| le_bytes(data))
     }
     fn scalar(&mut self, v: f32) -> String {
         self.floats(format!("const.f32.{v:e}"), &[], &[v])
     }
     fn i64s(&mut self, data: &[i64]) -> String {
         let name = format!("const.i64.{data:?}");
-        self.constant(name, &[data.len() as i64], proto::INT64, data.iter().flat_map(|v| v.to_le_bytes()).collect())
+        self.constant(name, &[data.len() as i64], proto::INT64, |_| data.iter().flat_map(|v| v.to_le_bytes()).collect())
     }
     fn index(&mut self, i: i64) -> String {
-        self.constant(format!("const.index.{i}"), &[], proto::INT64, i.to_le_bytes().to_vec())
+        self.constant(format!("const.index.{i}"), &[], proto::INT64, |_| i.to_le_bytes().to_vec())
     }
 
     /// A node with `outputs` fresh outputs.
@@ -209,15 +217,12 @@ impl<'m> Builder<'m> {
     /// `x·Wᵀ (+ b)` for the model's linear layer `name` (weight `[out, in]`, stored here
     /// transposed for MatMul).
     fn linear(&mut self, x: &str, name: &str, bias: bool) -> String {
-        let (shape, w) = self.tensor(&format!("{name}.weight"));
-        let (out, inp) = (shape[0], shape[1]);
-        let mut wt = vec![0.0f32; w.len()];
-        for o in 0..out {
-            for i in 0..inp {
-                wt[i * out + o] = w[o * inp + i];
-            }
-        }
-        let wt = self.floats(format!("{name}.weight.T"), &[inp as i64, out as i64], &wt);
+        let weight = format!("{name}.weight");
+        let (out, inp) = { let s = self.tensor(&weight).0; (s[0], s[1]) };
+        let wt = self.constant(format!("{weight}.T"), &[inp as i64, out as i64], proto::FLOAT, |b| {
+            let w = b.tensor(&weight).1;
+            le_bytes(&(0..inp * out).map(|j| w[(j % out) * inp + j / out]).collect::<Vec<_>>())
+        });
         let y = self.op("MatMul", &[x, &wt]);
         if !bias {
             return y;
@@ -227,10 +232,8 @@ impl<'m> Builder<'m> {
     }
     /// A model tensor as a constant of its own shape.
     fn param(&mut self, name: &str) -> String {
-        let (shape, data) = self.tensor(name);
-        let dims: Vec<i64> = shape.iter().map(|&d| d as i64).collect();
-        let data = data.to_vec();
-        self.floats(name.into(), &dims, &data)
+        let dims: Vec<i64> = self.tensor(name).0.iter().map(|&d| d as i64).collect();
+        self.constant(name.into(), &dims, proto::FLOAT, |b| le_bytes(b.tensor(name).1))
     }
     fn layer_norm(&mut self, x: &str, name: &str) -> String {
         let (w, b) = (self.param(&format!("{name}.weight")), self.param(&format!("{name}.bias")));

@@ -10,7 +10,7 @@
 //!   `liftrl.Step`) and their embedded schemas (`schemas/`); [`mcap_out`] puts them in an MCAP
 //!   file, one message per topic per step, log time = simulated time.
 //! - [`filmstrip`]: one episode as a row of side and top views, as PNG; [`video`]: the same
-//!   views as an animated GIF.
+//!   views as an animated GIF or an MP4.
 //! - [`geom`]: quaternion helpers on snapshot poses; [`output`]: files written atomically.
 //!
 //! `liftrl record` and `liftrl render` are thin wrappers; [`record_checkpoint`] is what
@@ -67,8 +67,9 @@ pub fn record_checkpoint(checkpoint: &Path, env_cfg: &EnvConfig, seed: u64, stem
         Ok(())
     })?;
     let episode = episode::Episode { frames, end };
-    let png = filmstrip::render(&episode, env_cfg, &title(&spec, choice, seed))?;
-    let gif = video::render_gif(&episode, env_cfg, &title(&spec, choice, seed), RECORDING_FPS)?;
+    let title = title(&spec, choice, seed);
+    let png = filmstrip::render(&episode, env_cfg, &title)?;
+    let gif = video::render_gif(&episode, env_cfg, &title, RECORDING_FPS)?;
     mcap.finish()?;
     let written = output::write(png_out, &png).and_then(|()| output::write(gif_out, &gif.bytes));
     if written.is_err() {

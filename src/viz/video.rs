@@ -1,5 +1,6 @@
-//! One episode as an animated GIF: the filmstrip's two orthographic views side by side, one
-//! frame per shown control step, captioned with the step, the reward and the phase.
+//! One episode as an animated GIF or an MP4 (H.264) video: the filmstrip's two orthographic
+//! views side by side, one frame per shown control step, captioned with the step, the reward
+//! and the phase.
 //!
 //! ```text
 //! ┌──────── title: policy, seed, return, how the episode ended ────────┐
@@ -14,6 +15,8 @@
 //! grasp (the gripper closes with the TCP within [`GRASP_DISTANCE`] of the cube), *grasp* until
 //! the reward holds the lift term, then *lift*. Colours are quantised per frame by the `gif`
 //! crate (NeuQuant); the file is GIF89a with an infinite loop, which browsers and ffmpeg play.
+//! The MP4 has the same frames, encoded by OpenH264 (built from source by the `openh264`
+//! crate) and put in an MP4 container by the `mp4` crate.
 
 use anyhow::{ensure, Context};
 use plotters::prelude::*;
@@ -23,7 +26,7 @@ use super::chart::font;
 use super::episode::Episode;
 use super::filmstrip::{closes_on_the_cube, draw_view, ending, View, HEADER, PANEL, TITLE};
 
-/// The GIF's size (px, width × height).
+/// The video's size (px, width × height).
 pub const SIZE: (u32, u32) = (2 * PANEL, TITLE + HEADER + PANEL);
 
 /// Control steps per frame at `fps` (at least 1: at most one frame per control step).
@@ -59,18 +62,18 @@ pub struct Video {
 }
 
 /// Draws the frames of `episode` at `fps` (see the module docs) and hands each, as RGB8
-/// `SIZE.0 × SIZE.1`, to `sink`. Returns the frames drawn and the control steps per frame.
+/// `SIZE.0 × SIZE.1`, to `sink`. Returns the frames drawn.
 fn draw_frames(
     episode: &Episode,
     cfg: &EnvConfig,
     title: &str,
     fps: f32,
     mut sink: impl FnMut(&[u8]) -> anyhow::Result<()>,
-) -> anyhow::Result<(usize, usize)> {
+) -> anyhow::Result<usize> {
     ensure!(!episode.frames.is_empty(), "an episode without steps has no video");
     ensure!(fps.is_finite() && fps > 0.0, "--fps must be a positive number, not {fps}");
     let control_hz = 1.0 / cfg.control_dt();
-    let (shown, stride) = frame_plan(episode.frames.len(), control_hz, fps);
+    let (shown, _) = frame_plan(episode.frames.len(), control_hz, fps);
     let font = font()?;
     let (w, h) = SIZE;
     let title = format!("{title}    return {:.1}, {}", episode.end.ep_return, ending(episode));
@@ -101,7 +104,7 @@ fn draw_frames(
         }
         sink(&rgb)?;
     }
-    Ok((shown.len(), stride))
+    Ok(shown.len())
 }
 
 /// Renders `episode` as a GIF at `fps` frames per second; `title` heads every frame.
@@ -110,7 +113,7 @@ pub fn render_gif(episode: &Episode, cfg: &EnvConfig, title: &str, fps: f32) -> 
     let (w, h) = SIZE;
     let mut out = Vec::new();
     let delay = gif_delay_cs(stride_of(control_hz, fps), control_hz);
-    let (frames, _) = {
+    let frames = {
         let mut enc = gif::Encoder::new(&mut out, w as u16, h as u16, &[]).context("encoding the GIF")?;
         enc.set_repeat(gif::Repeat::Infinite).context("encoding the GIF")?;
         draw_frames(episode, cfg, title, fps, |rgb| {
@@ -146,7 +149,7 @@ pub fn render_mp4(episode: &Episode, cfg: &EnvConfig, title: &str, fps: f32) -> 
     let duration = (TIMESCALE as f32 * stride as f32 / control_hz).round() as u32;
     let (mut sps, mut pps) = (None, None);
     let mut samples: Vec<(bool, Vec<u8>)> = Vec::new();
-    let (frames, _) = draw_frames(episode, cfg, title, fps, |rgb| {
+    let frames = draw_frames(episode, cfg, title, fps, |rgb| {
         let yuv = YUVBuffer::from_rgb_source(RgbSliceU8::new(rgb, (w as usize, h as usize)));
         let bits = enc.encode(&yuv).context("encoding a frame as H.264")?;
         let sync = matches!(bits.frame_type(), FrameType::IDR | FrameType::I);

@@ -168,7 +168,7 @@ pub struct StepHeader {
     /// six add up to the chunk's undiscounted reward. Zero where `has_reward` is 0.
     ///
     /// [`REWARD_TERMS`]: crate::layout::REWARD_TERMS
-    pub reward_terms: [f64; 6],
+    pub reward_terms: [f64; crate::layout::REWARD_TERMS.len()],
 }
 
 /// Slice layout of a step batch with E envs (struct of arrays, each field E × width floats).
