@@ -19,7 +19,7 @@ use std::sync::atomic::{AtomicBool, Ordering};
 use anyhow::{bail, Context};
 use shared::config::RunConfig;
 use shared::ipc::payload::IterationMetrics;
-use shared::ipc::{event, stream_subscriber, RunServices};
+use shared::ipc::{event, stream_subscriber, NodeLiveness, RunServices};
 use shared::rundir::RunDir;
 
 /// A process role.
@@ -261,10 +261,21 @@ impl Drop for Supervisor {
     }
 }
 
+/// The learner of a run.
+pub enum Learner {
+    /// The `liftrl learner` process, started with these extra arguments.
+    Process(Vec<OsString>),
+    /// A learner started by the user that attaches to the run (`liftrl.attach` in Python):
+    /// the launcher waits for it, watches its liveness and stops the run when it is done.
+    External,
+    /// No learner (serve).
+    None,
+}
+
 /// Which roles a run has, with their extra arguments.
 pub struct Topology {
-    /// The learner's arguments; `None` = no learner (serve).
-    pub learner: Option<Vec<OsString>>,
+    /// The learner.
+    pub learner: Learner,
     /// The actor's arguments.
     pub actor: Vec<OsString>,
 }
@@ -279,6 +290,9 @@ pub struct Launched {
     inbox: shared::ipc::Inbox,
     workers: usize,
     with_learner: bool,
+    external: bool,
+    /// The external learner said it is done.
+    external_done: bool,
 }
 
 /// How long the learner and the actor may take to come up.
@@ -299,12 +313,20 @@ impl Launched {
         }
         let inbox = svc.inbox("launcher")?;
         let sup = Supervisor::new(run)?;
-        let with_learner = topology.learner.is_some();
+        let with_learner = !matches!(topology.learner, Learner::None);
+        let external = matches!(topology.learner, Learner::External);
         let no_learner: Vec<OsString> = if with_learner { Vec::new() } else { vec!["--no-learner".into()] };
-        let mut started = Self { sup, run: run.clone(), svc, inbox, workers: cfg.pipeline.workers, with_learner };
+        let mut started = Self { sup, run: run.clone(), svc, inbox, workers: cfg.pipeline.workers, with_learner, external, external_done: false };
         let mut stages = Vec::new();
-        if let Some(args) = topology.learner {
-            stages.push((Role::Learner, args, event::LEARNER_READY));
+        match topology.learner {
+            Learner::Process(args) => stages.push((Role::Learner, args, event::LEARNER_READY)),
+            Learner::External => {
+                if !started.wait_external_learner(stop)? {
+                    started.shutdown();
+                    return Ok(None);
+                }
+            }
+            Learner::None => {}
         }
         let mut actor_args = topology.actor;
         actor_args.extend(no_learner.iter().cloned());
@@ -332,13 +354,36 @@ impl Launched {
         mut on_metrics: impl FnMut(&IterationMetrics),
     ) -> anyhow::Result<()> {
         let metrics = stream_subscriber(&self.svc.metrics()?, 4)?;
+        let mut liveness_checked = Instant::now();
         loop {
             if stop.load(Ordering::Relaxed) || done() {
                 return Ok(());
             }
-            self.inbox.wait(Duration::from_millis(200))?;
+            let ev = self.inbox.wait(Duration::from_millis(200))?;
             while let Some(m) = metrics.receive()? {
                 on_metrics(m.user_header());
+            }
+            if self.external {
+                if ev.has(event::LEARNER_DONE) {
+                    self.external_done = true;
+                    return Ok(());
+                }
+                if liveness_checked.elapsed() >= Duration::from_secs(1) {
+                    liveness_checked = Instant::now();
+                    let state = self.svc.node_liveness(&Role::Learner.inbox());
+                    if state != NodeLiveness::Alive {
+                        // Its last metrics may have raced the check.
+                        while let Some(m) = metrics.receive()? {
+                            on_metrics(m.user_header());
+                        }
+                        bail!(
+                            "the external learner {} without finishing its iterations; the run stops. Continue with `liftrl train --learner external --resume {}` and attach again: it continues from {}",
+                            if state == NodeLiveness::Dead { "died (its process is gone)" } else { "detached" },
+                            self.run.root().display(),
+                            self.run.latest_checkpoint().map_or("nothing: no checkpoint was saved, so start a new run".into(), |p| p.display().to_string())
+                        );
+                    }
+                }
             }
             for h in self.sup.check()? {
                 match h {
@@ -377,8 +422,50 @@ impl Launched {
                 let _ = bell.ring(event::STOP);
             }
         }
-        let first = self.with_learner.then_some(Role::Learner);
+        if self.external && !self.external_done {
+            self.wait_external_stop(Duration::from_secs(120));
+        }
+        let first = (self.with_learner && !self.external).then_some(Role::Learner);
         self.sup.stop_all(first, Duration::from_secs(120));
+    }
+
+    /// Waits until an external learner attached to the run (its READY, after it published its
+    /// first weights): `false` if the launcher is asked to stop first. There is no time limit:
+    /// the user starts the learner when they like; a line says how.
+    fn wait_external_learner(&mut self, stop: &AtomicBool) -> anyhow::Result<bool> {
+        if self.svc.node_liveness(&Role::Learner.inbox()) == NodeLiveness::Alive {
+            bail!("a learner is already attached to {} (another liftrl.attach?); stop it first", self.run.root().display());
+        }
+        eprintln!(
+            "liftrl: waiting for an external learner; in Python: `run = liftrl.attach(\"{}\")` (python/examples/ppo.py is one)",
+            self.run.root().display()
+        );
+        loop {
+            if stop.load(Ordering::Relaxed) {
+                return Ok(false);
+            }
+            if self.inbox.wait(Duration::from_millis(200))?.has(event::LEARNER_READY) {
+                eprintln!("liftrl: the external learner attached");
+                return Ok(true);
+            }
+        }
+    }
+
+    /// After a STOP to an external learner: waits up to `grace` for it to write its final
+    /// checkpoint (its DONE) or go away.
+    fn wait_external_stop(&mut self, grace: Duration) {
+        let t0 = Instant::now();
+        while t0.elapsed() < grace {
+            match self.inbox.wait(Duration::from_millis(200)) {
+                Ok(ev) if ev.has(event::LEARNER_DONE) => return,
+                Err(_) => return,
+                Ok(_) => {}
+            }
+            if self.svc.node_liveness(&Role::Learner.inbox()) != NodeLiveness::Alive {
+                return;
+            }
+        }
+        eprintln!("liftrl: the external learner did not stop within {} s", grace.as_secs());
     }
 }
 

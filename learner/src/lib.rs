@@ -6,8 +6,11 @@
 //!   and cut into segments (T chunk steps each).
 //! - [`ppo`]: the algorithm — chunk-level GAE, clipped surrogate, value loss, entropy, AdamW,
 //!   adaptive KL, actor freeze and learning-rate ramp.
-//! - [`runner`]: the process loop — collect, bound the policy lag, update, publish, log,
-//!   checkpoint.
+//! - [`session`]: the learner's seat in a running pipeline — collect, bound the policy lag,
+//!   publish, log; shared by the PPO loop and an external (Python) learner.
+//! - [`runner`]: the process loop — session, PPO update, checkpoints, stop.
+//! - [`external`]: the learner's part when the algorithm runs elsewhere (a Python learner
+//!   attached with `liftrl.attach`).
 //! - [`metrics`]: the metrics CSV.
 //! - [`bc`]: offline behaviour cloning on demonstration chunks (MSE of the means, or NLL).
 //! - [`archer`]: offline ArCHer (IQL flavour): Q by chunk-level TD, V by expectile regression,
@@ -19,8 +22,10 @@
 
 pub mod archer;
 pub mod bc;
+pub mod external;
 pub mod metrics;
 pub mod ppo;
 pub mod rollout;
 pub mod runner;
+pub mod session;
 pub mod tensorboard;

@@ -156,6 +156,7 @@ impl Row {
         let f = |x: f64| if x.is_finite() { format!("{x:.6}") } else { String::new() };
         // The penalty terms are small (1e-5 per step): 7 significant digits, not 6 decimals.
         let e = |x: f64| if x.is_finite() { format!("{x:.6e}") } else { String::new() };
+        let e4 = |x: f64| if x.is_finite() { format!("{x:.4e}") } else { String::new() };
         let u = &self.update;
         [
             self.iteration.to_string(),
@@ -186,8 +187,8 @@ impl Row {
             f(u.approx_kl),
             f(u.clip_fraction),
             f(u.explained_variance),
-            format!("{:.4e}", u.actor_lr),
-            format!("{:.4e}", u.critic_lr),
+            e4(u.actor_lr),
+            e4(u.critic_lr),
             self.policy_version.to_string(),
             f(u.value_loss_rel),
             f(u.return_abs_mean),

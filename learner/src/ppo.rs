@@ -135,6 +135,85 @@ pub struct UpdateStats {
     pub policy_std_mean: f64,
 }
 
+impl UpdateStats {
+    /// The metrics CSV's column of each field, in the order [`set`](Self::set) knows them.
+    pub const COLUMNS: [&'static str; 17] = [
+        "loss/policy",
+        "loss/value",
+        "loss/entropy",
+        "loss/approx_kl",
+        "loss/clip_fraction",
+        "loss/explained_variance",
+        "lr/actor",
+        "lr/critic",
+        "loss/value_rel",
+        "critic/return_abs_mean",
+        "critic/value_abs_mean",
+        "ratio/first_mean",
+        "ratio/first_max_abs_log",
+        "loss/update_kl",
+        "loss/grad_norm",
+        "data/learner_copied_bytes",
+        "policy/std_mean",
+    ];
+
+    /// Every figure unknown (NaN: an empty cell in the CSV) and no bytes counted: the row of an
+    /// update liftrl did not run (an external learner fills in what it reports with
+    /// [`set`](Self::set)).
+    pub fn not_measured() -> Self {
+        let n = f64::NAN;
+        Self {
+            policy_loss: n,
+            value_loss: n,
+            entropy: n,
+            approx_kl: n,
+            clip_fraction: n,
+            explained_variance: n,
+            actor_lr: n,
+            critic_lr: n,
+            value_loss_rel: n,
+            return_abs_mean: n,
+            value_abs_mean: n,
+            first_ratio_mean: n,
+            first_max_abs_log_ratio: n,
+            update_kl: n,
+            grad_norm: n,
+            rollout_bytes_copied: 0,
+            policy_std_mean: n,
+        }
+    }
+
+    /// Sets the field of CSV column `column` (one of [`COLUMNS`](Self::COLUMNS)); `false` if
+    /// there is no such column.
+    pub fn set(&mut self, column: &str, v: f64) -> bool {
+        let field = match column {
+            "loss/policy" => &mut self.policy_loss,
+            "loss/value" => &mut self.value_loss,
+            "loss/entropy" => &mut self.entropy,
+            "loss/approx_kl" => &mut self.approx_kl,
+            "loss/clip_fraction" => &mut self.clip_fraction,
+            "loss/explained_variance" => &mut self.explained_variance,
+            "lr/actor" => &mut self.actor_lr,
+            "lr/critic" => &mut self.critic_lr,
+            "loss/value_rel" => &mut self.value_loss_rel,
+            "critic/return_abs_mean" => &mut self.return_abs_mean,
+            "critic/value_abs_mean" => &mut self.value_abs_mean,
+            "ratio/first_mean" => &mut self.first_ratio_mean,
+            "ratio/first_max_abs_log" => &mut self.first_max_abs_log_ratio,
+            "loss/update_kl" => &mut self.update_kl,
+            "loss/grad_norm" => &mut self.grad_norm,
+            "policy/std_mean" => &mut self.policy_std_mean,
+            "data/learner_copied_bytes" => {
+                self.rollout_bytes_copied = v.max(0.0) as u64;
+                return true;
+            }
+            _ => return false,
+        };
+        *field = v;
+        true
+    }
+}
+
 /// One PPO minibatch as plain slices; B samples, k = the model's chunk length.
 #[derive(Clone, Copy, Debug)]
 pub struct Minibatch<'a> {
@@ -284,9 +363,9 @@ pub struct Ppo {
     copied_bytes: u64,
 }
 
-const COUNTER_ITERATION: &str = "ppo.iteration";
-const COUNTER_ENV_STEPS: &str = "ppo.env_steps";
-const COUNTER_WALL_MS: &str = "ppo.wall_ms";
+pub(crate) const COUNTER_ITERATION: &str = "ppo.iteration";
+pub(crate) const COUNTER_ENV_STEPS: &str = "ppo.env_steps";
+pub(crate) const COUNTER_WALL_MS: &str = "ppo.wall_ms";
 const EXTRA_KL_SCALE: &str = "ppo.kl_scale";
 /// Samples of the update-KL probe.
 const PROBE: usize = 256;

@@ -1,10 +1,13 @@
 //! `liftrl._liftrl`: the Rust side of the `liftrl` Python package.
 //!
-//! Two classes, both thin: [`Envs`] steps a `simworker::BatchEnv` into numpy arrays the Python
-//! side allocated once (`liftrl/vector.py` wraps it as a gymnasium `VectorEnv`), and [`Policy`]
-//! runs a checkpoint's actor-critic on numpy observations. Every call checks its arrays'
+//! Thin classes: [`Envs`] steps a `simworker::BatchEnv` into numpy arrays the Python side
+//! allocated once (`liftrl/vector.py` wraps it as a gymnasium `VectorEnv`), [`Policy`] runs a
+//! checkpoint's actor-critic on numpy observations, and [`attach::Attached`] is a Python
+//! learner's seat in a running pipeline (`liftrl/attach.py`). Every call checks its arrays'
 //! shapes and values and raises a Python exception naming the argument; the GIL is released
 //! while the physics or the model runs.
+
+mod attach;
 
 use std::path::PathBuf;
 
@@ -293,6 +296,9 @@ impl Policy {
 fn _liftrl(m: &Bound<'_, PyModule>) -> PyResult<()> {
     m.add_class::<Envs>()?;
     m.add_class::<Policy>()?;
+    m.add_class::<attach::Attached>()?;
+    m.add_class::<attach::Segment>()?;
+    m.add("UPDATE_STATS", learner::ppo::UpdateStats::COLUMNS.to_vec())?;
     m.add("OBS_DIM", OBS_DIM)?;
     m.add("ACT_DIM", ACT_DIM)?;
     m.add("__version__", env!("CARGO_PKG_VERSION"))?;

@@ -24,7 +24,7 @@ use shared::nn::{ActMode, ActorCritic, InferWorkspace};
 use shared::rundir::RunDir;
 use simworker::batch::BatchEnv;
 
-use crate::launch::{Launched, Topology};
+use crate::launch::{Launched, Learner, Topology};
 
 /// Measure the whole pipeline's env-steps/s and compare it with one process.
 #[derive(clap::Args, Debug)]
@@ -157,7 +157,7 @@ struct Pipe {
 
 fn pipeline(args: &Args, cfg: &RunConfig, run: &RunDir, stop: &AtomicBool) -> anyhow::Result<Pipe> {
     let learner: Vec<OsString> = vec!["--consume-only".into()];
-    let Some(mut launched) = Launched::start(run, cfg, Topology { learner: Some(learner), actor: Vec::new() }, stop)? else {
+    let Some(mut launched) = Launched::start(run, cfg, Topology { learner: Learner::Process(learner), actor: Vec::new() }, stop)? else {
         anyhow::bail!("stopped during start-up; nothing was measured");
     };
     let t0 = Instant::now();

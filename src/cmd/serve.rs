@@ -8,7 +8,7 @@ use anyhow::{bail, Context};
 use shared::config::RunConfig;
 use shared::rundir::RunDir;
 
-use crate::launch::{lock_run, stop_flag, Launched, Topology};
+use crate::launch::{lock_run, stop_flag, Launched, Learner, Topology};
 use crate::progress::describe;
 
 /// Arguments of `liftrl serve`.
@@ -69,7 +69,7 @@ pub fn run(args: Args) -> anyhow::Result<()> {
     if args.mean_action {
         actor_args.push("--mean-action".into());
     }
-    let Some(mut launched) = Launched::start(&run, &cfg, Topology { learner: None, actor: actor_args }, &stop)? else {
+    let Some(mut launched) = Launched::start(&run, &cfg, Topology { learner: Learner::None, actor: actor_args }, &stop)? else {
         eprintln!("liftrl: stopped during start-up");
         return Ok(());
     };

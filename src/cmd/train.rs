@@ -4,6 +4,10 @@
 //! simworkers once both are ready, shows a live progress line from the learner's metrics,
 //! restarts a simworker or actor that dies, and on Ctrl-C / SIGTERM stops everything with a
 //! final checkpoint (`liftrl train --resume runs/<name>` continues from it).
+//!
+//! With `--learner external` the launcher starts no learner: it waits for one to attach
+//! (`liftrl.attach(run_dir)` in Python), then starts the actor and the workers, shows the
+//! attached learner's progress, and stops the run when that learner is done or gone.
 
 use std::ffi::OsString;
 use std::path::PathBuf;
@@ -13,7 +17,7 @@ use anyhow::{bail, Context};
 use shared::config::RunConfig;
 use shared::rundir::RunDir;
 
-use crate::launch::{lock_run, stop_flag, Launched, Topology};
+use crate::launch::{lock_run, stop_flag, Launched, Learner, Topology};
 use crate::progress::Progress;
 
 /// Arguments of `liftrl train`.
@@ -77,6 +81,21 @@ pub struct Args {
     /// No live progress line (the metrics CSV is still written).
     #[arg(long)]
     pub quiet: bool,
+    /// Who trains: `internal` starts liftrl's PPO learner; `external` starts the workers and
+    /// the actor and waits for a learner to attach (`liftrl.attach("<run dir>")` in Python):
+    /// it gets each rollout segment as numpy views of the shared memory and publishes weights
+    /// with `push_weights`. With `--init`, the pretrained model is its iteration-0 checkpoint.
+    #[arg(long, value_enum, default_value_t = LearnerKind::Internal)]
+    pub learner: LearnerKind,
+}
+
+/// Who trains in `liftrl train`.
+#[derive(clap::ValueEnum, Clone, Copy, Debug, PartialEq, Eq)]
+pub enum LearnerKind {
+    /// liftrl's PPO learner process.
+    Internal,
+    /// A learner that attaches to the run (Python: `liftrl.attach`).
+    External,
 }
 
 /// Runs `liftrl train`.
@@ -84,15 +103,30 @@ pub fn run(args: Args) -> anyhow::Result<()> {
     let stop = stop_flag()?;
     let (run, cfg, resume, _lock) = prepare(&args)?;
     crate::provenance::record_launch(&run)?;
-    let mut learner_args: Vec<OsString> = Vec::new();
-    if resume {
-        learner_args.push("--resume".into());
-    }
-    if let Some(init) = &args.init {
-        learner_args.push("--init".into());
-        learner_args.push(std::path::absolute(init)?.into_os_string());
-    }
-    let Some(mut launched) = Launched::start(&run, &cfg, Topology { learner: Some(learner_args), actor: Vec::new() }, &stop)? else {
+    let learner = match args.learner {
+        LearnerKind::Internal => {
+            let mut learner_args: Vec<OsString> = Vec::new();
+            if resume {
+                learner_args.push("--resume".into());
+            }
+            if let Some(init) = &args.init {
+                learner_args.push("--init".into());
+                learner_args.push(std::path::absolute(init)?.into_os_string());
+            }
+            Learner::Process(learner_args)
+        }
+        LearnerKind::External => {
+            if let Some(init) = &args.init {
+                // The pretrained model the way the PPO learner would start from it (a BC value
+                // head re-initialised, the critic converted to this reward scale, σ scaled), as
+                // the checkpoint the attached learner starts from.
+                let ppo = learner::ppo::Ppo::from_pretrained(&cfg, init).with_context(|| format!("--init {}", init.display()))?;
+                ppo.save(&run.checkpoint(0))?;
+            }
+            Learner::External
+        }
+    };
+    let Some(mut launched) = Launched::start(&run, &cfg, Topology { learner, actor: Vec::new() }, &stop)? else {
         eprintln!("liftrl: stopped during start-up; continue with `liftrl train --resume {}`", run.root().display());
         return Ok(());
     };

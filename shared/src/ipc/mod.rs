@@ -35,7 +35,7 @@ mod services;
 
 pub use inbox::{Doorbell, Inbox, InboxEvents};
 pub use services::{
-    fnv1a, stream_publisher, stream_subscriber, ActionsPort, Backpressure, IpcError, MetricsPort, RunId, RunServices, StatusPort,
+    fnv1a, stream_publisher, stream_subscriber, ActionsPort, Backpressure, IpcError, MetricsPort, NodeLiveness, RunId, RunServices, StatusPort,
     StepsPort, TransportLimits, WeightsPort,
 };
 
@@ -67,6 +67,9 @@ pub mod event {
     /// A restarted actor is up (to workers): it never saw their last step sample, so they send
     /// their current observation again.
     pub const ACTOR_RESTARTED: usize = 10;
+    /// An external learner (`liftrl train --learner external`) finished its iterations (to the
+    /// launcher): the run stops.
+    pub const LEARNER_DONE: usize = 11;
     /// Largest id in use.
     pub const MAX: usize = 15;
 }

@@ -112,6 +112,17 @@ impl TransportLimits {
     }
 }
 
+/// What [`RunServices::node_liveness`] found.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum NodeLiveness {
+    /// A live process holds the node.
+    Alive,
+    /// The node is there but its process is gone (it was killed).
+    Dead,
+    /// No such node.
+    Absent,
+}
+
 /// `steps` port factory.
 pub type StepsPort = PortFactory<Ipc, [f32], StepHeader>;
 /// `actions/<w>` port factory.
@@ -185,6 +196,30 @@ impl RunServices {
             let name = s.static_details.name().to_string();
             if name.starts_with(&prefix) {
                 found.push(format!("service {name}"));
+            }
+            CallbackProgression::Continue
+        });
+        found
+    }
+
+    /// Whether a process of this run has a node named `role` (as given to
+    /// [`new`](Self::new)): [`NodeLiveness::Alive`], [`NodeLiveness::Dead`] (the process is gone
+    /// without removing its node: killed), or [`NodeLiveness::Absent`] (never there, or it ended
+    /// cleanly). How the launcher watches a learner it did not start.
+    pub fn node_liveness(&self, role: &str) -> NodeLiveness {
+        let wanted = format!("liftrl/{}/{role}", self.run);
+        let mut found = NodeLiveness::Absent;
+        let _ = Node::<Ipc>::list(self.node.config(), |state| {
+            let (details, here) = match &state {
+                NodeState::Alive(v) => (iceoryx2::node::NodeView::details(v).clone(), NodeLiveness::Alive),
+                NodeState::Dead(v) => (iceoryx2::node::NodeView::details(v).clone(), NodeLiveness::Dead),
+                NodeState::Inaccessible(_) | NodeState::Undefined(_) => (None, NodeLiveness::Absent),
+            };
+            if details.is_some_and(|d| d.name().as_str() == wanted) {
+                // One alive node is enough; a dead one may sit beside a newer live one.
+                if found != NodeLiveness::Alive {
+                    found = here;
+                }
             }
             CallbackProgression::Continue
         });
