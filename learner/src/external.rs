@@ -63,6 +63,12 @@ impl External {
     /// fresh model seeded by `run.seed`; publishes those weights and tells the launcher the
     /// learner is up.
     pub fn open(run: &RunDir, provenance: Option<String>) -> Result<Self, LearnerError> {
+        if !run.config().exists() {
+            return Err(LearnerError::Usage(format!(
+                "no launcher is running {} (it has no config.toml): start it with `liftrl train --learner external …`, then attach",
+                run.root().display()
+            )));
+        }
         let cfg = RunConfig::load(&run.config()).map_err(|e| LearnerError::Usage(format!("run directory {}: {e:#}", run.root().display())))?;
         // Before this learner's node exists: is there a run to join, and no learner in it yet?
         let probe = RunServices::new(run.run_id(), cfg.transport_limits(), "attach")?;

@@ -54,7 +54,7 @@ class Run:
     :func:`attach`. Use it from the thread that made it."""
 
     def __init__(self, attached: "_liftrl.Attached", run_dir: Path):
-        self._a = attached
+        self._attached = attached
         self.run_dir = run_dir
         #: The run's resolved config (``config.toml`` as a dict).
         self.config: dict = json.loads(attached.config_json)
@@ -62,11 +62,14 @@ class Run:
         self.model_config: dict = json.loads(attached.model_config_json)
         #: ``(name, offset, shape)`` of every tensor in the flat weights, in order.
         self.layout: List[Tuple[str, int, Tuple[int, ...]]] = [(n, o, tuple(s)) for n, o, s in attached.layout()]
+        #: Length of the flat weights.
+        self.n_floats: int = attached.n_floats
 
     @property
-    def n_floats(self) -> int:
-        """Length of the flat weights."""
-        return self._a.n_floats
+    def _a(self) -> "_liftrl.Attached":
+        if self._attached is None:
+            raise RuntimeError(f"this learner has left the run in {self.run_dir} (close or detach)")
+        return self._attached
 
     @property
     def iteration(self) -> int:
@@ -137,8 +140,8 @@ class Run:
         self.detach()
 
     def detach(self) -> None:
-        """Leaves the run now (its services and held samples are released)."""
-        self._a = None
+        """Leaves the run now: its services go (segments still alive keep their samples)."""
+        self._attached = None
 
 
 def attach(run_dir: Union[str, Path], timeout: float = 60.0) -> Run:
@@ -151,7 +154,7 @@ def attach(run_dir: Union[str, Path], timeout: float = 60.0) -> Run:
         try:
             return Run(_liftrl.Attached(str(run_dir)), run_dir)
         except RuntimeError as e:
-            if "no launcher is running" not in str(e) and "no config.toml" not in str(e).lower():
+            if "no launcher is running" not in str(e):
                 raise
             if time.monotonic() - t0 > timeout:
                 raise

@@ -139,6 +139,32 @@ class ActorCritic(nn.Module):
         model.load_state_dict({k: tensors[k] for k in own}, strict=True)
         return model
 
+    @classmethod
+    def from_flat(cls, cfg: dict, flat, layout) -> "ActorCritic":
+        """Builds the module from flat weights (what ``liftrl.attach``'s ``Run.weights()`` gives
+        and ``push_weights`` takes) and their ``layout`` (``Run.layout``)."""
+        model = cls(cfg)
+        model.load_flat(flat, layout)
+        return model
+
+    def load_flat(self, flat, layout) -> None:
+        """Copies flat weights (float32, ``layout``'s order) into the module."""
+        flat = torch.as_tensor(flat, dtype=torch.float32)
+        state = self.state_dict()
+        with torch.no_grad():
+            for name, offset, shape in layout:
+                n = math.prod(shape)
+                state[name].copy_(flat[offset : offset + n].view(*shape))
+
+    def to_flat(self, layout):
+        """The module's weights as one flat float32 numpy array in ``layout``'s order."""
+        state = self.state_dict()
+        n = max(o + math.prod(s) for _, o, s in layout)
+        out = torch.empty(n, dtype=torch.float32)
+        for name, offset, shape in layout:
+            out[offset : offset + math.prod(shape)] = state[name].detach().reshape(-1)
+        return out.numpy()
+
     def _mha(self, q, k, v, causal: bool):
         h = self.cfg["n_heads"]
         b, tq, c = q.shape
