@@ -210,3 +210,37 @@ def test_a_dead_learner_is_reported_and_the_run_resumes(liftrl_bin, tmp_path, la
 def test_attach_names_a_run_that_is_not_running(tmp_path):
     with pytest.raises(RuntimeError, match="nothere"):
         liftrl.attach(tmp_path / "nothere", timeout=0.5)
+
+
+def test_init_makes_the_pretrained_model_the_starting_point(liftrl_bin, tmp_path, launchers, checkpoint):
+    from safetensors.numpy import load_file
+
+    launcher = Launcher(liftrl_bin, tmp_path, "init", "--workers", "1", "--envs", "4", "--iterations", "1", "--init", checkpoint)
+    launchers.append(launcher)
+    run = liftrl.attach(launcher.dir, timeout=TIMEOUT)
+    assert run.iteration == 0
+    weights = run.weights()
+    pretrained = load_file(checkpoint)
+    for name in ("head.mu.weight", "enc.0.attn.qkv.weight", "dec.ln_f.bias"):
+        offset, shape = next((o, s) for n, o, s in run.layout if n == name)
+        assert np.array_equal(weights[offset : offset + int(np.prod(shape))], pretrained[name].reshape(-1)), name
+    for segments in run:
+        run.push_weights(weights)
+        del segments
+    run.close()
+    run.detach()
+    assert launcher.wait() == 0, launcher.text()
+
+
+def test_the_example_ppo_learner_learns_reach(liftrl_bin, tmp_path, launchers):
+    pytest.importorskip("torch")
+    example = Path(__file__).resolve().parents[1] / "examples" / "ppo.py"
+    args = ["--preset", "reach", "--workers", "2", "--envs", "32", "--iterations", "50"]
+    launcher = Launcher(liftrl_bin, tmp_path, "reach", *args)
+    launchers.append(launcher)
+    out = subprocess.run([sys.executable, str(example), str(launcher.dir)], timeout=600, capture_output=True, text=True)
+    assert out.returncode == 0, out.stderr
+    assert launcher.wait() == 0, launcher.text()
+    r = [float(row["train/step_reward"]) for row in metrics(launcher.dir)]
+    start, end = np.mean(r[:5]), np.mean(r[-10:])
+    assert end > start + 0.015, f"reward per step: first 5 iterations {start:.4f}, last 10 {end:.4f}"
