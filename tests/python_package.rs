@@ -59,8 +59,9 @@ fn the_python_package_installs_with_pip_and_passes_its_pytest_suite() {
     let stdout = String::from_utf8_lossy(&out.stdout);
     eprintln!("{stdout}");
     assert!(out.status.success(), "pytest failed:\n{stdout}\n{}", String::from_utf8_lossy(&out.stderr));
-    // Every test ran but the PyTorch one (no torch here): a suite that skipped itself fails.
+    // Every test ran but the two that need PyTorch (not installed here): a suite that skipped
+    // itself fails.
     let summary = stdout.lines().last().unwrap_or_default();
     let count = |word: &str| summary.split(", ").find_map(|p| p.split_whitespace().collect::<Vec<_>>().windows(2).find(|w| w[1].starts_with(word)).map(|w| w[0].parse::<u32>().unwrap()));
-    assert!(count("passed").unwrap_or(0) >= 16 && count("skipped").unwrap_or(0) <= 1, "{summary}");
+    assert!(count("passed").unwrap_or(0) >= 21 && count("skipped").unwrap_or(0) <= 2, "{summary}");
 }
