@@ -435,6 +435,21 @@ impl SegmentLog {
 mod tests {
     use super::*;
 
+    /// An external learner names the update columns it reports by their CSV names: every name
+    /// `UpdateStats::set` knows is a column, and setting it lands in that column.
+    #[test]
+    fn update_stats_columns_are_the_csv_columns() {
+        for (i, name) in crate::ppo::UpdateStats::COLUMNS.iter().enumerate() {
+            let mut u = crate::ppo::UpdateStats::not_measured();
+            assert!(u.set(name, 1000.0 + i as f64), "{name}");
+            let row = Row { update: u, ..Default::default() };
+            let col = COLUMNS.iter().position(|c| c == name).unwrap_or_else(|| panic!("{name} is not a CSV column"));
+            let cell = &row.values()[col];
+            assert!(cell.parse::<f64>().is_ok_and(|v| v == 1000.0 + i as f64), "{name}: {cell}");
+        }
+        assert!(!crate::ppo::UpdateStats::not_measured().set("loss/nope", 1.0));
+    }
+
     #[test]
     fn keep_rows_drops_rows_after_the_checkpoint_and_a_torn_last_row() {
         let dir = std::env::temp_dir().join(format!("liftrl-keep-rows-{}", std::process::id()));
