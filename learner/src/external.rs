@@ -82,6 +82,14 @@ impl External {
         if probe.node_liveness("learner") == NodeLiveness::Alive {
             return Err(LearnerError::Usage(format!("a learner is already attached to {}; only one can train a run", run.root().display())));
         }
+        // `train --learner external` starts the actor only once a learner attached; an actor
+        // without a learner is a `liftrl serve` run, which has nothing to train.
+        if probe.node_liveness("actor") == NodeLiveness::Alive {
+            return Err(LearnerError::Usage(format!(
+                "{} is running an actor without a learner (a `liftrl serve` run?); a learner attaches to `liftrl train --learner external` runs",
+                run.root().display()
+            )));
+        }
         drop(probe);
         let latest = run.latest_checkpoint();
         let ppo = match &latest {

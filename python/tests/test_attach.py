@@ -244,3 +244,19 @@ def test_the_example_ppo_learner_learns_reach(liftrl_bin, tmp_path, launchers):
     r = [float(row["train/step_reward"]) for row in metrics(launcher.dir)]
     start, end = np.mean(r[:5]), np.mean(r[-10:])
     assert end > start + 0.015, f"reward per step: first 5 iterations {start:.4f}, last 10 {end:.4f}"
+
+
+def test_attach_refuses_a_serve_run(liftrl_bin, tmp_path, checkpoint):
+    cmd = [liftrl_bin, "serve", "--checkpoint", checkpoint, "--workers", "1", "--envs", "4", "--runs-dir", str(tmp_path), "--name", "s", "--seconds", "60"]
+    serve = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, stdin=subprocess.DEVNULL)
+    try:
+        pids = tmp_path / "s" / "processes.json"
+        t0 = time.monotonic()
+        while not (pids.exists() and "worker-0" in pids.read_text()):
+            assert time.monotonic() - t0 < TIMEOUT and serve.poll() is None, "serve did not start"
+            time.sleep(0.1)
+        with pytest.raises(RuntimeError, match="serve"):
+            liftrl.attach(tmp_path / "s", timeout=5)
+    finally:
+        serve.kill()
+        serve.wait()
