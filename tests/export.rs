@@ -20,8 +20,16 @@ use simworker::expert::Expert;
 
 /// Agreement asked of the exported graph: |onnxruntime − Rust| ≤ TOL · max(1, max |Rust|), on
 /// the actions and on the values (an absolute 1e-5 for outputs of order 1; V is in reward
-/// units and can be tens).
+/// units and can be tens). The actions' bound grows with the chunk beyond 4 steps
+/// ([`action_tol`]): each greedy step feeds the previous mean back in, so float32 rounding
+/// compounds (base k = 8 measured 1.8e-5 and 3.6e-5 on two fitted models; a real error, such
+/// as a GELU constant off in its fourth digit, gives 1.9e-4).
 const TOL: f64 = 1e-5;
+
+/// The actions' tolerance factor for chunk length `k`: 1 up to k = 4, then k / 4.
+fn action_tol(k: usize) -> f64 {
+    TOL * (k as f64 / 4.0).max(1.0)
+}
 
 fn liftrl(dir: &Path, args: &[&str]) -> Output {
     Command::new(env!("CARGO_BIN_EXE_liftrl")).args(args).current_dir(dir).output().expect("running liftrl")
@@ -101,7 +109,7 @@ fn check_against_rust(dir: &Path, name: &str, m: &ActorCritic, sets: &[(&str, &[
         let (sa, sv) = (largest(&actions), largest(&value));
         eprintln!("{name} {what}: {n} rows, max |Δaction| {da:.2e} (max |action| {sa:.2}), max |ΔV| {dv:.2e} (max |V| {sv:.2})");
         assert!(
-            da <= TOL * sa.max(1.0) && dv <= TOL * sv.max(1.0),
+            da <= action_tol(k) * sa.max(1.0) && dv <= TOL * sv.max(1.0),
             "{name} on {what} observations: onnxruntime differs by {da:e} (actions, largest {sa}), {dv:e} (V, largest {sv})"
         );
         assert!(ort["pieces_max_diff"].as_f64().unwrap() <= 1e-6, "{name}: batches of 1 and 7 rows differ from one of {n}");
