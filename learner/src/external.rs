@@ -13,8 +13,7 @@
 //! them, `train --resume` (Rust or external learner) continues from them.
 
 use std::path::{Path, PathBuf};
-use std::sync::atomic::AtomicBool;
-use std::time::Duration;
+use std::time::{Duration, Instant};
 
 use shared::config::RunConfig;
 use shared::ipc::{NodeLiveness, RunServices};
@@ -22,9 +21,9 @@ use shared::nn::checkpoint::{self, TrainState};
 use shared::nn::{ActorCritic, WeightsError};
 use shared::rundir::RunDir;
 
-use crate::ppo::{Ppo, PpoError, UpdateStats};
-use crate::runner::LearnerError;
-use crate::session::{Collected, Poll, Session, Start};
+use crate::ppo::{Counters, PpoError, UpdateStats};
+use crate::runner::{save_error, LearnerError};
+use crate::session::{IterationCost, Poll, Session, Start};
 
 /// Why pushed weights were refused.
 #[derive(Debug, thiserror::Error)]
@@ -43,6 +42,13 @@ pub enum PushError {
     Learner(#[from] LearnerError),
 }
 
+/// A model's flat weights (parameters, then the normaliser's mean and variance).
+fn flat_weights(model: &ActorCritic) -> Vec<f32> {
+    let mut flat = vec![0.0; model.flat_len()];
+    model.write_flat(&mut flat).expect("sized by flat_len");
+    flat
+}
+
 /// The external learner's state in the pipeline (see the module docs).
 pub struct External {
     session: Session,
@@ -50,11 +56,10 @@ pub struct External {
     cfg: RunConfig,
     model: ActorCritic,
     iteration: u64,
-    /// The cost of the data collected for the current iteration (`None` until collected).
-    collected: Option<crate::session::IterationCost>,
-    collected_at: Option<std::time::Instant>,
+    /// The cost of the data collected for the current iteration and when it was collected
+    /// (`None` until collected).
+    collected: Option<(IterationCost, Instant)>,
     provenance: Option<String>,
-    flat: Vec<f32>,
 }
 
 impl External {
@@ -91,23 +96,27 @@ impl External {
             )));
         }
         drop(probe);
+        // The model and counters `Ppo::resume` / `Ppo::new` would start from, without PPO's
+        // optimiser and buffers.
         let latest = run.latest_checkpoint();
-        let ppo = match &latest {
-            Some(path) => Ppo::resume(&cfg, path)?,
-            None => Ppo::new(&cfg)?,
+        let (model, counters) = match &latest {
+            Some(path) => {
+                let ck = checkpoint::load(path, Some(&cfg.model)).map_err(PpoError::from)?;
+                let counters = Counters::read(ck.train.as_ref());
+                (ck.model, counters)
+            }
+            None => (ActorCritic::new(cfg.model.clone(), cfg.run.seed).map_err(PpoError::from)?, Counters::default()),
         };
-        let start = Start { iteration: ppo.iteration(), env_steps: ppo.env_steps(), wall_s: ppo.wall_s(), resumed: latest.is_some() };
-        let session = Session::open(run, &cfg, start, ppo.flat_len(), true)?;
-        let model = ppo.model().clone();
-        let mut flat = vec![0.0; model.flat_len()];
-        model.write_flat(&mut flat).expect("sized by flat_len");
-        session.publish_weights(&flat, start.iteration, model.fingerprint())?;
+        let start =
+            Start { iteration: counters.iteration, env_steps: counters.env_steps, wall_s: counters.wall_ms as f64 * 1e-3, resumed: latest.is_some() };
+        let session = Session::open(run, &cfg, start, model.flat_len(), true)?;
+        session.publish_weights(&flat_weights(&model), start.iteration, model.fingerprint())?;
         session.announce_ready()?;
         match &latest {
             Some(p) => eprintln!("learner (external): resumed from {} at iteration {}", p.display(), start.iteration),
             None => eprintln!("learner (external): ready at iteration {}", start.iteration),
         }
-        Ok(Self { session, run: run.clone(), cfg, model, iteration: start.iteration, collected: None, collected_at: None, provenance, flat })
+        Ok(Self { session, run: run.clone(), cfg, model, iteration: start.iteration, collected: None, provenance })
     }
 
     /// The run's resolved config.
@@ -121,8 +130,8 @@ impl External {
     }
 
     /// The current weights, flat (parameters, then the normaliser's mean and variance).
-    pub fn weights(&self) -> &[f32] {
-        &self.flat
+    pub fn weights(&self) -> Vec<f32> {
+        flat_weights(&self.model)
     }
 
     /// The iteration being collected (= the version of the weights the actor acts with).
@@ -152,27 +161,11 @@ impl External {
         }
         let p = self.session.poll_collect(self.iteration, wait)?;
         if let Poll::Ready(c) = &p {
-            self.note_collected(c);
+            self.collected = Some((c.cost(0.0), Instant::now()));
         }
         Ok(p)
     }
 
-    /// [`poll_collect`](Self::poll_collect) until the segments are there; `None` on a stop.
-    pub fn collect(&mut self, stop: &AtomicBool) -> Result<Option<Collected>, PushError> {
-        if self.collected.is_some() {
-            return self.poll_collect(Duration::ZERO).map(|_| None);
-        }
-        let c = self.session.collect(self.iteration, stop)?;
-        if let Some(c) = &c {
-            self.note_collected(c);
-        }
-        Ok(c)
-    }
-
-    fn note_collected(&mut self, c: &Collected) {
-        self.collected = Some(c.cost(0.0));
-        self.collected_at = Some(std::time::Instant::now());
-    }
 
     /// Receives what is waiting without blocking (call it during a long update so the workers
     /// collecting the next segment do not wait on the learner).
@@ -185,14 +178,13 @@ impl External {
     /// update columns; the rest stay empty), checkpointed when due, reported to the launcher.
     pub fn push(&mut self, flat: &[f32], stats: &UpdateStats) -> Result<u64, PushError> {
         self.model.check_flat(self.model.fingerprint(), flat)?;
-        let Some(mut cost) = self.collected else { return Err(PushError::NotCollected { iteration: self.iteration }) };
-        cost.update_s = self.collected_at.map_or(0.0, |t| t.elapsed().as_secs_f64());
+        let Some((mut cost, collected_at)) = self.collected else { return Err(PushError::NotCollected { iteration: self.iteration }) };
+        cost.update_s = collected_at.elapsed().as_secs_f64();
         self.model.load_flat(self.model.fingerprint(), flat)?;
-        self.flat.copy_from_slice(flat);
         self.iteration += 1;
         self.collected = None;
         let version = self.iteration;
-        self.session.publish_weights(&self.flat, version, self.model.fingerprint()).map_err(LearnerError::from)?;
+        self.session.publish_weights(flat, version, self.model.fingerprint()).map_err(LearnerError::from)?;
         let metrics = self.session.record(version, &cost, stats)?;
         let every = |n: u64| n > 0 && version.is_multiple_of(n);
         if every(self.cfg.run.checkpoint_every) || every(self.cfg.run.record_every) {
@@ -205,14 +197,9 @@ impl External {
     /// Saves the current weights as a checkpoint at `path` (atomically), with the counters.
     pub fn save(&self, path: &Path) -> Result<(), LearnerError> {
         let mut train = TrainState { provenance: self.provenance.clone(), ..Default::default() };
-        train.counters.insert(crate::ppo::COUNTER_ITERATION.into(), self.iteration);
-        train.counters.insert(crate::ppo::COUNTER_ENV_STEPS.into(), self.session.env_steps());
-        train.counters.insert(crate::ppo::COUNTER_WALL_MS.into(), (self.session.wall_s() * 1e3) as u64);
-        checkpoint::save(path, &self.model, Some(&train)).map_err(|e| LearnerError::Save {
-            cause: Box::new(PpoError::from(e)),
-            latest: self.run.latest_checkpoint().map_or("none (the run has to start again)".into(), |p| p.display().to_string()),
-            run: self.run.root().display().to_string(),
-        })
+        let wall_ms = (self.session.wall_s() * 1e3) as u64;
+        Counters { iteration: self.iteration, env_steps: self.session.env_steps(), wall_ms }.write(&mut train);
+        checkpoint::save(path, &self.model, Some(&train)).map_err(|e| save_error(&self.run, e.into()))
     }
 
     /// Ends the learner's part: writes the final checkpoint and tells the launcher, which stops

@@ -363,9 +363,36 @@ pub struct Ppo {
     copied_bytes: u64,
 }
 
-pub(crate) const COUNTER_ITERATION: &str = "ppo.iteration";
-pub(crate) const COUNTER_ENV_STEPS: &str = "ppo.env_steps";
-pub(crate) const COUNTER_WALL_MS: &str = "ppo.wall_ms";
+const COUNTER_ITERATION: &str = "ppo.iteration";
+const COUNTER_ENV_STEPS: &str = "ppo.env_steps";
+const COUNTER_WALL_MS: &str = "ppo.wall_ms";
+
+/// The progress counters an online learner's checkpoint carries (PPO's, or an external
+/// learner's: `train --resume` continues from either).
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq)]
+pub struct Counters {
+    /// Updates done (= the version of the weights).
+    pub iteration: u64,
+    /// Env steps trained on.
+    pub env_steps: u64,
+    /// Milliseconds of training.
+    pub wall_ms: u64,
+}
+
+impl Counters {
+    /// The counters of a checkpoint's training state (zeros where absent).
+    pub fn read(train: Option<&TrainState>) -> Self {
+        let get = |k: &str| train.and_then(|t| t.counters.get(k).copied()).unwrap_or(0);
+        Self { iteration: get(COUNTER_ITERATION), env_steps: get(COUNTER_ENV_STEPS), wall_ms: get(COUNTER_WALL_MS) }
+    }
+
+    /// Writes them into a training state to save.
+    pub fn write(&self, train: &mut TrainState) {
+        train.counters.insert(COUNTER_ITERATION.into(), self.iteration);
+        train.counters.insert(COUNTER_ENV_STEPS.into(), self.env_steps);
+        train.counters.insert(COUNTER_WALL_MS.into(), self.wall_ms);
+    }
+}
 const EXTRA_KL_SCALE: &str = "ppo.kl_scale";
 /// Samples of the update-KL probe.
 const PROBE: usize = 256;
@@ -427,7 +454,8 @@ impl Ppo {
         let opt_cfg = AdamWConfig { lr: cfg.ppo.actor_lr, max_grad_norm: Some(cfg.ppo.max_grad_norm), ..Default::default() };
         let mut opt = AdamW::new(model.layout(), opt_cfg);
         let mut rng = rand_pcg::Pcg64::seed_from_u64(cfg.run.seed ^ 0x9e37_79b9);
-        let (mut iteration, mut env_steps, mut wall_ms, mut kl_scale) = (0, 0, 0, 1.0);
+        let Counters { iteration, env_steps, wall_ms } = Counters::read(train.as_ref());
+        let mut kl_scale = 1.0;
         if let Some(t) = train {
             if let Some(o) = t.optimizer {
                 opt = o;
@@ -435,9 +463,6 @@ impl Ppo {
             if let Some(r) = t.rng {
                 rng = r;
             }
-            iteration = t.counters.get(COUNTER_ITERATION).copied().unwrap_or(0);
-            env_steps = t.counters.get(COUNTER_ENV_STEPS).copied().unwrap_or(0);
-            wall_ms = t.counters.get(COUNTER_WALL_MS).copied().unwrap_or(0);
             kl_scale = t.extra.get(EXTRA_KL_SCALE).and_then(|v| v.first().copied()).unwrap_or(1.0);
         }
         opt.set_max_grad_norm(Some(cfg.ppo.max_grad_norm));
@@ -560,9 +585,7 @@ impl Ppo {
             provenance: self.provenance.clone(),
             ..Default::default()
         };
-        train.counters.insert(COUNTER_ITERATION.into(), self.iteration);
-        train.counters.insert(COUNTER_ENV_STEPS.into(), self.env_steps);
-        train.counters.insert(COUNTER_WALL_MS.into(), self.wall_ms);
+        Counters { iteration: self.iteration, env_steps: self.env_steps, wall_ms: self.wall_ms }.write(&mut train);
         train.extra.insert(EXTRA_KL_SCALE.into(), vec![self.kl_scale]);
         checkpoint::save(path, &self.net.model, Some(&train))?;
         Ok(())

@@ -191,10 +191,15 @@ pub fn run(opts: LearnerOptions, stop: &AtomicBool) -> Result<LearnerSummary, Le
 
 /// Writes a checkpoint; a failure names the newest checkpoint left and how to continue.
 fn save(ppo: &Ppo, run: &RunDir, path: &std::path::Path) -> Result<(), LearnerError> {
-    ppo.save(path).map_err(|cause| LearnerError::Save {
+    ppo.save(path).map_err(|cause| save_error(run, cause))
+}
+
+/// A checkpoint of `run` that could not be saved, with the newest one left and how to continue.
+pub(crate) fn save_error(run: &RunDir, cause: PpoError) -> LearnerError {
+    LearnerError::Save {
         cause: Box::new(cause),
         latest: run.latest_checkpoint().map_or("none (the run has to start again)".into(), |p| p.display().to_string()),
         run: run.root().display().to_string(),
-    })
+    }
 }
 

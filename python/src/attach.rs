@@ -124,7 +124,7 @@ impl Attached {
 
     /// A copy of the current weights, flat float32.
     fn weights<'py>(&self, py: Python<'py>) -> Bound<'py, PyArray1<f32>> {
-        PyArray1::from_slice(py, self.ext.weights())
+        PyArray1::from_vec(py, self.ext.weights())
     }
 
     /// Waits for the current iteration's segments (one per live worker) and returns them;
@@ -233,34 +233,30 @@ fn view<'py>(owner: &Bound<'py, Segment>, data: &[f32], shape: &[usize]) -> PyRe
     Ok(arr)
 }
 
+/// Picks one field out of a step payload.
+type StepField = for<'a> fn(&StepLayout, &'a [f32]) -> &'a [f32];
+/// Picks one field out of an action payload.
+type ActionField = for<'a> fn(&ActionLayout, &'a [f32]) -> &'a [f32];
+
 impl Segment {
     /// One view per step sample `t ∈ range`, of the field `pick` selects.
-    fn step_views<'py>(
-        slf: &Bound<'py, Self>,
-        range: std::ops::Range<usize>,
-        shape: &[usize],
-        pick: impl Fn(&StepLayout, &[f32]) -> *const [f32],
-    ) -> PyResult<Bound<'py, PyTuple>> {
+    fn step_views<'py>(slf: &Bound<'py, Self>, range: std::ops::Range<usize>, shape: &[usize], pick: StepField) -> PyResult<Bound<'py, PyTuple>> {
         let me = slf.borrow();
-        let views = range
-            .map(|t| {
-                // SAFETY: the slice points into the sample, alive as long as the segment.
-                let data = unsafe { &*pick(&me.step_layout, me.held.steps[t].payload()) };
-                view(slf, data, shape)
-            })
-            .collect::<PyResult<Vec<_>>>()?;
+        let views = range.map(|t| view(slf, pick(&me.step_layout, me.held.steps[t].payload()), shape)).collect::<PyResult<Vec<_>>>()?;
         PyTuple::new(slf.py(), views)
     }
 
-    fn action_views<'py>(slf: &Bound<'py, Self>, shape: &[usize], pick: impl Fn(&ActionLayout, &[f32]) -> *const [f32]) -> PyResult<Bound<'py, PyTuple>> {
+    /// T views `(E,)` of a per-env outcome of each chunk (its rewards, steps, ends): the field
+    /// `pick` selects in the step samples that follow the chunks.
+    fn chunk_outcome<'py>(slf: &Bound<'py, Self>, pick: StepField) -> PyResult<Bound<'py, PyTuple>> {
+        let (n, e) = (slf.borrow().held.steps.len(), slf.borrow().envs());
+        Self::step_views(slf, 1..n, &[e], pick)
+    }
+
+    /// One view per action sample, of the field `pick` selects.
+    fn action_views<'py>(slf: &Bound<'py, Self>, shape: &[usize], pick: ActionField) -> PyResult<Bound<'py, PyTuple>> {
         let me = slf.borrow();
-        let views = (0..me.held.len())
-            .map(|t| {
-                // SAFETY: as in `step_views`.
-                let data = unsafe { &*pick(&me.action_layout, me.held.actions[t].payload()) };
-                view(slf, data, shape)
-            })
-            .collect::<PyResult<Vec<_>>>()?;
+        let views = me.held.actions.iter().map(|a| view(slf, pick(&me.action_layout, a.payload()), shape)).collect::<PyResult<Vec<_>>>()?;
         PyTuple::new(slf.py(), views)
     }
 
@@ -313,55 +309,51 @@ impl Segment {
     #[getter]
     fn obs<'py>(slf: &Bound<'py, Self>) -> PyResult<Bound<'py, PyTuple>> {
         let (n, e) = (slf.borrow().held.steps.len(), slf.borrow().envs());
-        Self::step_views(slf, 0..n, &[e, OBS_DIM], |l, p| &p[l.obs()] as *const [f32])
+        Self::step_views(slf, 0..n, &[e, OBS_DIM], |l, p| &p[l.obs()])
     }
 
     /// T views `(E,)`: each chunk's reward, `Σⱼ γʲ rⱼ` over its control steps.
     #[getter]
     fn rewards<'py>(slf: &Bound<'py, Self>) -> PyResult<Bound<'py, PyTuple>> {
-        let (n, e) = (slf.borrow().held.steps.len(), slf.borrow().envs());
-        Self::step_views(slf, 1..n, &[e], |l, p| l.view(p).reward as *const [f32])
+        Self::chunk_outcome(slf, |l, p| l.view(p).reward)
     }
 
     /// T views `(E,)`: control steps each chunk ran (k, fewer if the episode ended inside).
     #[getter]
     fn env_steps<'py>(slf: &Bound<'py, Self>) -> PyResult<Bound<'py, PyTuple>> {
-        let (n, e) = (slf.borrow().held.steps.len(), slf.borrow().envs());
-        Self::step_views(slf, 1..n, &[e], |l, p| l.view(p).steps as *const [f32])
+        Self::chunk_outcome(slf, |l, p| l.view(p).steps)
     }
 
     /// T views `(E,)`: 1.0 where the episode terminated inside the chunk (cube dropped …).
     #[getter]
     fn terminated<'py>(slf: &Bound<'py, Self>) -> PyResult<Bound<'py, PyTuple>> {
-        let (n, e) = (slf.borrow().held.steps.len(), slf.borrow().envs());
-        Self::step_views(slf, 1..n, &[e], |l, p| l.view(p).terminated as *const [f32])
+        Self::chunk_outcome(slf, |l, p| l.view(p).terminated)
     }
 
     /// T views `(E,)`: 1.0 where the episode hit its time limit inside the chunk.
     #[getter]
     fn truncated<'py>(slf: &Bound<'py, Self>) -> PyResult<Bound<'py, PyTuple>> {
-        let (n, e) = (slf.borrow().held.steps.len(), slf.borrow().envs());
-        Self::step_views(slf, 1..n, &[e], |l, p| l.view(p).truncated as *const [f32])
+        Self::chunk_outcome(slf, |l, p| l.view(p).truncated)
     }
 
     /// T views `(E, k, 8)`: the chunk of actions the actor sampled.
     #[getter]
     fn actions<'py>(slf: &Bound<'py, Self>) -> PyResult<Bound<'py, PyTuple>> {
         let (e, k) = (slf.borrow().envs(), slf.borrow().action_layout.chunk_len);
-        Self::action_views(slf, &[e, k, ACT_DIM], |l, p| l.view(p).actions as *const [f32])
+        Self::action_views(slf, &[e, k, ACT_DIM], |l, p| l.view(p).actions)
     }
 
     /// T views `(E,)`: log π of each chunk under the policy that sampled it.
     #[getter]
     fn logp<'py>(slf: &Bound<'py, Self>) -> PyResult<Bound<'py, PyTuple>> {
         let e = slf.borrow().envs();
-        Self::action_views(slf, &[e], |l, p| l.view(p).logp as *const [f32])
+        Self::action_views(slf, &[e], |l, p| l.view(p).logp)
     }
 
     /// T views `(E,)`: V(s) of each chunk's start state, as the actor computed it.
     #[getter]
     fn values<'py>(slf: &Bound<'py, Self>) -> PyResult<Bound<'py, PyTuple>> {
         let e = slf.borrow().envs();
-        Self::action_views(slf, &[e], |l, p| l.view(p).value as *const [f32])
+        Self::action_views(slf, &[e], |l, p| l.view(p).value)
     }
 }
