@@ -13,6 +13,7 @@
 //!   attached with `liftrl.attach`).
 //! - [`metrics`]: the metrics CSV.
 //! - [`bc`]: offline behaviour cloning on demonstration chunks (MSE of the means, or NLL).
+//! - [`augment`]: seed 2's generators (DDPM, RealNVP) of demonstration segments.
 //! - [`archer`]: offline ArCHer (IQL flavour): Q by chunk-level TD, V by expectile regression,
 //!   the actor by clipped advantage-weighted regression, a Polyak target.
 //!
@@ -21,6 +22,7 @@
 #![warn(missing_docs)]
 
 pub mod archer;
+pub mod augment;
 pub mod bc;
 pub mod external;
 pub mod metrics;

@@ -245,7 +245,7 @@ simd_fn! {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::nn::testutil::{check_grad, project, randn};
+    use crate::nn::gradcheck::{check_grad, project, randn};
 
     /// Self-attention through a `[3C, N]` QKV buffer, full and causal.
     #[test]

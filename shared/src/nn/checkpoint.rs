@@ -329,14 +329,7 @@ pub fn decode(bytes: &[u8], expect: Option<&ModelConfig>) -> Result<Checkpoint> 
     let meta = header.metadata().as_ref().unwrap_or(&empty);
     let get =
         |key: &'static str| meta.get(key).ok_or(CheckpointErrorKind::Metadata { key, reason: "missing (not a liftrl checkpoint?)".into() });
-    let version = get(KEY_FORMAT)?;
-    if version.trim() != FORMAT_VERSION.to_string() {
-        return Err(CheckpointErrorKind::FormatVersion { found: version.clone(), supported: FORMAT_VERSION }.into());
-    }
-    let kind = get(KEY_KIND)?;
-    if kind != KIND {
-        return Err(CheckpointErrorKind::Metadata { key: KEY_KIND, reason: format!("{kind:?}, expected {KIND:?}") }.into());
-    }
+    check_kind(meta, KIND)?;
     let cfg: ModelConfig =
         serde_json::from_str(get(KEY_CONFIG)?).map_err(|e| CheckpointErrorKind::Metadata { key: KEY_CONFIG, reason: e.to_string() })?;
     cfg.validate().map_err(|e| CheckpointErrorKind::Metadata { key: KEY_CONFIG, reason: e.to_string() })?;
@@ -431,6 +424,127 @@ pub fn decode(bytes: &[u8], expect: Option<&ModelConfig>) -> Result<Checkpoint> 
         return Err(CheckpointErrorKind::UnexpectedTensor { name: name.to_string() }.into());
     }
     Ok(Checkpoint { model, train })
+}
+
+/// The format version and `liftrl.kind` of a file's metadata: a file of another kind (a
+/// generator handed to `train --init`, an actor-critic handed to `augment sample`) is refused
+/// with both kinds named.
+fn check_kind(meta: &HashMap<String, String>, want: &str) -> Result<()> {
+    let get =
+        |key: &'static str| meta.get(key).ok_or(CheckpointErrorKind::Metadata { key, reason: "missing (not a liftrl checkpoint?)".into() });
+    let version = get(KEY_FORMAT)?;
+    if version.trim() != FORMAT_VERSION.to_string() {
+        return Err(CheckpointErrorKind::FormatVersion { found: version.clone(), supported: FORMAT_VERSION }.into());
+    }
+    let kind = get(KEY_KIND)?;
+    if kind != want {
+        return Err(CheckpointErrorKind::Metadata {
+            key: KEY_KIND,
+            reason: format!("the file holds a {kind:?} model, this command needs a {want:?} one"),
+        }
+        .into());
+    }
+    Ok(())
+}
+
+/// A checkpoint of a model other than the actor-critic (the learner's generators): F32 tensors
+/// by name plus string metadata, with the same envelope (`format`, `liftrl.format_version`,
+/// `liftrl.kind`, optional `liftrl.provenance`), the same atomic save and the same validation
+/// on load (kind, version, every tensor's presence, dtype, shape and finiteness, nothing
+/// unexpected). Each model defines its own kind, metadata keys and tensor names.
+#[derive(Clone, Debug, Default)]
+pub struct ModelFile {
+    /// Metadata keys of the model (its config as JSON, …) and their values.
+    pub meta: BTreeMap<String, String>,
+    /// Tensors in write order: name, shape, values.
+    pub tensors: Vec<(String, Vec<usize>, Vec<f32>)>,
+}
+
+impl ModelFile {
+    /// Adds a tensor.
+    pub fn push(&mut self, name: impl Into<String>, shape: Vec<usize>, values: &[f32]) {
+        self.tensors.push((name.into(), shape, values.to_vec()));
+    }
+
+    /// The metadata value of `key`, or an error naming it.
+    pub fn meta(&self, key: &'static str) -> Result<&str> {
+        self.meta.get(key).map(String::as_str).ok_or_else(|| CheckpointErrorKind::Metadata { key, reason: "missing".into() }.into())
+    }
+
+    /// Removes tensor `name` and returns its values, checking its shape.
+    pub fn take(&mut self, name: &str, shape: &[usize]) -> Result<Vec<f32>> {
+        let i = self.tensors.iter().position(|t| t.0 == name).ok_or_else(|| CheckpointErrorKind::MissingTensor { name: name.into() })?;
+        let (name, found, values) = self.tensors.swap_remove(i);
+        if found != shape {
+            return Err(CheckpointErrorKind::Shape { name, expected: shape.to_vec(), found }.into());
+        }
+        Ok(values)
+    }
+
+    /// Fails if a tensor was not taken (not part of the model that read the file).
+    pub fn finish(self) -> Result<()> {
+        match self.tensors.into_iter().map(|t| t.0).min() {
+            Some(name) => Err(CheckpointErrorKind::UnexpectedTensor { name }.into()),
+            None => Ok(()),
+        }
+    }
+
+    /// Saves atomically as a `kind` checkpoint.
+    pub fn save(&self, path: &Path, kind: &str, provenance: Option<&str>) -> Result<()> {
+        let bytes = self.encode(kind, provenance).map_err(|e| e.at(path))?;
+        crate::fsutil::write_atomic(path, &bytes).map_err(|e| CheckpointError::from(CheckpointErrorKind::Io(e)).at(path))
+    }
+
+    /// The file as safetensors bytes.
+    pub fn encode(&self, kind: &str, provenance: Option<&str>) -> Result<Vec<u8>> {
+        let mut meta: HashMap<String, String> = self.meta.clone().into_iter().collect();
+        meta.insert("format".into(), "pt".into());
+        meta.insert(KEY_FORMAT.into(), FORMAT_VERSION.to_string());
+        meta.insert(KEY_KIND.into(), kind.into());
+        if let Some(p) = provenance {
+            meta.insert(KEY_PROVENANCE.into(), p.into());
+        }
+        let bytes: Vec<Vec<u8>> = self.tensors.iter().map(|t| f32_bytes(&t.2)).collect();
+        let views = self
+            .tensors
+            .iter()
+            .zip(&bytes)
+            .map(|((name, shape, _), b)| {
+                TensorView::new(Dtype::F32, shape.clone(), b)
+                    .map(|v| (name.clone(), v))
+                    .map_err(|e| CheckpointErrorKind::Serialize(e.to_string()))
+            })
+            .collect::<std::result::Result<Vec<_>, _>>()?;
+        Ok(safetensors::serialize(views, Some(meta)).map_err(|e| CheckpointErrorKind::Serialize(e.to_string()))?)
+    }
+
+    /// Loads `path`, which must be a `kind` checkpoint.
+    pub fn load(path: &Path, kind: &str) -> Result<Self> {
+        let bytes = std::fs::read(path).map_err(|e| CheckpointError::from(CheckpointErrorKind::Io(e)).at(path))?;
+        Self::decode(&bytes, kind).map_err(|e| e.at(path))
+    }
+
+    /// [`load`](Self::load) from bytes.
+    pub fn decode(bytes: &[u8], kind: &str) -> Result<Self> {
+        let corrupt = |e: safetensors::SafeTensorError| CheckpointErrorKind::Corrupt { bytes: bytes.len(), reason: e.to_string() };
+        let st = SafeTensors::deserialize(bytes).map_err(corrupt)?;
+        let (_, header) = SafeTensors::read_metadata(bytes).map_err(corrupt)?;
+        let empty = HashMap::new();
+        let meta = header.metadata().as_ref().unwrap_or(&empty);
+        check_kind(meta, kind)?;
+        let mut names = st.names();
+        names.sort();
+        let mut tensors = Vec::with_capacity(names.len());
+        for name in names {
+            let shape = st.tensor(name).map_err(corrupt)?.shape().to_vec();
+            let mut v = vec![0.0; shape.iter().product()];
+            read_f32(&st, name, &shape, &mut v)?;
+            tensors.push((name.to_string(), shape, v));
+        }
+        let skip = ["format", KEY_FORMAT, KEY_KIND];
+        let meta = meta.iter().filter(|(k, _)| !skip.contains(&k.as_str())).map(|(k, v)| (k.clone(), v.clone())).collect();
+        Ok(Self { meta, tensors })
+    }
 }
 
 /// Copies tensor `name` (F32, shape `shape`) into `dst`, checking everything.

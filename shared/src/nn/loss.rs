@@ -235,7 +235,7 @@ pub fn awr_loss(logp: &[f32], adv: &[f32], beta: f32, max_weight: f32, coef: f32
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::nn::testutil::{check_grad, randn};
+    use crate::nn::gradcheck::{check_grad, randn};
 
     #[test]
     fn log_prob_matches_closed_form_and_its_gradient() {

@@ -86,10 +86,9 @@ mod params;
 pub(crate) mod simd;
 mod train;
 
+pub mod gradcheck;
 #[cfg(test)]
 mod tests;
-#[cfg(test)]
-mod testutil;
 
 pub use checkpoint::{Checkpoint, CheckpointError, CheckpointErrorKind, TrainState, FORMAT_VERSION};
 pub use config::{ConfigError, ModelConfig, ENC_TOKENS, MAX_CHUNK_LEN};
@@ -97,6 +96,7 @@ pub use infer::InferWorkspace;
 pub use model::{ActMode, ActorCritic, FlopCount, HeadGradBuf, HeadGrads, Heads, NnError, WeightsError};
 pub use norm::ObsNorm;
 pub use optim::{polyak_update, AdamW, AdamWConfig, OptimError, StepStats};
-pub use params::{Init, ParamEntry, ParamGroup, ParamLayout};
+pub use ops::{LayerNorm, Linear};
+pub use params::{Init, LayoutBuilder, ParamEntry, ParamGroup, ParamLayout};
 pub use simd::simd_peak;
 pub use train::{TrainWorkspace, MICRO_BATCH};

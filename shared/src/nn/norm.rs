@@ -114,7 +114,7 @@ simd_fn! {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::nn::testutil::randn;
+    use crate::nn::gradcheck::randn;
 
     #[test]
     fn batched_updates_match_the_whole_data_moments() {

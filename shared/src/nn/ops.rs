@@ -312,10 +312,14 @@ pub(crate) fn two_mut(s: &mut [f32], a: Range<usize>, b: Range<usize>) -> (&mut 
 
 /// A linear layer: weight `[out, in]` at slab offset `w`, optional bias `[out]` at `b`.
 #[derive(Clone, Debug)]
-pub(crate) struct Linear {
+pub struct Linear {
+    /// Slab offset of the weight `[out, in]`.
     pub w: usize,
+    /// Slab offset of the bias `[out]`, if there is one.
     pub b: Option<usize>,
+    /// Input features.
     pub inp: usize,
+    /// Output features.
     pub out: usize,
 }
 
@@ -349,10 +353,14 @@ impl Linear {
 
 /// A LayerNorm: weight `[dim]` at `w`, bias `[dim]` at `b`.
 #[derive(Clone, Debug)]
-pub(crate) struct LayerNorm {
+pub struct LayerNorm {
+    /// Slab offset of the weight `[dim]`.
     pub w: usize,
+    /// Slab offset of the bias `[dim]`.
     pub b: usize,
+    /// Features.
     pub dim: usize,
+    /// Variance epsilon.
     pub eps: f32,
 }
 
@@ -386,7 +394,7 @@ impl LayerNorm {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::nn::testutil::{check_grad, project, randn};
+    use crate::nn::gradcheck::{check_grad, project, randn};
 
     #[test]
     fn tanh_fast_matches_f64() {

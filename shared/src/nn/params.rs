@@ -129,17 +129,17 @@ impl ParamLayout {
 
     /// The layout and the handles of `cfg` (which must be valid).
     pub(crate) fn build(cfg: &ModelConfig) -> (ParamLayout, Net) {
-        let mut b = Builder { entries: Vec::new(), total: 0 };
+        let mut b = LayoutBuilder::new();
         let (c, f, a, k, hh) = (cfg.d_model, cfg.d_ff, cfg.act_dim, cfg.chunk_len, cfg.head_hidden);
         let std = cfg.init_std;
         let resid_std = std / ((2 * (cfg.enc_layers + cfg.dec_layers)) as f32).sqrt();
-        let ln = |b: &mut Builder, name: &str, g: ParamGroup| LayerNorm {
+        let ln = |b: &mut LayoutBuilder, name: &str, g: ParamGroup| LayerNorm {
             w: b.add(format!("{name}.weight"), vec![c], g, false, Init::Ones),
             b: b.add(format!("{name}.bias"), vec![c], g, false, Init::Zeros),
             dim: c,
             eps: cfg.ln_eps,
         };
-        let lin = |b: &mut Builder, name: &str, inp: usize, out: usize, std: f32, g: ParamGroup| Linear {
+        let lin = |b: &mut LayoutBuilder, name: &str, inp: usize, out: usize, std: f32, g: ParamGroup| Linear {
             w: b.add(format!("{name}.weight"), vec![out, inp], g, true, Init::Normal(std)),
             b: Some(b.add(format!("{name}.bias"), vec![out], g, false, Init::Zeros)),
             inp,
@@ -206,31 +206,74 @@ impl ParamLayout {
         b.add("head.log_std.bias".into(), vec![a], pol, false, Init::Const(init_raw));
         let pi = Linear { w: mu_w, b: Some(mu_b), inp: c, out: 2 * a };
 
-        let mlp = |b: &mut Builder, name: &str, g: ParamGroup| Mlp {
+        let mlp = |b: &mut LayoutBuilder, name: &str, g: ParamGroup| Mlp {
             fc1: lin(b, &format!("{name}.fc1"), c, hh, 1.0 / (c as f32).sqrt(), g),
             fc2: lin(b, &format!("{name}.fc2"), hh, 1, std, g),
         };
         let v = mlp(&mut b, "head.v", ParamGroup::Value);
         let q = mlp(&mut b, "head.q", ParamGroup::Q);
 
-        let layout = ParamLayout { entries: b.entries, total: b.total };
+        let layout = b.finish();
         let net = Net { embed, type_embed, enc, enc_ln, start, act_embed, pos_embed, dec, dec_ln, pi, v, q };
         (layout, net)
     }
 }
 
-struct Builder {
+/// Builds a [`ParamLayout`] tensor by tensor, in slab order: how every model on this core
+/// (the transformer here, the learner's generators) names and places its tensors.
+///
+/// ```
+/// use shared::nn::{Init, LayoutBuilder, ParamGroup};
+/// let mut b = LayoutBuilder::new();
+/// let fc = b.linear("fc", 3, 4, true, 0.1, ParamGroup::Policy);
+/// let ln = b.layernorm("ln", 4, 1e-5, ParamGroup::Policy);
+/// let layout = b.finish();
+/// assert_eq!(layout.len(), 3 * 4 + 4 + 2 * 4);
+/// assert_eq!((fc.w, ln.w), (0, 16));
+/// ```
+#[derive(Debug, Default)]
+pub struct LayoutBuilder {
     entries: Vec<ParamEntry>,
     total: usize,
 }
 
-impl Builder {
-    fn add(&mut self, name: String, shape: Vec<usize>, group: ParamGroup, decay: bool, init: Init) -> usize {
+impl LayoutBuilder {
+    /// An empty layout.
+    pub fn new() -> Self {
+        Self::default()
+    }
+
+    /// Appends one tensor; returns its slab offset.
+    pub fn add(&mut self, name: String, shape: Vec<usize>, group: ParamGroup, decay: bool, init: Init) -> usize {
         let offset = self.total;
         let e = ParamEntry { name, shape, offset, group, decay, init };
         self.total += e.len();
         self.entries.push(e);
         offset
+    }
+
+    /// A linear layer `inp → out`: `<name>.weight` `[out, in]` (decayed, `Normal(std)`) and,
+    /// with `bias`, `<name>.bias` `[out]` (zeros).
+    pub fn linear(&mut self, name: &str, inp: usize, out: usize, bias: bool, std: f32, group: ParamGroup) -> Linear {
+        let init = if std > 0.0 { Init::Normal(std) } else { Init::Zeros };
+        let w = self.add(format!("{name}.weight"), vec![out, inp], group, true, init);
+        let b = bias.then(|| self.add(format!("{name}.bias"), vec![out], group, false, Init::Zeros));
+        Linear { w, b, inp, out }
+    }
+
+    /// A LayerNorm over `dim` features: `<name>.weight` (ones) and `<name>.bias` (zeros).
+    pub fn layernorm(&mut self, name: &str, dim: usize, eps: f32, group: ParamGroup) -> LayerNorm {
+        LayerNorm {
+            w: self.add(format!("{name}.weight"), vec![dim], group, false, Init::Ones),
+            b: self.add(format!("{name}.bias"), vec![dim], group, false, Init::Zeros),
+            dim,
+            eps,
+        }
+    }
+
+    /// The finished layout.
+    pub fn finish(self) -> ParamLayout {
+        ParamLayout { entries: self.entries, total: self.total }
     }
 }
 

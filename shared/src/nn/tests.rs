@@ -9,7 +9,7 @@ use rand::SeedableRng;
 
 use super::checkpoint::{self, CheckpointErrorKind};
 use super::loss::{gaussian_entropy, gaussian_log_prob, gaussian_log_prob_backward, mse, ppo_clip_loss, value_loss};
-use super::testutil::{check_grad, project, randn};
+use super::gradcheck::{check_grad, project, randn};
 use super::*;
 
 // ---------------------------------------------------------------------------------------------

@@ -1,10 +1,12 @@
-//! Test helpers: central finite differences and a seeded normal fill.
+//! Gradient checks for models built on this core: central finite differences, a random linear
+//! functional to project an output on, and a seeded normal fill. The transformer's ops and
+//! model use them in their tests, and so do the learner's generators.
 
 use rand::SeedableRng;
 use rand_distr::{Distribution, StandardNormal};
 
 /// `n` standard-normal floats times `scale`, from `seed`.
-pub(crate) fn randn(n: usize, scale: f32, seed: u64) -> Vec<f32> {
+pub fn randn(n: usize, scale: f32, seed: u64) -> Vec<f32> {
     let mut rng = rand_pcg::Pcg64::seed_from_u64(seed);
     (0..n).map(|_| scale * Distribution::<f32>::sample(&StandardNormal, &mut rng)).collect()
 }
@@ -12,7 +14,7 @@ pub(crate) fn randn(n: usize, scale: f32, seed: u64) -> Vec<f32> {
 /// `Σ w·y` in f64: a random linear functional of an op's output. Its gradient with respect to
 /// `y` is `w`, so seeding the backward with `w` and comparing the input gradient against finite
 /// differences of this scalar checks the whole Jacobian-vector product.
-pub(crate) fn project(w: &[f32], y: &[f32]) -> f64 {
+pub fn project(w: &[f32], y: &[f32]) -> f64 {
     assert_eq!(w.len(), y.len());
     w.iter().zip(y).map(|(&a, &b)| a as f64 * b as f64).sum()
 }
@@ -25,7 +27,7 @@ pub(crate) fn project(w: &[f32], y: &[f32]) -> f64 {
 /// truncation error `h²·f'''/6` is ~`2e-5` for these smooth ops at O(1) inputs. Mismatches from
 /// a wrong backward are O(1) relative. We accept `|g − fd| ≤ 2e-3 · max(|fd|) + 2e-2 · |fd|`,
 /// two orders above the noise and two below a real bug.
-pub(crate) fn check_grad(what: &str, x: &mut [f32], analytic: &[f32], h: f32, mut f: impl FnMut(&[f32]) -> f64) {
+pub fn check_grad(what: &str, x: &mut [f32], analytic: &[f32], h: f32, mut f: impl FnMut(&[f32]) -> f64) {
     assert_eq!(x.len(), analytic.len(), "{what}: gradient length");
     let mut fd = vec![0.0f64; x.len()];
     for i in 0..x.len() {
