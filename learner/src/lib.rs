@@ -12,6 +12,8 @@
 //! - [`external`]: the learner's part when the algorithm runs elsewhere (a Python learner
 //!   attached with `liftrl.attach`).
 //! - [`metrics`]: the metrics CSV.
+//! - [`offline`]: the offline training loop (steps, metric means, evaluations, CSV) and its
+//!   trainer of BC and ArCHer on demonstration chunks.
 //! - [`bc`]: offline behaviour cloning on demonstration chunks (MSE of the means, or NLL).
 //! - [`augment`]: seed 2's generators (DDPM, RealNVP) of demonstration segments.
 //! - [`archer`]: offline ArCHer (IQL flavour): Q by chunk-level TD, V by expectile regression,
@@ -26,6 +28,7 @@ pub mod augment;
 pub mod bc;
 pub mod external;
 pub mod metrics;
+pub mod offline;
 pub mod ppo;
 pub mod rollout;
 pub mod runner;

@@ -64,4 +64,5 @@ pub mod process;
 pub mod reward;
 pub mod robot;
 pub mod snapshot;
+pub mod synthetic;
 pub mod world;

@@ -13,16 +13,15 @@
 
 use std::fmt::Write as _;
 use std::io::IsTerminal;
-use std::path::{Path, PathBuf};
-use std::sync::atomic::Ordering;
+use std::path::PathBuf;
 use std::time::{Duration, Instant};
 
 use anyhow::{bail, Context};
-use learner::archer::{Archer, ArcherConfig, ArcherStats};
-use learner::bc::{Bc, BcConfig, BcLoss, BcStats};
-use rand::{Rng, SeedableRng};
+use learner::archer::ArcherConfig;
+use learner::bc::{BcConfig, BcLoss};
+use learner::offline::{self, ChunkAlgoConfig, ChunkTrainer, LoopConfig, RewardUnits, CHUNK_COLUMNS};
 use shared::config::RunConfig;
-use shared::dataset::{ChunkBatch, ChunkSamples, Demos};
+use shared::dataset::Demos;
 use shared::nn::{checkpoint, ActorCritic};
 
 use super::eval::{evaluate, loadavg, pool, EvalOptions, EvalPolicy, EvalReport};
@@ -147,105 +146,6 @@ pub enum Loss {
     Nll,
 }
 
-/// The algorithm being run.
-enum Offline {
-    Bc(Box<Bc>),
-    Archer(Box<Archer>),
-}
-
-/// Sums of one reporting interval; field order is [`COLUMNS`] after `step, wall_s`.
-#[derive(Clone, Copy, Default)]
-struct Acc {
-    n: u64,
-    sums: [f64; 12],
-}
-
-/// CSV columns.
-const COLUMNS: &[&str] = &[
-    "step",
-    "wall_s",
-    "loss/bc",
-    "loss/q",
-    "loss/v",
-    "loss/actor",
-    "train/mse",
-    "train/logp",
-    "train/log_std",
-    "critic/q_mean",
-    "critic/v_mean",
-    "critic/adv_mean",
-    "awr/weight_mean",
-    "awr/weight_clip_frac",
-    "eval/success_sampled",
-    "eval/success_mean",
-    "eval/lift_sampled",
-    "eval/lift_mean",
-    "eval/return_mean",
-];
-
-impl Acc {
-    fn add_bc(&mut self, s: &BcStats) {
-        self.n += 1;
-        for (i, v) in [(0, s.loss), (4, s.mse), (6, s.log_std)] {
-            self.sums[i] += v;
-        }
-        self.sums[5] = f64::NAN;
-        for i in [1, 2, 3, 7, 8, 9, 10, 11] {
-            self.sums[i] = f64::NAN;
-        }
-    }
-
-    fn add_archer(&mut self, s: &ArcherStats) {
-        self.n += 1;
-        for (i, v) in [
-            (1, s.q_loss),
-            (2, s.v_loss),
-            (3, s.actor_loss),
-            (4, s.mse),
-            (5, s.logp),
-            (7, s.q_mean),
-            (8, s.v_mean),
-            (9, s.adv_mean),
-            (10, s.weight_mean),
-            (11, s.weight_clip_frac),
-        ] {
-            self.sums[i] += v;
-        }
-        self.sums[0] = f64::NAN;
-        self.sums[6] = f64::NAN;
-    }
-
-    fn means(&self) -> [f64; 12] {
-        self.sums.map(|s| s / self.n.max(1) as f64)
-    }
-}
-
-impl Offline {
-    fn model(&self) -> &ActorCritic {
-        match self {
-            Self::Bc(a) => a.model(),
-            Self::Archer(a) => a.model(),
-        }
-    }
-
-    fn update(&mut self, batch: &ChunkBatch, acc: &mut Acc) -> anyhow::Result<()> {
-        match self {
-            Self::Bc(a) => acc.add_bc(&a.update(batch)?),
-            Self::Archer(a) => acc.add_archer(&a.update(batch)?),
-        }
-        Ok(())
-    }
-
-    fn save(&self, path: &Path) -> anyhow::Result<()> {
-        let provenance = crate::provenance::for_checkpoint(None);
-        match self {
-            Self::Bc(a) => a.save(path, Some(&provenance))?,
-            Self::Archer(a) => a.save(path, Some(&provenance))?,
-        }
-        Ok(())
-    }
-}
-
 /// Final figures, for `--json`.
 #[derive(serde::Serialize)]
 struct Summary {
@@ -293,15 +193,6 @@ pub fn run(args: Args) -> anyhow::Result<()> {
     let demos = Demos::read(&args.demos).context("--demos")?;
     let k = cfg.model.chunk_len;
     let gamma = cfg.ppo.gamma;
-    let samples = ChunkSamples::new(&demos, k, gamma, args.only_success);
-    if samples.is_empty() {
-        bail!(
-            "--demos {}: no chunk of {k} steps fits in its demonstrations{} (horizon {})",
-            args.demos.display(),
-            if args.only_success { " from successful episodes" } else { "" },
-            demos.meta.horizon
-        );
-    }
     // The reward scale may differ (ArCHer's saved critic is converted); anything else is worth
     // a warning: the policy is evaluated and fine-tuned on this run's env.
     let mut demo_env = demos.meta.env.clone();
@@ -309,44 +200,32 @@ pub fn run(args: Args) -> anyhow::Result<()> {
     if demo_env != cfg.env {
         eprintln!("liftrl: warning: the demonstrations were recorded with another env config than this run's");
     }
-    let value_units = cfg.env.reward.scale / demos.meta.env.reward.scale;
     let model = match &args.init {
         Some(p) => checkpoint::load_model(p, Some(&cfg.model)).with_context(|| format!("--init {}", p.display()))?,
-        None => {
-            let mut m = ActorCritic::new(cfg.model.clone(), cfg.run.seed)?;
-            m.obs_norm_mut().update(&demos.obs);
-            m
-        }
+        None => ActorCritic::new(cfg.model.clone(), cfg.run.seed)?,
     };
     let (pool, threads) = pool(args.threads)?;
-    let mut algo = match args.algo {
+    let algo = match args.algo {
         Algo::Bc => {
             let loss = match args.bc_loss {
                 Loss::Mse => BcLoss::Mse,
                 Loss::Nll => BcLoss::Nll,
             };
-            let c = BcConfig { lr: args.lr, loss, ..BcConfig::default() };
-            Offline::Bc(Box::new(Bc::new(model, c, args.batch, threads)))
+            ChunkAlgoConfig::Bc(BcConfig { lr: args.lr, loss, ..BcConfig::default() })
         }
-        Algo::Archer => {
-            let c = ArcherConfig {
-                actor_lr: args.lr,
-                critic_lr: args.critic_lr,
-                gamma,
-                expectile: args.expectile,
-                beta: args.beta,
-                max_weight: args.max_weight,
-                polyak: args.polyak,
-                // The demonstrations' rewards carry their env's scale; learn in units of
-                // `--reward-scale` × the raw sum, so β means the same at any scale.
-                reward_scale: args.reward_scale / demos.meta.env.reward.scale,
-                value_units,
-                saved_reward_scale: cfg.env.reward.scale,
-                ..ArcherConfig::default()
-            };
-            Offline::Archer(Box::new(Archer::new(model, c, args.batch, threads)?))
-        }
+        Algo::Archer => ChunkAlgoConfig::Archer(ArcherConfig {
+            actor_lr: args.lr,
+            critic_lr: args.critic_lr,
+            expectile: args.expectile,
+            beta: args.beta,
+            max_weight: args.max_weight,
+            polyak: args.polyak,
+            ..ArcherConfig::default()
+        }),
     };
+    let units = RewardUnits { learn: args.reward_scale, run: cfg.env.reward.scale };
+    let mut trainer = ChunkTrainer::new(model, args.init.is_some(), algo, &demos, gamma, units, args.batch, args.only_success, threads)
+        .map_err(|e| anyhow::anyhow!("pretraining on --demos {}: {e}", args.demos.display()))?;
     let algo_name = match args.algo {
         Algo::Bc => "bc",
         Algo::Archer => "archer",
@@ -356,81 +235,59 @@ pub fn run(args: Args) -> anyhow::Result<()> {
         args.demos.display(),
         demos.num_demos(),
         demos.num_steps(),
-        samples.len(),
+        trainer.samples(),
         args.steps,
         args.batch,
-        (args.steps as f64 * args.batch as f64) / samples.len() as f64,
+        (args.steps as f64 * args.batch as f64) / trainer.samples() as f64,
         loadavg().map_or("?".into(), |l| format!("{l:.2}")),
     );
 
-    let mut rng = rand_pcg::Pcg64::seed_from_u64(cfg.run.seed ^ 0x0ff1_13e5);
-    let mut batch = ChunkBatch::new(args.batch, k);
-    let mut idx = vec![0u32; args.batch];
-    let mut acc = Acc::default();
-    let mut csv = COLUMNS.join(",") + "\n";
-    let mut last = [f64::NAN; 12];
-    let (mut eval_s, mut eval_m): (Option<EvalReport>, Option<EvalReport>) = (None, None);
     let eval_opts = EvalOptions { env: cfg.env.clone(), envs: args.eval_envs, episodes_per_env: 1, seed: 1, threads };
+    let loop_cfg = LoopConfig {
+        steps: args.steps,
+        log_every: args.log_every,
+        eval_every: (args.eval_envs > 0).then_some(args.eval_every),
+        csv: metrics.clone(),
+        seed: cfg.run.seed,
+    };
     let mut progress = Line::new(args.steps, args.quiet);
-    let t0 = Instant::now();
-    let n_samples = samples.len() as u32;
-    let mut step = 0u64;
-    pool.install(|| -> anyhow::Result<()> {
-        while step < args.steps && !stop.load(Ordering::Relaxed) {
-            for i in idx.iter_mut() {
-                *i = rng.random_range(0..n_samples);
-            }
-            samples.gather(&demos, &idx, &mut batch);
-            algo.update(&batch, &mut acc)?;
-            step += 1;
-            let eval_now = args.eval_envs > 0 && ((args.eval_every > 0 && step.is_multiple_of(args.eval_every)) || step == args.steps);
-            if eval_now {
-                let m = algo.model();
-                eval_s = Some(evaluate(&EvalPolicy::Model { model: m, mean: false }, &eval_opts, |_, _| {})?);
-                eval_m = Some(evaluate(&EvalPolicy::Model { model: m, mean: true }, &eval_opts, |_, _| {})?);
-            }
-            if step.is_multiple_of(args.log_every) || step == args.steps || eval_now {
-                last = acc.means();
-                let ev =
-                    |r: &Option<EvalReport>, f: fn(&EvalReport) -> f64| if eval_now { r.as_ref().map_or(f64::NAN, f) } else { f64::NAN };
-                let evals = [
-                    ev(&eval_s, |r| r.success_rate),
-                    ev(&eval_m, |r| r.success_rate),
-                    ev(&eval_s, |r| r.lift_rate),
-                    ev(&eval_m, |r| r.lift_rate),
-                    ev(&eval_m, |r| r.mean_return),
-                ];
-                let mut row = format!("{step},{:.3}", t0.elapsed().as_secs_f64());
-                for v in last.iter().chain(&evals) {
-                    if v.is_finite() {
-                        let _ = write!(row, ",{v:.6}");
-                    } else {
-                        row.push(',');
-                    }
-                }
-                csv.push_str(&row);
-                csv.push('\n');
-                shared::fsutil::write_atomic(&metrics, csv.as_bytes()).with_context(|| format!("cannot write {}", metrics.display()))?;
-                progress.update(step, &describe(args.algo, &last, eval_now.then_some((&eval_s, &eval_m))));
-                acc = Acc::default();
-            }
-        }
-        Ok(())
-    })?;
+    let (mut eval_s, mut eval_m): (Option<EvalReport>, Option<EvalReport>) = (None, None);
+    let summary = pool.install(|| {
+        offline::run(
+            &mut trainer,
+            &loop_cfg,
+            &stop,
+            EVAL_COLUMNS,
+            |t, _| {
+                let m = t.model();
+                let s = evaluate(&EvalPolicy::Model { model: m, mean: false }, &eval_opts, |_, _| {})?;
+                let mm = evaluate(&EvalPolicy::Model { model: m, mean: true }, &eval_opts, |_, _| {})?;
+                let row = vec![s.success_rate, mm.success_rate, s.lift_rate, mm.lift_rate, mm.mean_return];
+                (eval_s, eval_m) = (Some(s), Some(mm));
+                Ok(row)
+            },
+            |r| progress.update(r.step, &describe(args.algo, r.means, r.eval)),
+        )
+    })
+    .map_err(|e| anyhow::anyhow!("{e}"))?;
     progress.finish();
-    algo.save(&args.out).with_context(|| format!("cannot save {}", args.out.display()))?;
-    let wall = t0.elapsed().as_secs_f64();
-    let stopped = step < args.steps;
+    trainer
+        .save(&args.out, Some(&crate::provenance::for_checkpoint(None)))
+        .map_err(|e| anyhow::anyhow!("cannot save {}: {e}", args.out.display()))?;
+    let (step, wall) = (summary.steps, summary.wall_s);
     eprintln!(
         "liftrl: {} {algo_name} after {step} steps in {wall:.1} s; checkpoint {}, metrics {}",
-        if stopped { "stopped" } else { "finished" },
+        if summary.stopped { "stopped" } else { "finished" },
         args.out.display(),
         metrics.display()
     );
     if args.json {
-        let names = &COLUMNS[2..14];
-        let last_json: serde_json::Map<String, serde_json::Value> =
-            names.iter().zip(last).filter(|(_, v)| v.is_finite()).map(|(n, v)| (n.to_string(), serde_json::json!(v))).collect();
+        let last_json: serde_json::Map<String, serde_json::Value> = CHUNK_COLUMNS
+            .iter()
+            .zip(&summary.last)
+            .filter(|(_, v)| v.is_finite())
+            .map(|(n, v)| (n.to_string(), serde_json::json!(v)))
+            .collect();
         let s = Summary {
             algo: algo_name,
             steps: step,
@@ -438,7 +295,7 @@ pub fn run(args: Args) -> anyhow::Result<()> {
             chunk_len: k,
             gamma,
             demos: demos.num_demos(),
-            samples: samples.len(),
+            samples: trainer.samples(),
             out: args.out.display().to_string(),
             metrics: metrics.display().to_string(),
             wall_s: wall,
@@ -451,7 +308,10 @@ pub fn run(args: Args) -> anyhow::Result<()> {
     Ok(())
 }
 
-fn describe(algo: Algo, m: &[f64; 12], eval: Option<(&Option<EvalReport>, &Option<EvalReport>)>) -> String {
+/// The evaluation columns of the metrics CSV.
+const EVAL_COLUMNS: &[&str] = &["eval/success_sampled", "eval/success_mean", "eval/lift_sampled", "eval/lift_mean", "eval/return_mean"];
+
+fn describe(algo: Algo, m: &[f64], eval: Option<&[f64]>) -> String {
     let mut s = match algo {
         Algo::Bc => format!("loss {:.4} | mse {:.4} | log σ {:.2}", m[0], m[4], m[6]),
         Algo::Archer => format!(
@@ -467,8 +327,8 @@ fn describe(algo: Algo, m: &[f64; 12], eval: Option<(&Option<EvalReport>, &Optio
             m[4]
         ),
     };
-    if let Some((Some(a), Some(b))) = eval {
-        let _ = write!(s, " | eval success {:.0} % / {:.0} % (sampled / mean)", 100.0 * a.success_rate, 100.0 * b.success_rate);
+    if let Some(e) = eval {
+        let _ = write!(s, " | eval success {:.0} % / {:.0} % (sampled / mean)", 100.0 * e[0], 100.0 * e[1]);
     }
     s
 }
