@@ -90,3 +90,47 @@ pub fn describe(m: &IterationMetrics) -> String {
         }
     )
 }
+
+/// Progress of a step-counted offline job (`pretrain`, `augment train`) on stderr: a bar on a
+/// terminal, a plain line every 10 s otherwise.
+pub struct StepLine {
+    bar: Option<indicatif::ProgressBar>,
+    plain: bool,
+    last: Instant,
+    total: u64,
+}
+
+impl StepLine {
+    /// A display for `total` steps; `quiet` shows nothing.
+    pub fn new(total: u64, quiet: bool) -> Self {
+        let tty = std::io::IsTerminal::is_terminal(&std::io::stderr());
+        let bar = (!quiet && tty).then(|| {
+            let b = indicatif::ProgressBar::with_draw_target(Some(total), indicatif::ProgressDrawTarget::stderr_with_hz(4));
+            b.set_style(
+                indicatif::ProgressStyle::with_template("{elapsed_precise} [{bar:25}] step {pos}/{len} {msg}")
+                    .expect("valid template")
+                    .progress_chars("=> "),
+            );
+            b
+        });
+        Self { bar, plain: !quiet && !tty, last: Instant::now() - Duration::from_secs(10), total }
+    }
+
+    /// Shows step `step` with `msg`.
+    pub fn update(&mut self, step: u64, msg: &str) {
+        if let Some(b) = &self.bar {
+            b.set_position(step);
+            b.set_message(msg.to_string());
+        } else if self.plain && (self.last.elapsed() >= Duration::from_secs(10) || step == self.total) {
+            self.last = Instant::now();
+            eprintln!("step {step}/{} {msg}", self.total);
+        }
+    }
+
+    /// Ends the bar.
+    pub fn finish(&mut self) {
+        if let Some(b) = self.bar.take() {
+            b.finish();
+        }
+    }
+}

@@ -13,8 +13,10 @@
 //!
 //! 1. **finite**: every value.
 //! 2. **joint limits**: arm and finger joints within the URDF's limits (± `margin`).
-//! 3. **cube above the table**: over the table's area, the cube's centre no lower than half its
-//!    edge minus `margin` (a cube does not sink into the table).
+//! 3. **cube above the table**: over the table's area, the cube's centre no lower than the
+//!    lowest the real demonstrations show there, minus `margin` (rapier's soft contact lets a
+//!    cube pressed by the fingers sink a few mm — up to 11 mm with the noisy expert — but not
+//!    through the table).
 //! 4. **actions in range**: each arm action within the range the real demonstrations span,
 //!    widened by `margin` of that range on each side.
 //!
@@ -76,14 +78,47 @@ pub struct SegmentJudge {
     finger_limits: [(f32, f32); ROBOT_DOF - ARM_DOF],
     action_lo: [f32; ACT_DIM],
     action_hi: [f32; ACT_DIM],
+    cube_floor: f32,
     margin: f32,
+}
+
+/// What the filters learn from the real demonstrations: each action dimension's range and the
+/// lowest cube centre over the table.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct RealBounds {
+    /// Per action dimension, the lowest value.
+    pub action_lo: [f32; ACT_DIM],
+    /// Per action dimension, the highest value.
+    pub action_hi: [f32; ACT_DIM],
+    /// The lowest cube centre height over the table.
+    pub cube_floor: f32,
+}
+
+impl RealBounds {
+    /// The bounds of real observations `[n, 36]` and actions `[m, 8]` in `cfg`'s scene.
+    pub fn of(cfg: &EnvConfig, obs: &[f32], actions: &[f32]) -> Self {
+        let (mut lo, mut hi) = ([f32::INFINITY; ACT_DIM], [f32::NEG_INFINITY; ACT_DIM]);
+        for a in actions.chunks_exact(ACT_DIM) {
+            for j in 0..ACT_DIM {
+                lo[j] = lo[j].min(a[j]);
+                hi[j] = hi[j].max(a[j]);
+            }
+        }
+        let floor = obs.chunks_exact(OBS_DIM).filter(|o| over_table(cfg, o)).map(|o| o[20]).fold(0.5 * cfg.scene.cube_size, f32::min);
+        Self { action_lo: lo, action_hi: hi, cube_floor: floor }
+    }
+}
+
+fn over_table(cfg: &EnvConfig, o: &[f32]) -> bool {
+    let s = &cfg.scene;
+    (o[18] - s.table_center[0]).abs() <= s.table_half_extents[0] && (o[19] - s.table_center[1]).abs() <= s.table_half_extents[1]
 }
 
 impl SegmentJudge {
     /// A judge for `cfg`'s env, with the reward weights before or after the curriculum switch,
-    /// the actions' range (`lo`, `hi` per dimension, e.g. over the real demonstrations) and the
-    /// filters' `margin` (rad and m for states; a fraction of the range for actions).
-    pub fn new(cfg: &EnvConfig, model: &RobotModel, curriculum_switched: bool, action_range: ([f32; ACT_DIM], [f32; ACT_DIM]), margin: f32) -> Self {
+    /// the bounds seen in the real demonstrations and the filters' `margin` (rad and m for
+    /// states; a fraction of the range for actions).
+    pub fn new(cfg: &EnvConfig, model: &RobotModel, curriculum_switched: bool, real: RealBounds, margin: f32) -> Self {
         let step = if curriculum_switched { u64::MAX } else { 0 };
         let mut q_default = [cfg.control.default_finger_pos; ROBOT_DOF];
         q_default[..ARM_DOF].copy_from_slice(&cfg.control.default_joint_pos);
@@ -94,22 +129,11 @@ impl SegmentJudge {
             weights: RewardWeights::at_step(&cfg.reward, step),
             q_default,
             finger_limits,
-            action_lo: action_range.0,
-            action_hi: action_range.1,
+            action_lo: real.action_lo,
+            action_hi: real.action_hi,
+            cube_floor: real.cube_floor,
             margin,
         }
-    }
-
-    /// The per-dimension range of `actions` (`[n, 8]`).
-    pub fn action_range(actions: &[f32]) -> ([f32; ACT_DIM], [f32; ACT_DIM]) {
-        let (mut lo, mut hi) = ([f32::INFINITY; ACT_DIM], [f32::NEG_INFINITY; ACT_DIM]);
-        for a in actions.chunks_exact(ACT_DIM) {
-            for j in 0..ACT_DIM {
-                lo[j] = lo[j].min(a[j]);
-                hi[j] = hi[j].max(a[j]);
-            }
-        }
-        (lo, hi)
     }
 
     /// The reward of the step from observation `o` by action `a` to observation `next`.
@@ -146,9 +170,7 @@ impl SegmentJudge {
                 return Err(Reject::JointLimits);
             }
         }
-        let s = &self.cfg.scene;
-        let over = (o[18] - s.table_center[0]).abs() <= s.table_half_extents[0] && (o[19] - s.table_center[1]).abs() <= s.table_half_extents[1];
-        if over && o[20] < 0.5 * s.cube_size - m {
+        if over_table(&self.cfg, o) && o[20] < self.cube_floor - m {
             return Err(Reject::CubeBelowTable);
         }
         Ok(())
@@ -216,9 +238,9 @@ mod tests {
             actions[t * ACT_DIM..(t + 1) * ACT_DIM].copy_from_slice(&a);
             env.observe(&mut obs[(t + 1) * OBS_DIM..(t + 2) * OBS_DIM]);
         }
-        let low = obs.chunks_exact(OBS_DIM).map(|o| o[20]).fold(f32::INFINITY, f32::min);
-        assert!(low > 0.5 * cfg.scene.cube_size - 0.005, "the resting cube sinks {} m into the table", 0.5 * cfg.scene.cube_size - low);
-        let judge = SegmentJudge::new(&cfg, &model, false, SegmentJudge::action_range(&actions), 0.005);
+        let bounds = RealBounds::of(&cfg, &obs, &actions);
+        assert!(bounds.cube_floor > 0.5 * cfg.scene.cube_size - 0.012, "the cube sinks {} m into the table", 0.5 * cfg.scene.cube_size - bounds.cube_floor);
+        let judge = SegmentJudge::new(&cfg, &model, false, bounds, 0.0);
         let mut rewards = vec![0.0f32; steps];
         assert_eq!(judge.judge(&obs, &actions, &mut rewards), Ok(Judged { len: steps, terminated: false }));
         let worst = rewards.iter().zip(&paid).map(|(a, b)| (a - b).abs()).fold(0.0f32, f32::max);
@@ -236,7 +258,8 @@ mod tests {
         env.observe(&mut o[..OBS_DIM]);
         env.observe(&mut o[OBS_DIM..]);
         let a = [0.1f32, -0.1, 0.0, 0.2, 0.0, 0.0, 0.0, 1.0];
-        let judge = SegmentJudge::new(&cfg, &model, false, ([-1.0; ACT_DIM], [1.0; ACT_DIM]), 0.01);
+        let bounds = RealBounds { action_lo: [-1.0; ACT_DIM], action_hi: [1.0; ACT_DIM], cube_floor: 0.015 };
+        let judge = SegmentJudge::new(&cfg, &model, false, bounds, 0.01);
         let mut r = [0.0f32; 1];
         assert!(judge.judge(&o, &a, &mut r).is_ok());
         let bad = |f: &dyn Fn(&mut [f32], &mut [f32; ACT_DIM])| {
@@ -247,6 +270,7 @@ mod tests {
         assert_eq!(bad(&|o, _| o[40] = f32::NAN), Reject::NonFinite);
         assert_eq!(bad(&|o, _| o[OBS_DIM + 3] = 3.0), Reject::JointLimits); // joint 4 far past its limit
         assert_eq!(bad(&|o, _| o[OBS_DIM + 20] = 0.0), Reject::CubeBelowTable); // centre at the table top
+        assert!(judge.judge(&{ let mut o = o.clone(); o[OBS_DIM + 20] = 0.006; o }, &a, &mut r).is_ok(), "within the margin of the floor");
         assert_eq!(bad(&|_, a| a[2] = 1.5), Reject::ActionRange);
         // Past the drop height off the table: kept, and terminated there.
         let (mut o2, a2) = (o.clone(), a);

@@ -1,5 +1,6 @@
 //! The subcommands, one file each.
 
+mod augment;
 mod bench_pipeline;
 mod bench_policy;
 mod bench_sim;
@@ -50,6 +51,10 @@ enum Command {
     Demos(demos::Args),
     /// Pretrain offline on demonstrations: BC or ArCHer (checkpoint for `train --init`).
     Pretrain(pretrain::Args),
+    /// Seed 2's augmentation: train a segment generator (DDPM, RealNVP), sample augmented
+    /// demonstrations (validity and value-guided filters).
+    #[command(subcommand)]
+    Augment(augment::Command),
     /// Evaluate a checkpoint: success rate (threshold, 95 % CI), lift rate, mean return.
     Eval(eval::Args),
     /// Export a checkpoint's deterministic policy (greedy chunk and V) as an ONNX graph.
@@ -89,6 +94,7 @@ pub fn run(cli: Cli) -> anyhow::Result<()> {
         Command::Render(a) => render::run(a),
         Command::Demos(a) => demos::run(a),
         Command::Pretrain(a) => pretrain::run(a),
+        Command::Augment(a) => augment::run(a),
         Command::Eval(a) => eval::run(a),
         Command::Export(a) => export::run(a),
         Command::Plot(a) => plot::run(a),

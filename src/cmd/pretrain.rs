@@ -12,9 +12,7 @@
 //! Ctrl-C); it loads in `train --init`, `serve`, `eval` and `record`.
 
 use std::fmt::Write as _;
-use std::io::IsTerminal;
 use std::path::PathBuf;
-use std::time::{Duration, Instant};
 
 use anyhow::{bail, Context};
 use learner::archer::ArcherConfig;
@@ -23,6 +21,8 @@ use learner::offline::{self, ChunkAlgoConfig, ChunkTrainer, LoopConfig, RewardUn
 use shared::config::RunConfig;
 use shared::dataset::Demos;
 use shared::nn::{checkpoint, ActorCritic};
+
+use crate::progress::StepLine;
 
 use super::eval::{evaluate, loadavg, pool, EvalOptions, EvalPolicy, EvalReport};
 
@@ -250,7 +250,7 @@ pub fn run(args: Args) -> anyhow::Result<()> {
         csv: metrics.clone(),
         seed: cfg.run.seed,
     };
-    let mut progress = Line::new(args.steps, args.quiet);
+    let mut progress = StepLine::new(args.steps, args.quiet);
     let (mut eval_s, mut eval_m): (Option<EvalReport>, Option<EvalReport>) = (None, None);
     let summary = pool.install(|| {
         offline::run(
@@ -331,44 +331,4 @@ fn describe(algo: Algo, m: &[f64], eval: Option<&[f64]>) -> String {
         let _ = write!(s, " | eval success {:.0} % / {:.0} % (sampled / mean)", 100.0 * e[0], 100.0 * e[1]);
     }
     s
-}
-
-/// Progress on stderr: a bar on a terminal, a plain line every 10 s otherwise.
-struct Line {
-    bar: Option<indicatif::ProgressBar>,
-    plain: bool,
-    last: Instant,
-    total: u64,
-}
-
-impl Line {
-    fn new(total: u64, quiet: bool) -> Self {
-        let tty = std::io::stderr().is_terminal();
-        let bar = (!quiet && tty).then(|| {
-            let b = indicatif::ProgressBar::with_draw_target(Some(total), indicatif::ProgressDrawTarget::stderr_with_hz(4));
-            b.set_style(
-                indicatif::ProgressStyle::with_template("{elapsed_precise} [{bar:25}] step {pos}/{len} {msg}")
-                    .expect("valid template")
-                    .progress_chars("=> "),
-            );
-            b
-        });
-        Self { bar, plain: !quiet && !tty, last: Instant::now() - Duration::from_secs(10), total }
-    }
-
-    fn update(&mut self, step: u64, msg: &str) {
-        if let Some(b) = &self.bar {
-            b.set_position(step);
-            b.set_message(msg.to_string());
-        } else if self.plain && (self.last.elapsed() >= Duration::from_secs(10) || step == self.total) {
-            self.last = Instant::now();
-            eprintln!("step {step}/{} {msg}", self.total);
-        }
-    }
-
-    fn finish(&mut self) {
-        if let Some(b) = self.bar.take() {
-            b.finish();
-        }
-    }
 }
