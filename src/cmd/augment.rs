@@ -74,8 +74,8 @@ pub struct TrainArgs {
     /// Output checkpoint (safetensors, kind `ddpm` or `realnvp`).
     #[arg(long, value_name = "FILE")]
     pub out: PathBuf,
-    /// Control steps per segment H.
-    #[arg(long, default_value_t = 8)]
+    /// Control steps per segment H (4 = one chunk transition s, a₁…a₄, s' at k = 4).
+    #[arg(long, default_value_t = 4)]
     pub horizon: usize,
     /// Cut a segment at every this many steps of a demonstration.
     #[arg(long, default_value_t = 1)]
@@ -89,10 +89,10 @@ pub struct TrainArgs {
     /// Peak learning rate (cosine decay to a tenth).
     #[arg(long, default_value_t = 1e-3)]
     pub lr: f32,
-    /// Hidden width of the MLPs [default: 512 diffusion, 256 flow].
+    /// Hidden width of the MLPs [default: 256, at least the segment's floats for diffusion].
     #[arg(long)]
     pub width: Option<usize>,
-    /// Residual blocks per MLP [default: 4 diffusion, 2 flow].
+    /// Residual blocks per MLP [default: 3 diffusion, 2 flow].
     #[arg(long)]
     pub blocks: Option<usize>,
     /// Diffusion: steps T of the noising process.
@@ -149,7 +149,7 @@ pub struct SampleArgs {
     #[arg(long, value_name = "STD", conflicts_with = "model")]
     pub jitter: Option<f32>,
     /// With --jitter: segment length H.
-    #[arg(long, default_value_t = 8)]
+    #[arg(long, default_value_t = 4)]
     pub horizon: usize,
     /// Synthetic control steps per real control step.
     #[arg(long, default_value_t = 9.0)]
@@ -240,8 +240,8 @@ fn train(args: TrainArgs) -> anyhow::Result<()> {
     let kind = match args.r#gen {
         Gen::Diffusion => {
             let cfg = DdpmConfig {
-                width: args.width.unwrap_or(512),
-                blocks: args.blocks.unwrap_or(4),
+                width: args.width.unwrap_or(256.max(dim)),
+                blocks: args.blocks.unwrap_or(3),
                 steps: args.diffusion_steps,
                 schedule: match args.schedule {
                     Schedule::Cosine => BetaSchedule::Cosine,
@@ -249,7 +249,7 @@ fn train(args: TrainArgs) -> anyhow::Result<()> {
                 },
                 ..DdpmConfig::new(dim)
             };
-            let m = Ddpm::new(cfg, norm, args.seed).map_err(|e| anyhow::anyhow!("diffusion config: {e}"))?;
+            let m = Ddpm::new(cfg, norm, args.seed).map_err(|e| anyhow::anyhow!("--width/--blocks/--diffusion-steps: {e}; segments of --horizon {} have {dim} floats", args.horizon))?;
             GenTrainerKind::Diffusion(DdpmTrainer::new(m, args.lr, args.batch, threads, args.seed ^ 0xd1ff))
         }
         Gen::Flow => {

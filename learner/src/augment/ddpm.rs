@@ -68,17 +68,22 @@ pub struct DdpmConfig {
 }
 
 impl DdpmConfig {
-    /// The defaults for `dim` dimensions: width 512, 4 blocks, T = 100, cosine, 32 time features,
-    /// clip 5 (SynthER uses width 1024 and 6 blocks for single transitions on a GPU; a quarter of
-    /// the compute fits this machine's cores).
+    /// The defaults for `dim` dimensions: width 256, 3 blocks, T = 100, cosine, 32 time features,
+    /// clip 5. SynthER uses width 1024 and 6 blocks for single transitions on a GPU; width 256
+    /// trains 6.7× faster than 512 × 4 blocks here. The width must be at least `dim`: at high
+    /// noise the network has to pass `x_t` through (ε ≈ x_t), and a narrower one cannot — its
+    /// samples blow up (seen at H = 8, 268 dimensions, width 256: 1 valid segment in 5,362).
     pub fn new(dim: usize) -> Self {
-        Self { dim, width: 512, blocks: 4, steps: 100, schedule: BetaSchedule::Cosine, time_features: 32, clip: 5.0 }
+        Self { dim, width: 256.max(dim), blocks: 3, steps: 100, schedule: BetaSchedule::Cosine, time_features: 32, clip: 5.0 }
     }
 
     /// Refuses sizes the model cannot have.
     pub fn validate(&self) -> Result<(), String> {
-        if self.dim == 0 || self.width == 0 {
-            return Err(format!("dim {} and width {} must be at least 1", self.dim, self.width));
+        if self.dim == 0 || self.width < self.dim {
+            return Err(format!(
+                "width {} for {} dimensions: the ε-network must be at least as wide as the data (it passes x_t through at high noise)",
+                self.width, self.dim
+            ));
         }
         if !(2..=10_000).contains(&self.steps) {
             return Err(format!("steps {} (expected 2..=10000)", self.steps));
@@ -252,11 +257,38 @@ impl Ddpm {
                     let z: f32 = if t > 1 { StandardNormal.sample(&mut rng) } else { 0.0 };
                     *xv = c1 * x0 + c2 * *xv + sigma * z;
                 }
+
             }
             super::norm::to_sample_major(&x, d, m, rows);
             self.norm.denormalise(rows);
         });
         out
+    }
+
+    /// The ε-MSE per dimension of the normalised rows `x0` (`[n, D]`) noised to step `t` with
+    /// noise drawn from `seed`: the training loss at one step of the process (diagnostics, and
+    /// a held-out loss).
+    pub fn loss_at(&self, x0: &[f32], t: usize, seed: u64) -> f64 {
+        let d = self.cfg.dim;
+        let n = x0.len() / d;
+        let mut rng = rand_pcg::Pcg64::seed_from_u64(seed);
+        let eps: Vec<f32> = (0..n * d).map(|_| StandardNormal.sample(&mut rng)).collect();
+        let mut xt = vec![0.0f32; n * d];
+        self.sched.q_sample(x0, &eps, t, &mut xt);
+        let mut x = vec![0.0f32; n * d];
+        super::norm::to_feature_major(&xt, d, &mut x);
+        let mut xin = vec![0.0f32; (d + self.cfg.time_features) * n];
+        self.input(&x, &vec![t; n], &mut xin);
+        let mut cache = MlpCache::new(&self.net, n);
+        self.net.forward(&self.params, &mut cache, &xin, n);
+        let out = cache.output(n);
+        let mut sum = 0.0f64;
+        for f in 0..d {
+            for r in 0..n {
+                sum += ((out[f * n + r] - eps[r * d + f]) as f64).powi(2);
+            }
+        }
+        sum / (n * d) as f64
     }
 
     /// Saves atomically; `extra` goes into the metadata as is.

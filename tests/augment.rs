@@ -1,0 +1,201 @@
+//! Seed 2's augmentation through the real binary: `augment train`, `augment sample` (generator,
+//! jitter, value guidance), the augmented file read back by liftrl and by Python's `mcap`, and
+//! the unchanged consumers (`pretrain`) on it.
+
+mod util;
+
+use std::path::Path;
+use std::process::Command;
+use std::time::Duration;
+
+use shared::dataset::{Demos, Ending};
+use shared::layout::{ACT_DIM, OBS_DIM};
+use simworker::robot::RobotModel;
+use simworker::synthetic::{RealBounds, SegmentJudge};
+use util::*;
+
+const T: Duration = Duration::from_secs(300);
+
+fn ok(args: &[&str]) -> std::process::Output {
+    let out = run(args, T);
+    assert!(out.status.success(), "liftrl {args:?} failed:\n{}", String::from_utf8_lossy(&out.stderr));
+    out
+}
+
+fn fails(args: &[&str]) -> String {
+    let out = run(args, T);
+    let err = String::from_utf8_lossy(&out.stderr).into_owned();
+    assert!(!out.status.success(), "liftrl {args:?} succeeded; stderr:\n{err}");
+    err
+}
+
+fn json(out: &std::process::Output) -> serde_json::Value {
+    serde_json::from_slice(&out.stdout).unwrap_or_else(|e| panic!("not JSON ({e}): {}", String::from_utf8_lossy(&out.stdout)))
+}
+
+fn s(p: &Path) -> &str {
+    p.to_str().unwrap()
+}
+
+fn demos(dir: &Path) -> std::path::PathBuf {
+    let p = dir.join("demos.mcap");
+    ok(&["demos", "--episodes", "40", "--envs", "8", "--noise", "0.3", "--seed", "4", "--out", s(&p), "--quiet"]);
+    p
+}
+
+/// The synthetic demonstrations of `path` carry the env's rewards for their observations and
+/// actions, and the layout rules (goal constant, `last_action` = previous action, ±1 grippers).
+fn check_synthetic(path: &Path, real: &Demos) -> Demos {
+    let aug = Demos::read(path).unwrap();
+    let n_real = real.num_demos();
+    assert_eq!(aug.meta.synthetic_from, Some(n_real as u64));
+    assert_eq!(&aug.obs[..real.obs.len()], &real.obs[..], "the real demonstrations come first, unchanged");
+    assert!((0..n_real).all(|i| !aug.is_synthetic(i)) && (n_real..aug.num_demos()).all(|i| aug.is_synthetic(i)));
+    let model = RobotModel::embedded().unwrap();
+    let judge = SegmentJudge::new(&aug.meta.env, &model, aug.meta.curriculum_switched, RealBounds::of(&real.meta.env, &real.obs, &real.actions), 1.0);
+    for i in n_real..aug.num_demos() {
+        let d = aug.demo(i);
+        let n = d.len();
+        let mut obs = d.obs.to_vec();
+        obs.extend_from_slice(d.next_obs);
+        let mut r = vec![0.0f32; n];
+        let j = judge.judge(&obs, d.actions, &mut r).unwrap();
+        assert_eq!((j.len, j.terminated), (n, d.ending == Ending::Terminated), "demo {i}");
+        assert_eq!(r, d.rewards, "demo {i}: the stored rewards are the env's");
+        for t in 0..n {
+            let o = &obs[t * OBS_DIM..(t + 1) * OBS_DIM];
+            assert_eq!(&o[21..28], &obs[21..28], "demo {i} step {t}: the goal is constant");
+            if t > 0 {
+                assert_eq!(&o[28..36], &d.actions[(t - 1) * ACT_DIM..t * ACT_DIM], "demo {i} step {t}: last_action");
+            }
+            assert!(d.actions[t * ACT_DIM + 7].abs() == 1.0, "demo {i} step {t}: gripper snapped");
+        }
+    }
+    aug
+}
+
+/// Jitter 0 copies real segments: every candidate passes the filters (they are real states),
+/// and the rewards recomputed by the env's code for the copies are the ones the simulator paid.
+#[test]
+fn zero_jitter_copies_real_segments_with_their_real_rewards() {
+    let dir = TempDir::new("aug-jitter");
+    let d = demos(dir.path());
+    let real = Demos::read(&d).unwrap();
+    let out = dir.path().join("j.mcap");
+    let j = json(&ok(&["augment", "sample", "--jitter", "0", "--horizon", "4", "--demos", s(&d), "--ratio", "0.5", "--out", s(&out), "--json"]));
+    assert_eq!(j["valid"], j["candidates"], "{j}");
+    assert_eq!(j["rejected"].as_object().unwrap().values().map(|v| v.as_u64().unwrap()).sum::<u64>(), 0);
+    let aug = check_synthetic(&out, &real);
+    assert_eq!(aug.num_synthetic() as u64, j["kept"].as_u64().unwrap());
+    assert_eq!(j["synthetic_steps"].as_u64().unwrap(), 4 * j["kept"].as_u64().unwrap());
+    assert!(aug.num_synthetic() * 4 >= real.num_steps() / 2, "ratio 0.5 of {} steps", real.num_steps());
+    // Each copy is a run of 4 consecutive real steps, and its rewards match the recorded ones.
+    let key = |o: &[f32]| o.iter().map(|v| v.to_bits()).collect::<Vec<_>>();
+    let index: std::collections::HashMap<Vec<u32>, usize> = real.obs.chunks_exact(OBS_DIM).enumerate().map(|(i, o)| (key(o), i)).collect();
+    let mut worst = 0.0f32;
+    for i in real.num_demos()..aug.num_demos() {
+        let sd = aug.demo(i);
+        let at = index[&key(&sd.obs[..OBS_DIM])];
+        assert_eq!(sd.obs, &real.obs[at * OBS_DIM..(at + 4) * OBS_DIM]);
+        assert_eq!(sd.actions, &real.actions[at * ACT_DIM..(at + 4) * ACT_DIM]);
+        for (a, b) in sd.rewards.iter().zip(&real.rewards[at..at + 4]) {
+            worst = worst.max((a - b).abs() / b.abs().max(1.0));
+        }
+    }
+    assert!(worst < 1e-3, "recomputed vs recorded rewards: worst relative error {worst}");
+}
+
+/// The whole path with a (tiny) diffusion model and a flow: train, sample, filter by value,
+/// read back (liftrl and Python's mcap), pretrain on the result; wrong kinds are refused.
+#[test]
+fn train_sample_value_guide_and_pretrain_on_the_augmented_file() {
+    let dir = TempDir::new("aug-gen");
+    let d = demos(dir.path());
+    let real = Demos::read(&d).unwrap();
+    let p = |n: &str| dir.path().join(n);
+    let (ddpm, flow) = (p("ddpm.safetensors"), p("flow.safetensors"));
+    let small = ["--blocks", "1", "--steps", "60", "--batch", "64", "--log-every", "20", "--horizon", "4", "--quiet", "--json"];
+    // The ε-network is at least as wide as a segment (152 floats at H = 4).
+    let e = fails(&[&["augment", "train", "--demos", s(&d), "--gen", "diffusion", "--width", "64", "--out", s(&ddpm)][..], &small].concat());
+    assert!(e.contains("--width") && e.contains("152 floats"), "{e}");
+    let t = json(&ok(&[&["augment", "train", "--demos", s(&d), "--gen", "diffusion", "--width", "152", "--diffusion-steps", "10", "--out", s(&ddpm)][..], &small].concat()));
+    assert_eq!((t["generator"].as_str(), t["steps"].as_u64(), t["dim"].as_u64()), (Some("ddpm"), Some(60), Some(7 + 8 + 21 * 5 + 8 * 4)));
+    let rows = read_csv(&ddpm.with_extension("csv"));
+    assert_eq!(column::<u64>(&rows, "step"), [20, 40, 60]);
+    let loss = column::<f64>(&rows, "loss");
+    assert!(loss[2] < loss[0], "the ε-loss falls: {loss:?}");
+    ok(&[&["augment", "train", "--demos", s(&d), "--gen", "flow", "--width", "32", "--couplings", "2", "--out", s(&flow)][..], &small].concat());
+
+    // Sample from both; every count adds up, and the stored rewards are the env's.
+    for (model, seed) in [(&ddpm, "3"), (&flow, "4")] {
+        let out = p(&format!("{seed}.mcap"));
+        let j = json(&ok(&["augment", "sample", "--model", s(model), "--demos", s(&d), "--ratio", "0.3", "--seed", seed, "--out", s(&out), "--json"]));
+        let rejected: u64 = j["rejected"].as_object().unwrap().values().map(|v| v.as_u64().unwrap()).sum();
+        assert_eq!(rejected + j["valid"].as_u64().unwrap(), j["candidates"].as_u64().unwrap(), "{j}");
+        let aug = check_synthetic(&out, &real);
+        assert_eq!(aug.num_synthetic() as u64, j["kept"].as_u64().unwrap());
+        let meta: serde_json::Value = serde_json::from_str(aug.meta.augment.as_deref().unwrap()).unwrap();
+        assert_eq!(meta["kept"], j["kept"]);
+    }
+    // Sampling is a function of the seed.
+    let (a, b) = (p("a.mcap"), p("b.mcap"));
+    for out in [&a, &b] {
+        ok(&["augment", "sample", "--model", s(&ddpm), "--demos", s(&d), "--ratio", "0.2", "--seed", "9", "--out", s(out)]);
+    }
+    assert_eq!(Demos::read(&a).unwrap().obs, Demos::read(&b).unwrap().obs);
+
+    // Value guidance with an ArCHer critic keeps half of the valid candidates, the better half.
+    let archer = p("archer.safetensors");
+    ok(&["pretrain", "--algo", "archer", "--demos", s(&d), "--steps", "30", "--batch", "64", "--out", s(&archer), "--quiet"]);
+    let vg = p("vg.mcap");
+    let j = json(&ok(&[
+        "augment", "sample", "--jitter", "0.05", "--horizon", "4", "--demos", s(&d), "--ratio", "0.3", "--vg-critic", s(&archer), "--vg-keep", "0.5",
+        "--out", s(&vg), "--json",
+    ]));
+    let v = &j["value_guided"];
+    assert_eq!(v["scored"], j["valid"]);
+    assert_eq!(v["kept"].as_u64().unwrap(), (j["valid"].as_f64().unwrap() * 0.5).round() as u64, "{j}");
+    assert!(v["advantage_mean_kept"].as_f64().unwrap() >= v["advantage_mean_all"].as_f64().unwrap(), "{v}");
+    check_synthetic(&vg, &real);
+
+    // The consumers are unchanged: pretrain reads the augmented file.
+    let o = json(&ok(&["pretrain", "--algo", "bc", "--demos", s(&vg), "--steps", "5", "--batch", "32", "--out", s(&p("bc.safetensors")), "--quiet", "--json"]));
+    assert!(o["demos"].as_u64().unwrap() > real.num_demos() as u64);
+
+    // Python's mcap reads it: the message counts and the synthetic marker.
+    let python = python_venv(
+        "py-package-venv",
+        &["maturin==1.15.0", "numpy==2.4.6", "gymnasium==1.3.0", "pytest==9.2.0", "mcap==1.6.0", "lz4==4.4.5", "safetensors==0.8.0"],
+    );
+    let script = r#"
+import json, sys
+from mcap.reader import make_reader
+with open(sys.argv[1], "rb") as f:
+    r = make_reader(f)
+    ends = sum(1 for _ in r.iter_messages(topics=["/demo/end"]))
+    meta = {m.name: m.metadata for m in r.iter_metadata()}["liftrl.demos"]
+print(json.dumps({"ends": ends, "demos": int(meta["demos"]), "synthetic_from": int(meta["synthetic_from"]), "generator": json.loads(meta["augment"])["generator"]}))
+"#;
+    let out = Command::new(&python).arg("-c").arg(script).arg(&vg).output().unwrap();
+    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    let py: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
+    let aug = Demos::read(&vg).unwrap();
+    assert_eq!(py["ends"].as_u64().unwrap() as usize, aug.num_demos());
+    assert_eq!(py["demos"].as_u64().unwrap() as usize, aug.num_demos());
+    assert_eq!(py["synthetic_from"].as_u64().unwrap() as usize, real.num_demos());
+    assert_eq!(py["generator"], "jitter");
+
+    // Wrong kinds and bad input are refused, naming what was expected.
+    let e = fails(&["augment", "sample", "--model", s(&archer), "--demos", s(&d), "--out", s(&p("x.mcap"))]);
+    assert!(e.contains("\"actor_critic\"") && e.contains("generator"), "{e}");
+    let e = fails(&["eval", "--checkpoint", s(&ddpm), "--envs", "1"]);
+    assert!(e.contains("\"ddpm\"") && e.contains("\"actor_critic\""), "{e}");
+    let bc = p("bc.safetensors");
+    let e = fails(&["augment", "sample", "--jitter", "0", "--demos", s(&d), "--vg-critic", s(&bc), "--out", s(&p("y.mcap"))]);
+    assert!(e.contains("not an ArCHer checkpoint"), "{e}");
+    let e = fails(&["augment", "sample", "--model", s(&ddpm), "--demos", s(&vg), "--out", s(&p("z.mcap"))]);
+    assert!(e.contains("already holds") && e.contains("synthetic"), "{e}");
+    let e = fails(&["augment", "sample", "--demos", s(&d), "--out", s(&p("w.mcap"))]);
+    assert!(e.contains("--model") || e.contains("--jitter"), "{e}");
+    assert!(!p("x.mcap").exists() && !p("y.mcap").exists() && !p("z.mcap").exists());
+}
