@@ -188,9 +188,9 @@ impl SegmentJudge {
             self.check_state(o)?;
         }
         for a in actions.chunks_exact(ACT_DIM) {
-            for j in 0..ARM_DOF {
-                let w = self.margin * (self.action_hi[j] - self.action_lo[j]);
-                if a[j] < self.action_lo[j] - w || a[j] > self.action_hi[j] + w {
+            for ((&v, &lo), &hi) in a[..ARM_DOF].iter().zip(&self.action_lo).zip(&self.action_hi) {
+                let w = self.margin * (hi - lo);
+                if v < lo - w || v > hi + w {
                     return Err(Reject::ActionRange);
                 }
             }

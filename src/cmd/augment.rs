@@ -250,7 +250,7 @@ fn train(args: TrainArgs) -> anyhow::Result<()> {
                 ..DdpmConfig::new(dim)
             };
             let m = Ddpm::new(cfg, norm, args.seed).map_err(|e| anyhow::anyhow!("--width/--blocks/--diffusion-steps: {e}; segments of --horizon {} have {dim} floats", args.horizon))?;
-            GenTrainerKind::Diffusion(DdpmTrainer::new(m, args.lr, args.batch, threads, args.seed ^ 0xd1ff))
+            GenTrainerKind::Diffusion(Box::new(DdpmTrainer::new(m, args.lr, args.batch, threads, args.seed ^ 0xd1ff)))
         }
         Gen::Flow => {
             let cfg = FlowConfig {
@@ -260,7 +260,7 @@ fn train(args: TrainArgs) -> anyhow::Result<()> {
                 ..FlowConfig::new(dim)
             };
             let m = RealNvp::new(cfg, norm, args.seed).map_err(|e| anyhow::anyhow!("flow config: {e}"))?;
-            GenTrainerKind::Flow(FlowTrainer::new(m, args.lr, args.batch, threads))
+            GenTrainerKind::Flow(Box::new(FlowTrainer::new(m, args.lr, args.batch, threads)))
         }
     };
     let mut trainer = GenTrainer::new(kind, &rows, args.batch, args.lr, args.steps);
@@ -326,7 +326,7 @@ fn train(args: TrainArgs) -> anyhow::Result<()> {
 
 /// Where the candidates come from.
 enum Source {
-    Model(Generator),
+    Model(Box<Generator>),
     Jitter { std: f32, real: Vec<f32> },
 }
 
@@ -353,7 +353,7 @@ fn sample(args: SampleArgs) -> anyhow::Result<()> {
     let (source, spec) = match (&args.model, args.jitter) {
         (Some(p), _) => {
             let (g, spec) = Generator::load(p).with_context(|| format!("--model {}", p.display()))?;
-            (Source::Model(g), spec)
+            (Source::Model(Box::new(g)), spec)
         }
         (None, Some(std)) => {
             if !(std.is_finite() && std >= 0.0) {

@@ -98,9 +98,9 @@ impl Generator {
 /// The trainer of either generator.
 pub enum GenTrainerKind {
     /// DDPM.
-    Diffusion(DdpmTrainer),
+    Diffusion(Box<DdpmTrainer>),
     /// RealNVP.
-    Flow(FlowTrainer),
+    Flow(Box<FlowTrainer>),
 }
 
 /// A generator's trainer in the offline loop: minibatches drawn uniformly with replacement
