@@ -60,6 +60,7 @@ pub const COLUMNS: &[&str] = &[
     "reward/precise",
     "reward/action_rate",
     "reward/joint_vel",
+    "loss/kl_prior",
 ];
 
 /// TensorBoard tags of the reward terms, in [`REWARD_TERMS`] order.
@@ -152,7 +153,7 @@ impl Row {
         self.env_steps_per_s / self.bound_env_steps_per_s()
     }
 
-    fn values(&self) -> [String; 53] {
+    fn values(&self) -> [String; 54] {
         let f = |x: f64| if x.is_finite() { format!("{x:.6}") } else { String::new() };
         // The penalty terms are small (1e-5 per step): 7 significant digits, not 6 decimals.
         let e = |x: f64| if x.is_finite() { format!("{x:.6e}") } else { String::new() };
@@ -212,6 +213,7 @@ impl Row {
             e(self.reward_terms[3]),
             e(self.reward_terms[4]),
             e(self.reward_terms[5]),
+            f(u.kl_prior),
         ]
     }
 

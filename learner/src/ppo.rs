@@ -41,8 +41,8 @@ use shared::config::{LrSchedule, PpoConfig, RunConfig};
 use shared::ipc::payload::{ActionLayout, StepLayout};
 use shared::layout::OBS_DIM;
 use shared::nn::checkpoint::{self, CheckpointError, TrainState};
-use shared::nn::loss::{gaussian_entropy, gaussian_log_prob, gaussian_log_prob_backward, ppo_clip_loss, value_loss};
-use shared::nn::{ActorCritic, AdamW, AdamWConfig, HeadGradBuf, InferWorkspace, NnError, OptimError, ParamGroup, TrainWorkspace};
+use shared::nn::loss::{gaussian_entropy, gaussian_log_prob, gaussian_log_prob_backward, kl_to_prior, ppo_clip_loss, value_loss};
+use shared::nn::{ActorCritic, AdamW, AdamWConfig, BackwardScope, HeadGradBuf, InferWorkspace, NnError, OptimError, ParamGroup, TrainWorkspace};
 
 use crate::rollout::Rollout;
 
@@ -81,6 +81,9 @@ pub enum PpoError {
         /// Env.
         env: usize,
     },
+    /// `ppo.kl_prior_coef > 0` without a pretrained policy.
+    #[error("ppo.kl_prior_coef > 0 pulls towards the pretrained policy: start with `train --init CHECKPOINT` (a resumed run keeps the prior its checkpoint carries, `ppo.prior`)")]
+    NoPrior,
     /// `--resume` found no checkpoint.
     #[error("no checkpoint to resume from in {0}")]
     NoCheckpoint(PathBuf),
@@ -133,11 +136,14 @@ pub struct UpdateStats {
     /// Mean σ of the policy's Gaussians, over the update-KL probe's samples (up to 256 chunks,
     /// every step and action dimension), before the update: rsl_rl's `mean_noise_std`.
     pub policy_std_mean: f64,
+    /// Mean chunk KL(π ‖ π_pretrained) on the minibatches (`ppo.kl_prior_coef > 0`; NaN
+    /// otherwise).
+    pub kl_prior: f64,
 }
 
 impl UpdateStats {
     /// The metrics CSV's column of each field, in the order [`set`](Self::set) knows them.
-    pub const COLUMNS: [&'static str; 17] = [
+    pub const COLUMNS: [&'static str; 18] = [
         "loss/policy",
         "loss/value",
         "loss/entropy",
@@ -155,6 +161,7 @@ impl UpdateStats {
         "loss/grad_norm",
         "data/learner_copied_bytes",
         "policy/std_mean",
+        "loss/kl_prior",
     ];
 
     /// Every figure unknown (NaN: an empty cell in the CSV) and no bytes counted: the row of an
@@ -180,6 +187,7 @@ impl UpdateStats {
             grad_norm: n,
             rollout_bytes_copied: 0,
             policy_std_mean: n,
+            kl_prior: n,
         }
     }
 
@@ -203,6 +211,7 @@ impl UpdateStats {
             "loss/update_kl" => &mut self.update_kl,
             "loss/grad_norm" => &mut self.grad_norm,
             "policy/std_mean" => &mut self.policy_std_mean,
+            "loss/kl_prior" => &mut self.kl_prior,
             "data/learner_copied_bytes" => {
                 self.rollout_bytes_copied = v.max(0.0) as u64;
                 return true;
@@ -229,6 +238,10 @@ pub struct Minibatch<'a> {
     pub advantages: &'a [f32],
     /// `[B]` value targets.
     pub returns: &'a [f32],
+    /// `[B, k, 8]` μ of the pretrained policy on the stored chunks (empty: no KL-to-prior).
+    pub prior_mu: &'a [f32],
+    /// `[B, k, 8]` its log σ (empty with `prior_mu`).
+    pub prior_log_std: &'a [f32],
 }
 
 /// What one minibatch step measured.
@@ -244,6 +257,8 @@ pub struct MinibatchStats {
     pub entropy: f32,
     /// Gradient norm before clipping.
     pub grad_norm: f32,
+    /// Mean chunk KL(π ‖ π_pretrained) (0 without a prior).
+    pub kl_prior: f32,
 }
 
 /// The minibatch rows gathered from a rollout (capacity rows each).
@@ -254,6 +269,9 @@ struct MinibatchBuf {
     v_old: Vec<f32>,
     adv: Vec<f32>,
     ret: Vec<f32>,
+    /// The prior's μ and log σ of each row (empty without a prior).
+    prior_mu: Vec<f32>,
+    prior_log_std: Vec<f32>,
     /// k · 8 floats per action chunk.
     ka: usize,
 }
@@ -268,9 +286,23 @@ impl MinibatchBuf {
             v_old: &self.v_old[..b],
             advantages: &self.adv[..b],
             returns: &self.ret[..b],
+            prior_mu: &self.prior_mu[..self.prior_mu.len().min(b * self.ka)],
+            prior_log_std: &self.prior_log_std[..self.prior_log_std.len().min(b * self.ka)],
         }
     }
 }
+
+/// The frozen pretrained policy of the KL-to-prior term, and its teacher-forced μ and log σ
+/// on every sample of the current update (evaluated once per sample, at the update's start).
+struct Prior {
+    model: ActorCritic,
+    ws: TrainWorkspace,
+    mu: Vec<f32>,
+    log_std: Vec<f32>,
+}
+
+const EXTRA_PRIOR: &str = "ppo.prior";
+const EXTRA_PRIOR_NORM: &str = "ppo.prior_obs_norm";
 
 /// The trainable part: model, optimiser and the buffers of one minibatch step.
 struct Net {
@@ -281,6 +313,8 @@ struct Net {
     hg: HeadGradBuf,
     logp: Vec<f32>,
     d_logp: Vec<f32>,
+    /// How far back the backward goes (`ppo.trainable`).
+    scope: BackwardScope,
 }
 
 impl Net {
@@ -315,13 +349,24 @@ impl Net {
         // surrogate than rsl_rl's coefficient means.
         let per_step = 1.0 / self.model.config().chunk_len as f32;
         let entropy = gaussian_entropy(heads.log_std, b, -c.entropy_coef * per_step, &mut hg.log_std[..mu_len]);
+        let kl_prior = if c.kl_prior_coef > 0.0 && !mb.prior_mu.is_empty() {
+            for (what, found) in [("prior_mu", mb.prior_mu.len()), ("prior_log_std", mb.prior_log_std.len())] {
+                if found != mu_len {
+                    return Err(NnError::Shape { what, expected: mu_len, found }.into());
+                }
+            }
+            let (dm, ds) = (&mut hg.mu[..mu_len], &mut hg.log_std[..mu_len]);
+            kl_to_prior(heads.mu, heads.log_std, mb.prior_mu, mb.prior_log_std, b, c.kl_prior_coef, dm, ds)
+        } else {
+            0.0
+        };
         let clipped = c.clipped_value_loss.then_some((mb.v_old, c.clip));
         let value_loss = value_loss(heads.value, mb.returns, clipped, c.value_coef, &mut hg.value[..b]);
         let d = shared::nn::HeadGrads { mu: &hg.mu[..mu_len], log_std: &hg.log_std[..mu_len], value: &hg.value[..b], q: &[] };
         self.grads.fill(0.0);
-        self.model.backward(&mut self.ws, &d, &mut self.grads)?;
+        self.model.backward_scoped(&mut self.ws, &d, &mut self.grads, self.scope)?;
         let st = self.opt.step(self.model.params_mut(), &mut self.grads).map_err(|source| PpoError::Optim { iteration, source })?;
-        Ok(MinibatchStats { ppo, max_abs_log_ratio, value_loss, entropy, grad_norm: st.grad_norm })
+        Ok(MinibatchStats { ppo, max_abs_log_ratio, value_loss, entropy, grad_norm: st.grad_norm, kl_prior })
     }
 }
 
@@ -361,6 +406,8 @@ pub struct Ppo {
     probe_log_std: Vec<f32>,
     /// Bytes copied out of the rollout in this update (see `UpdateStats::rollout_bytes_copied`).
     copied_bytes: u64,
+    /// The pretrained policy of the KL-to-prior term (`ppo.kl_prior_coef > 0`).
+    prior: Option<Box<Prior>>,
 }
 
 const COUNTER_ITERATION: &str = "ppo.iteration";
@@ -400,15 +447,40 @@ const PROBE: usize = 256;
 impl Ppo {
     /// A fresh model and optimiser for `cfg`.
     pub fn new(cfg: &RunConfig) -> Result<Self, PpoError> {
+        if cfg.ppo.kl_prior_coef > 0.0 {
+            return Err(PpoError::NoPrior);
+        }
         let model = ActorCritic::new(cfg.model.clone(), cfg.run.seed)?;
-        Ok(Self::with_model(cfg, model, None))
+        Ok(Self::with_model(cfg, model, None, None))
+    }
+
+    /// PPO on `model` (as it is: no re-initialisation, no conversion), with `prior` as the
+    /// KL-to-prior policy (required when `ppo.kl_prior_coef > 0`): benchmarks and tests.
+    pub fn from_models(cfg: &RunConfig, model: ActorCritic, prior: Option<ActorCritic>) -> Result<Self, PpoError> {
+        if cfg.ppo.kl_prior_coef > 0.0 && prior.is_none() {
+            return Err(PpoError::NoPrior);
+        }
+        Ok(Self::with_model(cfg, model, None, prior.filter(|_| cfg.ppo.kl_prior_coef > 0.0)))
     }
 
     /// Continues from a checkpoint written by [`save`](Self::save): model, optimiser moments,
     /// iteration and env-step counters, RNG, adaptive-KL state.
     pub fn resume(cfg: &RunConfig, path: &Path) -> Result<Self, PpoError> {
         let ck = checkpoint::load(path, Some(&cfg.model))?;
-        Ok(Self::with_model(cfg, ck.model, ck.train))
+        let prior = match (cfg.ppo.kl_prior_coef > 0.0, ck.train.as_ref().and_then(|t| t.extra.get(EXTRA_PRIOR).zip(t.extra.get(EXTRA_PRIOR_NORM)))) {
+            (false, _) => None,
+            (true, None) => return Err(PpoError::NoPrior),
+            (true, Some((params, norm))) => {
+                let mut m = ck.model.clone();
+                if params.len() != m.num_params() || norm.len() != 2 * OBS_DIM + 1 {
+                    return Err(PpoError::NoPrior);
+                }
+                m.params_mut().copy_from_slice(params);
+                m.obs_norm_mut().set_stats(&norm[..OBS_DIM], &norm[OBS_DIM..2 * OBS_DIM], norm[2 * OBS_DIM] as f64);
+                Some(m)
+            }
+        };
+        Ok(Self::with_model(cfg, ck.model, ck.train, prior))
     }
 
     /// Starts from a pretrained checkpoint (BC or ArCHer): its weights and normaliser, a fresh
@@ -442,10 +514,12 @@ impl Ppo {
             // Saved with the model (`liftrl.obs_norm.frozen`), so resumes keep it too.
             model.obs_norm_mut().set_frozen(true);
         }
-        Ok(Self::with_model(cfg, model, None))
+        // The prior is the policy PPO starts from (σ scaled as the run's).
+        let prior = (cfg.ppo.kl_prior_coef > 0.0).then(|| model.clone());
+        Ok(Self::with_model(cfg, model, None, prior))
     }
 
-    fn with_model(cfg: &RunConfig, model: ActorCritic, train: Option<TrainState>) -> Self {
+    fn with_model(cfg: &RunConfig, model: ActorCritic, train: Option<TrainState>, prior: Option<ActorCritic>) -> Self {
         let envs = cfg.pipeline.envs_per_worker;
         let k = cfg.model.chunk_len;
         let n = cfg.pipeline.workers * cfg.segment_len() * envs;
@@ -474,9 +548,14 @@ impl Ppo {
             hg: HeadGradBuf::new(model.config(), cap),
             logp: vec![0.0; cap],
             d_logp: vec![0.0; cap],
+            scope: BackwardScope::of(cfg.ppo.trainable, cfg.model.dec_layers),
             opt,
             model,
         };
+        let prior_len = if prior.is_some() { cap * ka } else { 0 };
+        let prior = prior.map(|m| {
+            Box::new(Prior { ws: TrainWorkspace::with_threads(&m, cap, threads), mu: vec![0.0; n * ka], log_std: vec![0.0; n * ka], model: m })
+        });
         let probe = PROBE.min(n);
         Self {
             cfg: cfg.ppo.clone(),
@@ -508,11 +587,14 @@ impl Ppo {
                 v_old: vec![0.0; cap],
                 adv: vec![0.0; cap],
                 ret: vec![0.0; cap],
+                prior_mu: vec![0.0; prior_len],
+                prior_log_std: vec![0.0; prior_len],
                 ka,
             },
             probe_mu: vec![0.0; probe * ka],
             probe_log_std: vec![0.0; probe * ka],
             copied_bytes: 0,
+            prior,
         }
     }
 
@@ -587,6 +669,14 @@ impl Ppo {
         };
         Counters { iteration: self.iteration, env_steps: self.env_steps, wall_ms: self.wall_ms }.write(&mut train);
         train.extra.insert(EXTRA_KL_SCALE.into(), vec![self.kl_scale]);
+        if let Some(p) = &self.prior {
+            train.extra.insert(EXTRA_PRIOR.into(), p.model.params().to_vec());
+            let norm = p.model.obs_norm();
+            let mut v = norm.mean().to_vec();
+            v.extend_from_slice(norm.var());
+            v.push(norm.count() as f32);
+            train.extra.insert(EXTRA_PRIOR_NORM.into(), v);
+        }
         checkpoint::save(path, &self.net.model, Some(&train))?;
         Ok(())
     }
@@ -604,9 +694,12 @@ impl Ppo {
             1.0
         };
         let actor_trains = ramp > 0.0;
-        let opt = &mut self.net.opt;
+        let (opt, scope) = (&mut self.net.opt, self.net.scope);
         if actor_trains {
             opt.unfreeze_all();
+            if scope != BackwardScope::FULL {
+                opt.set_frozen(|e| !scope.trains(&e.name));
+            }
         } else {
             opt.freeze_all_except(&[ParamGroup::Value]);
         }
@@ -707,6 +800,28 @@ impl Ppo {
         mb.v_old[j] = self.values[i];
         mb.adv[j] = self.advantages[i];
         mb.ret[j] = self.returns[i];
+        if let Some(p) = &self.prior {
+            mb.prior_mu[j * ka..(j + 1) * ka].copy_from_slice(&p.mu[i * ka..(i + 1) * ka]);
+            mb.prior_log_std[j * ka..(j + 1) * ka].copy_from_slice(&p.log_std[i * ka..(i + 1) * ka]);
+        }
+    }
+
+    /// With a prior: its teacher-forced μ and log σ on every sample of this update, once.
+    fn evaluate_prior<R: Rollout + ?Sized>(&mut self, data: &R, n: usize) -> Result<(), PpoError> {
+        if self.prior.is_none() {
+            return Ok(());
+        }
+        let (cap, ka) = (self.mb.logp_old.len(), self.mb.ka);
+        for lo in (0..n).step_by(cap) {
+            let b = cap.min(n - lo);
+            self.gather_rows(data, lo, b);
+            let m = self.mb.view(b);
+            let p = self.prior.as_mut().expect("checked above");
+            let h = p.model.forward_train(&mut p.ws, m.obs, m.actions, false)?;
+            p.mu[lo * ka..(lo + b) * ka].copy_from_slice(h.mu);
+            p.log_std[lo * ka..(lo + b) * ka].copy_from_slice(h.log_std);
+        }
+        Ok(())
     }
 
     /// Copies the contiguous samples `lo..lo + b` (in (S, T, E) order) into minibatch rows `0..b`.
@@ -780,6 +895,7 @@ impl Ppo {
         if self.cfg.recompute_logp_old {
             self.recompute_logp_old(data, n)?;
         }
+        self.evaluate_prior(data, n)?;
         let p = self.probe(data, n)?;
         let probed = &self.probe_log_std[..p * self.mb.ka];
         st.policy_std_mean = probed.iter().map(|&l| f64::from(l).exp()).sum::<f64>() / probed.len().max(1) as f64;
@@ -811,13 +927,17 @@ impl Ppo {
                 st.approx_kl += m.ppo.approx_kl as f64;
                 st.clip_fraction += m.ppo.clip_frac as f64;
                 st.grad_norm += m.grad_norm as f64;
+                st.kl_prior += m.kl_prior as f64;
                 count += 1;
                 between_minibatches();
             }
         }
         let c = count.max(1) as f64;
-        for x in [&mut st.policy_loss, &mut st.value_loss, &mut st.entropy, &mut st.approx_kl, &mut st.clip_fraction, &mut st.grad_norm] {
+        for x in [&mut st.policy_loss, &mut st.value_loss, &mut st.entropy, &mut st.approx_kl, &mut st.clip_fraction, &mut st.grad_norm, &mut st.kl_prior] {
             *x /= c;
+        }
+        if self.prior.is_none() {
+            st.kl_prior = f64::NAN;
         }
         st.value_loss_rel = if ret_var > 0.0 { st.value_loss / ret_var } else { f64::NAN };
         st.update_kl = self.probe_kl(data, p)?;

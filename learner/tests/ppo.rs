@@ -173,7 +173,7 @@ fn train_minibatch_refuses_mismatched_slices() {
     let mut ppo = Ppo::new(&cfg).unwrap();
     let (b, ka) = (8, cfg.model.chunk_len * ACT_DIM);
     let (obs, act, z) = (vec![0.1; b * OBS_DIM], vec![0.0; b * ka], vec![0.0; b]);
-    let ok = Minibatch { obs: &obs, actions: &act, logp_old: &z, v_old: &z, advantages: &z, returns: &z };
+    let ok = Minibatch { obs: &obs, actions: &act, logp_old: &z, v_old: &z, advantages: &z, returns: &z, prior_mu: &[], prior_log_std: &[] };
     ppo.train_minibatch(&ok).unwrap();
     let short = Minibatch { actions: &act[..ka], ..ok };
     let e = ppo.train_minibatch(&short).unwrap_err().to_string();
@@ -211,4 +211,75 @@ fn init_std_scale_keeps_the_weights_and_shifts_the_bounds() {
     let err = Ppo::from_pretrained(&unshifted, &path).err().expect("a config that was not shifted is refused").to_string();
     assert!(err.contains("log_std") && err.contains("pre.safetensors"), "{err}");
     std::fs::remove_dir_all(&dir).ok();
+}
+
+/// Parameter-efficient fine-tuning: with `ppo.trainable = last_block` (or `heads`) only the
+/// scope's tensors move, every other one stays bit-identical, and the optimiser counts steps
+/// for those tensors only.
+#[test]
+fn pet_trains_only_its_part() {
+    use shared::config::Trainable;
+    use shared::nn::BackwardScope;
+    for t in [Trainable::LastBlock, Trainable::Heads] {
+        let mut cfg = config(64, 2, 1);
+        cfg.ppo.trainable = t;
+        let mut ppo = Ppo::new(&cfg).unwrap();
+        let mut buf = RolloutBuf::new(1, 2, 64, cfg.model.chunk_len);
+        fill(&mut buf, &ppo, 4, false, |o| o[3]);
+        let before = ppo.model().params().to_vec();
+        ppo.update(&buf, &mut || {}).unwrap();
+        let scope = BackwardScope::of(t, cfg.model.dec_layers);
+        let mut moved = 0;
+        for (i, e) in ppo.model().layout().entries().iter().enumerate() {
+            let same = ppo.model().params()[e.range()] == before[e.range()];
+            if scope.trains(&e.name) {
+                moved += usize::from(!same);
+                assert_eq!(ppo.optimizer().steps()[i], 2, "{t:?} {}", e.name);
+            } else {
+                assert!(same, "{t:?}: frozen {} moved", e.name);
+                assert_eq!(ppo.optimizer().steps()[i], 0, "{t:?} {}", e.name);
+            }
+        }
+        assert!(moved > 4, "{t:?}: the trainable part learns ({moved} tensors moved)");
+    }
+}
+
+/// KL-to-prior: the term is 0 at the start (the prior is the starting policy), and with a
+/// large β, updates from a policy away from its prior pull it back: the KL to the prior falls.
+#[test]
+fn kl_to_prior_pulls_the_policy_back() {
+    let mut cfg = config(64, 2, 2);
+    cfg.ppo.kl_prior_coef = 1.0;
+    cfg.ppo.schedule = shared::config::LrSchedule::Fixed;
+    cfg.ppo.actor_lr = 1e-3;
+    cfg.ppo.entropy_coef = 0.0;
+    assert!(Ppo::new(&cfg).err().unwrap().to_string().contains("train --init"));
+    let prior = shared::nn::ActorCritic::new(cfg.model.clone(), 8).unwrap();
+    // At the prior (the actor frozen for this update, so it stays there): the KL is zero.
+    let mut frozen = cfg.clone();
+    frozen.ppo.freeze_actor_iters = 1;
+    let mut at = Ppo::from_models(&frozen, prior.clone(), Some(prior.clone())).unwrap();
+    let mut buf = RolloutBuf::new(1, 2, 64, cfg.model.chunk_len);
+    fill(&mut buf, &at, 5, false, |_| 0.0);
+    let st = at.update(&buf, &mut || {}).unwrap();
+    assert!(st.kl_prior.abs() < 1e-6, "KL at the prior: {}", st.kl_prior);
+    // From another model: the prior term pulls it towards the prior.
+    let other = shared::nn::ActorCritic::new(cfg.model.clone(), 9).unwrap();
+    let mut ppo = Ppo::from_models(&cfg, other, Some(prior)).unwrap();
+    let mut kls = Vec::new();
+    for i in 0..4 {
+        fill(&mut buf, &ppo, 10 + i, false, |_| 0.0);
+        kls.push(ppo.update(&buf, &mut || {}).unwrap().kl_prior);
+    }
+    assert!(kls[3] < 0.8 * kls[0], "the KL to the prior falls: {kls:?}");
+    // A checkpoint carries the prior, so a resumed run keeps pulling towards the same policy.
+    let dir = std::env::temp_dir().join(format!("liftrl-ppo-prior-{}", std::process::id()));
+    std::fs::create_dir_all(&dir).unwrap();
+    let path = dir.join("it.safetensors");
+    ppo.save(&path).unwrap();
+    let mut back = Ppo::resume(&cfg, &path).unwrap();
+    fill(&mut buf, &ppo, 20, false, |_| 0.0);
+    let (a, b) = (ppo.update(&buf, &mut || {}).unwrap().kl_prior, back.update(&buf, &mut || {}).unwrap().kl_prior);
+    assert_eq!(a, b, "the resumed run has the same prior");
+    std::fs::remove_dir_all(&dir).unwrap();
 }

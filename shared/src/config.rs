@@ -140,6 +140,19 @@ pub enum LrSchedule {
     Adaptive,
 }
 
+/// Which part of the model PPO trains (parameter-efficient fine-tuning, seed 2).
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum Trainable {
+    /// Every tensor.
+    All,
+    /// The last decoder block, the decoder's final LayerNorm and the heads (μ/σ, V, Q); the
+    /// backward pass stops at that block.
+    LastBlock,
+    /// The heads and the decoder's final LayerNorm only; the backward pass stops there.
+    Heads,
+}
+
 /// PPO hyper-parameters. Defaults are rsl_rl's Franka lift settings (DESIGN §6).
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 #[serde(default, deny_unknown_fields)]
@@ -219,6 +232,15 @@ pub struct PpoConfig {
     /// 50 % (84 % with the mean action), and PPO can lower σ below the old floor; the `seed1`
     /// preset uses 0.25 (docs/results/ppo.md, "The σ floor").
     pub init_std_scale: f32,
+    /// What PPO trains (default: `all`): `last_block` or `heads` freeze the rest and stop the
+    /// backward pass there (seed 2's parameter-efficient fine-tuning).
+    pub trainable: Trainable,
+    /// β of the pull towards the pretrained policy (default: `0.0`, off; needs `train --init`):
+    /// the loss gains `β · mean over the minibatch of KL(π_θ ‖ π_pretrained)` on the chunk —
+    /// the sum over its k actions of the per-action Gaussian KL, both policies teacher-forced on
+    /// the stored chunk — with the frozen pretrained policy evaluated once per sample at the
+    /// start of each update.
+    pub kl_prior_coef: f32,
 }
 
 impl Default for PpoConfig {
@@ -245,6 +267,8 @@ impl Default for PpoConfig {
             lr_ramp_iters: 0,
             recompute_logp_old: false,
             init_std_scale: 1.0,
+            trainable: Trainable::All,
+            kl_prior_coef: 0.0,
         }
     }
 }
@@ -435,6 +459,9 @@ impl RunConfig {
             if !(v.is_finite() && v > 0.0) {
                 return Err(invalid(f, v.to_string(), "expected a positive number"));
             }
+        }
+        if !(o.kl_prior_coef.is_finite() && o.kl_prior_coef >= 0.0) {
+            return Err(invalid("ppo.kl_prior_coef", o.kl_prior_coef.to_string(), "expected a number >= 0"));
         }
         Ok(())
     }

@@ -60,9 +60,38 @@ pub struct Args {
     /// checkpoint, for a peer to time the same model (`bench/peers/torch_policy.py`).
     #[arg(long, value_name = "PATH")]
     save_model: Option<std::path::PathBuf>,
+    /// Training: which part of the model the PPO step trains (`ppo.trainable`): the backward
+    /// pass of `last-block` and `heads` stops at the frozen blocks.
+    #[arg(long, value_enum, default_value_t = TrainablePart::All)]
+    trainable: TrainablePart,
+    /// Training: add the KL-to-prior term with this β (`ppo.kl_prior_coef`; the prior is the
+    /// timed model itself, its μ and σ evaluated once beforehand, as the learner does per update).
+    #[arg(long, default_value_t = 0.0)]
+    kl_prior_coef: f32,
     /// Print one JSON object instead of a table.
     #[arg(long)]
     json: bool,
+}
+
+/// `ppo.trainable` on the command line.
+#[derive(clap::ValueEnum, Clone, Copy, Debug, PartialEq, Eq)]
+enum TrainablePart {
+    /// Every tensor.
+    All,
+    /// The last decoder block and the heads.
+    LastBlock,
+    /// The heads.
+    Heads,
+}
+
+impl TrainablePart {
+    fn config(self) -> shared::config::Trainable {
+        match self {
+            Self::All => shared::config::Trainable::All,
+            Self::LastBlock => shared::config::Trainable::LastBlock,
+            Self::Heads => shared::config::Trainable::Heads,
+        }
+    }
 }
 
 /// Median and spread of one measurement, per wall-clock second and per CPU second.
@@ -192,8 +221,16 @@ pub fn run(args: Args) -> anyhow::Result<()> {
         let mut rc = shared::config::RunConfig { model: model.config().clone(), ..Default::default() };
         (rc.pipeline.workers, rc.pipeline.envs_per_worker, rc.pipeline.learner_threads) = (1, b, args.threads);
         (rc.ppo.steps_per_env, rc.ppo.minibatches) = (k, 1);
+        (rc.ppo.trainable, rc.ppo.kl_prior_coef) = (args.trainable.config(), args.kl_prior_coef);
         rc.validate().context("the benchmark's PPO config")?;
-        let mut ppo = learner::ppo::Ppo::new(&rc)?;
+        let prior = (args.kl_prior_coef > 0.0).then(|| model.clone());
+        let (mut prior_mu, mut prior_log_std) = (Vec::new(), Vec::new());
+        if let Some(p) = &prior {
+            let mut ws = shared::nn::TrainWorkspace::with_threads(p, b, args.threads);
+            let h = pool.install(|| p.forward_train(&mut ws, &obs, &actions, false))?;
+            (prior_mu, prior_log_std) = (h.mu.to_vec(), h.log_std.to_vec());
+        }
+        let mut ppo = learner::ppo::Ppo::from_models(&rc, model.clone(), prior)?;
         let mb = learner::ppo::Minibatch {
             obs: &obs,
             actions: &actions,
@@ -201,6 +238,8 @@ pub fn run(args: Args) -> anyhow::Result<()> {
             v_old: &v_old,
             advantages: &adv,
             returns: &returns,
+            prior_mu: &prior_mu,
+            prior_log_std: &prior_log_std,
         };
         eprintln!("training (PPO minibatch step), minibatch {b}:");
         let rate = pool.install(|| {
@@ -230,6 +269,8 @@ pub fn run(args: Args) -> anyhow::Result<()> {
             "peak_gflops_per_thread": peak,
             "flops_per_chunk": flops.infer_per_chunk,
             "flops_per_train_sample": flops.train_step_per_sample,
+            "trainable": serde_json::to_value(args.trainable.config())?,
+            "kl_prior_coef": args.kl_prior_coef,
         });
         if let Some(r) = &infer {
             o["infer_chunks_per_s"] = r.median.into();
@@ -243,7 +284,10 @@ pub fn run(args: Args) -> anyhow::Result<()> {
             o["train_samples_per_cpu_s"] = r.cpu_median.into();
             o["train_samples_per_s_min"] = r.min.into();
             o["train_samples_per_s_max"] = r.max.into();
-            o["train_gflops"] = gflops(r, flops.train_step_per_sample).into();
+            // The FLOP count is the full step's: a partial backward does less, so no GFLOP/s.
+            if args.trainable == TrainablePart::All {
+                o["train_gflops"] = gflops(r, flops.train_step_per_sample).into();
+            }
         }
         println!("{o}");
     } else {
@@ -264,13 +308,13 @@ pub fn run(args: Args) -> anyhow::Result<()> {
         }
         if let Some(r) = &train {
             let g = gflops(r, flops.train_step_per_sample);
+            let gf = if args.trainable == TrainablePart::All { format!("  {g:.1} GFLOP/s{}", pct(g)) } else { format!(" (trainable: {:?})", args.trainable) };
             println!(
-                "training   batch {:>5}: {:>9.0} samples/s [{:.0} – {:.0}]  {g:.1} GFLOP/s{}; {} samples per CPU-second",
+                "training   batch {:>5}: {:>9.0} samples/s [{:.0} – {:.0}]{gf}; {} samples per CPU-second",
                 args.minibatch,
                 r.median,
                 r.min,
                 r.max,
-                pct(g),
                 r.cpu_median.map_or("?".into(), |c| format!("{c:.0}"))
             );
         }

@@ -86,6 +86,39 @@ pub fn gaussian_entropy(log_std: &[f32], batch: usize, coef: f32, d_log_std: &mu
     (s / batch as f64) as f32
 }
 
+/// Mean over `batch` samples of `KL(π ‖ π_prior)` on a sample's chunk, the sum over its
+/// actions of the Gaussian KL per dimension,
+/// `log σ_p − log σ + (σ² + (μ − μ_p)²) / (2σ_p²) − ½`. Adds `coef/batch` times its gradient:
+/// `(μ − μ_p)/σ_p²` to `d_mu` and `σ²/σ_p² − 1` to `d_log_std` (the prior gets none: it is
+/// frozen). The KL-to-prior term of the PPO loss (`ppo.kl_prior_coef`).
+#[allow(clippy::too_many_arguments)]
+pub fn kl_to_prior(
+    mu: &[f32],
+    log_std: &[f32],
+    prior_mu: &[f32],
+    prior_log_std: &[f32],
+    batch: usize,
+    coef: f32,
+    d_mu: &mut [f32],
+    d_log_std: &mut [f32],
+) -> f32 {
+    if batch == 0 {
+        return 0.0;
+    }
+    let g = coef / batch as f32;
+    let mut kl = 0.0f64;
+    for j in 0..mu.len() {
+        let (ls, lp) = (log_std[j], prior_log_std[j]);
+        let inv_p2 = (-2.0 * lp).exp();
+        let var = (2.0 * ls).exp();
+        let dm = mu[j] - prior_mu[j];
+        kl += (lp - ls + 0.5 * (var + dm * dm) * inv_p2 - 0.5) as f64;
+        d_mu[j] += g * dm * inv_p2;
+        d_log_std[j] += g * (var * inv_p2 - 1.0);
+    }
+    (kl / batch as f64) as f32
+}
+
 /// Statistics of a PPO minibatch.
 #[derive(Clone, Copy, Debug, Default, PartialEq)]
 pub struct PpoStats {
@@ -274,6 +307,31 @@ mod tests {
         let exact: f64 = ls.iter().map(|&l| l as f64 + 0.5 * (1.0 + (2.0 * std::f64::consts::PI).ln())).sum::<f64>() / 2.0;
         assert!((h as f64 - exact).abs() < 1e-5);
         check_grad("entropy", &mut ls, &d, 1e-2, |l| gaussian_entropy(l, 2, 1.0, &mut [0.0; 6]) as f64);
+    }
+
+    #[test]
+    fn kl_to_prior_value_and_gradient() {
+        let (b, d) = (3, 4);
+        let mut mu = randn(b * d, 1.0, 60);
+        let mut ls = randn(b * d, 0.4, 61);
+        let (pm, pl) = (randn(b * d, 1.0, 62), randn(b * d, 0.4, 63));
+        let (mut dmu, mut dls) = (vec![0.0; b * d], vec![0.0; b * d]);
+        let kl = kl_to_prior(&mu, &ls, &pm, &pl, b, 0.7, &mut dmu, &mut dls);
+        // Closed form in f64.
+        let exact: f64 = (0..b * d)
+            .map(|j| {
+                let (s, sp) = ((ls[j] as f64).exp(), (pl[j] as f64).exp());
+                (sp / s).ln() + (s * s + (mu[j] as f64 - pm[j] as f64).powi(2)) / (2.0 * sp * sp) - 0.5
+            })
+            .sum::<f64>()
+            / b as f64;
+        assert!((kl as f64 - exact).abs() < 1e-5, "{kl} vs {exact}");
+        // Zero against itself, positive otherwise.
+        assert!(kl_to_prior(&pm, &pl, &pm, &pl, b, 1.0, &mut [0.0; 12], &mut [0.0; 12]).abs() < 1e-6);
+        let f = |mu: &[f32], ls: &[f32]| 0.7 * kl_to_prior(mu, ls, &pm, &pl, b, 0.0, &mut [0.0; 12], &mut [0.0; 12]) as f64;
+        let (mu0, ls0) = (mu.clone(), ls.clone());
+        check_grad("kl-to-prior dμ", &mut mu, &dmu, 1e-2, |m| f(m, &ls0));
+        check_grad("kl-to-prior dlogσ", &mut ls, &dls, 1e-2, |l| f(&mu0, l));
     }
 
     #[test]

@@ -99,4 +99,4 @@ pub use optim::{polyak_update, AdamW, AdamWConfig, OptimError, StepStats};
 pub use ops::{LayerNorm, Linear};
 pub use params::{Init, LayoutBuilder, ParamEntry, ParamGroup, ParamLayout};
 pub use simd::simd_peak;
-pub use train::{TrainWorkspace, MICRO_BATCH};
+pub use train::{BackwardScope, TrainWorkspace, MICRO_BATCH};

@@ -57,7 +57,7 @@ impl ObsNorm {
 
     /// Replaces the statistics (from a checkpoint or a weights sample). Lengths must match
     /// `dim`; the caller validates them.
-    pub(crate) fn set_stats(&mut self, mean: &[f32], var: &[f32], count: f64) {
+    pub fn set_stats(&mut self, mean: &[f32], var: &[f32], count: f64) {
         self.mean.copy_from_slice(mean);
         self.var.copy_from_slice(var);
         self.count = count;

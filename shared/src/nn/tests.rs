@@ -133,6 +133,41 @@ fn whole_model_gradient_matches_finite_differences() {
     }
 }
 
+/// A scoped backward (parameter-efficient fine-tuning) gives exactly the full backward's
+/// gradient on the tensors it trains and leaves every other one untouched.
+#[test]
+fn scoped_backward_is_the_full_gradient_on_its_tensors() {
+    use crate::config::Trainable;
+    let (b, k) = (3, 2);
+    let (model, obs) = model_with_norm(tiny(k), 11, b);
+    let actions = randn(b * k * 8, 1.0, 12);
+    let (w_mu, w_ls, w_v, w_q) = (randn(b * k * 8, 1.0, 13), randn(b * k * 8, 1.0, 14), randn(b, 1.0, 15), randn(b, 1.0, 16));
+    let d = HeadGrads { mu: &w_mu, log_std: &w_ls, value: &w_v, q: &w_q };
+    let mut ws = TrainWorkspace::new(&model, b);
+    model.forward_train(&mut ws, &obs, &actions, true).unwrap();
+    let mut full = vec![0.0; model.num_params()];
+    model.backward(&mut ws, &d, &mut full).unwrap();
+    let layers = model.config().dec_layers;
+    for t in [Trainable::LastBlock, Trainable::Heads] {
+        let scope = BackwardScope::of(t, layers);
+        let mut g = vec![0.0; model.num_params()];
+        model.backward_scoped(&mut ws, &d, &mut g, scope).unwrap();
+        let mut trained = 0;
+        for e in model.layout().entries() {
+            if scope.trains(&e.name) {
+                trained += 1;
+                assert_eq!(&g[e.range()], &full[e.range()], "{t:?}: {}", e.name);
+                assert!(full[e.range()].iter().any(|&v| v != 0.0), "{t:?}: {} has a gradient", e.name);
+            } else {
+                assert!(g[e.range()].iter().all(|&v| v == 0.0), "{t:?}: {} is outside the scope", e.name);
+            }
+        }
+        let want = |n: &str| n.starts_with("head.") || n.starts_with("dec.ln_f.") || (t == Trainable::LastBlock && n.starts_with(&format!("dec.{}.", layers - 1)));
+        assert_eq!(trained, model.layout().entries().iter().filter(|e| want(&e.name)).count(), "{t:?}");
+    }
+    assert!(model.layout().entries().iter().all(|e| BackwardScope::FULL.trains(&e.name)));
+}
+
 /// The backward accumulates and skips heads whose gradient slice is empty.
 #[test]
 fn backward_accumulates_and_skips_absent_heads() {

@@ -290,7 +290,7 @@ impl TrainShard {
     }
 
     /// Backward of the last forward, accumulating into `g`.
-    fn backward(&mut self, m: &ActorCritic, dh: &HeadGrads<'_>, g: &mut [f32]) {
+    fn backward(&mut self, m: &ActorCritic, dh: &HeadGrads<'_>, g: &mut [f32], scope: BackwardScope) {
         let n = self.n;
         if n == 0 {
             return;
@@ -344,7 +344,7 @@ impl TrainShard {
             net.dec_ln.backward(p, g, d_x, &self.d_h[..c * nt], x_last, &lnf.mean, &lnf.rstd, &mut self.ln_scratch, nt);
             let self_dims = AttnDims { n: np, tq: t, tk: t, heads: d.h, dh: d.dh, causal: true };
             let cross_dims = AttnDims { n: np, tq: t, tk: E, heads: d.h, dh: d.dh, causal: false };
-            for (l, blk) in net.dec.iter().enumerate().rev() {
+            for (l, blk) in net.dec.iter().enumerate().rev().take_while(|(l, _)| *l >= scope.dec_from) {
                 let (sa, ca, ff) = (&self.dec_sa[l], &self.dec_ca[l], &self.dec_ff[l]);
                 let (d_h, d_wide, d_y) = (&mut self.d_h[..c * nt], &mut self.d_wide[..], &mut self.d_y[..c * nt]);
                 let scratch = &mut self.ln_scratch;
@@ -356,10 +356,14 @@ impl TrainShard {
                 attention_backward(&mut self.d_cq, dk, dv, d_y, nt, &ca.q, nt, ck, cv, ne, &ca.att, cross_dims);
                 blk.cq.backward(p, g, Some((&mut *d_h, nt, false)), &self.d_cq, nt, fm(&ca.h, nt, c, nt));
                 let x = fm(&self.enc_out, ne, c, ne);
-                blk.ckv.backward(p, g, Some((&mut self.d_enc_out[..], ne, true)), &self.d_ckv, ne, x);
+                let d_enc = scope.encoder.then_some((&mut self.d_enc_out[..], ne, true));
+                blk.ckv.backward(p, g, d_enc, &self.d_ckv, ne, x);
                 blk.ln2.backward(p, g, d_x, d_h, &sa.x_mid[..c * nt], &ca.ln.mean, &ca.ln.rstd, scratch, nt);
                 let xin = &self.dec_x[l][..c * nt];
                 self_backward(p, g, sa, &blk.ln1, &blk.qkv, &blk.out, xin, d_x, d_h, d_wide, d_y, scratch, nt, c, self_dims);
+            }
+            if scope.dec_from > 0 {
+                return self.backward_v_head(m, dh, g, scope);
             }
             // ---- decoder embeddings: start, positions, action embedding
             bias_grad(&mut g[net.start..net.start + c], d_x, nt, np);
@@ -371,6 +375,14 @@ impl TrainShard {
             }
         }
 
+        self.backward_v_head(m, dh, g, scope);
+    }
+
+    /// The V head's backward, then (in scope) the encoder's.
+    fn backward_v_head(&mut self, m: &ActorCritic, dh: &HeadGrads<'_>, g: &mut [f32], scope: BackwardScope) {
+        let (p, net, d) = (m.params(), m.net(), m.dims());
+        let (np, c, f, hh, n) = (self.np, d.c, d.f, d.hh, self.n);
+        let ne = E * np;
         // ---- V head on encoder token 0
         if !dh.value.is_empty() {
             self.d_scalar[..n].copy_from_slice(dh.value);
@@ -379,7 +391,11 @@ impl TrainShard {
             net.v.fc2.backward(p, g, Some((&mut *d_hid, np, false)), &self.d_scalar, np, fm(&self.v_act, np, hh, np));
             gelu_backward(d_hid, &self.v_grad[..hh * np]);
             let x = fm(&self.enc_out, np, c, ne);
-            net.v.fc1.backward(p, g, Some((&mut self.d_enc_out[..], ne, true)), d_hid, np, x);
+            let d_enc = scope.encoder.then_some((&mut self.d_enc_out[..], ne, true));
+            net.v.fc1.backward(p, g, d_enc, d_hid, np, x);
+        }
+        if !scope.encoder {
+            return;
         }
 
         // ---- encoder, in reverse
@@ -599,6 +615,54 @@ impl TrainWorkspace {
     }
 }
 
+/// How far back a backward pass goes (parameter-efficient fine-tuning): the decoder blocks from
+/// `dec_from` on (and the decoder's final LayerNorm and the heads) always, the earlier decoder
+/// blocks and the decoder's embeddings only when `dec_from = 0`, the encoder and the observation
+/// embeddings only with `encoder`. Gradients of the tensors it skips are left as they were
+/// (untouched, so zero in a zeroed slab); the tensors it reaches get exactly the full
+/// backward's gradients.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub struct BackwardScope {
+    /// First decoder block the backward reaches.
+    pub dec_from: usize,
+    /// Whether it reaches the encoder (and the gradient flows into the encoder output).
+    pub encoder: bool,
+}
+
+impl BackwardScope {
+    /// The whole model.
+    pub const FULL: Self = Self { dec_from: 0, encoder: true };
+
+    /// The scope of [`Trainable`](crate::config::Trainable) for a model with `dec_layers`
+    /// decoder blocks.
+    pub fn of(t: crate::config::Trainable, dec_layers: usize) -> Self {
+        use crate::config::Trainable;
+        match t {
+            Trainable::All => Self::FULL,
+            Trainable::LastBlock => Self { dec_from: dec_layers.saturating_sub(1), encoder: false },
+            Trainable::Heads => Self { dec_from: dec_layers, encoder: false },
+        }
+    }
+
+    /// Whether the tensor called `name` gets its gradient in this scope (the optimiser freezes
+    /// the others).
+    pub fn trains(&self, name: &str) -> bool {
+        if self.encoder && self.dec_from == 0 {
+            return true;
+        }
+        if name.starts_with("head.") || name.starts_with("dec.ln_f.") {
+            return true;
+        }
+        if name.starts_with("enc.") {
+            return self.encoder;
+        }
+        match name.strip_prefix("dec.").and_then(|r| r.split('.').next()).and_then(|l| l.parse::<usize>().ok()) {
+            Some(l) => l >= self.dec_from,
+            None => self.dec_from == 0, // dec.start, dec.act_embed, dec.pos_embed
+        }
+    }
+}
+
 impl ActorCritic {
     /// One teacher-forced pass over `obs [B, 36]` (raw; normalised inside) and the action
     /// chunks `actions [B, k, 8]`: μ and log σ of every a_i given s and a_{<i}, V(s), and, if
@@ -647,6 +711,11 @@ impl ActorCritic {
     /// layout). An empty slice in `d` means "no gradient" for that head (its backward is
     /// skipped).
     pub fn backward(&self, ws: &mut TrainWorkspace, d: &HeadGrads<'_>, grads: &mut [f32]) -> Result<(), NnError> {
+        self.backward_scoped(ws, d, grads, BackwardScope::FULL)
+    }
+
+    /// [`backward`](Self::backward) reaching only the layers of `scope`.
+    pub fn backward_scoped(&self, ws: &mut TrainWorkspace, d: &HeadGrads<'_>, grads: &mut [f32], scope: BackwardScope) -> Result<(), NnError> {
         if ws.fingerprint != self.fingerprint() {
             return Err(NnError::WorkspaceMismatch);
         }
@@ -681,7 +750,7 @@ impl ActorCritic {
         };
         if count <= per_thread {
             for (j, s) in ws.shards[..count].iter_mut().enumerate() {
-                s.backward(self, &shard_grads(j), grads);
+                s.backward(self, &shard_grads(j), grads, scope);
             }
             return Ok(());
         }
@@ -691,13 +760,13 @@ impl ActorCritic {
         let used = rest.len().div_ceil(per_thread);
         let private = &mut ws.grads[..used];
         rayon::join(
-            || first.iter_mut().enumerate().for_each(|(j, s)| s.backward(self, &shard_grads(j), grads)),
+            || first.iter_mut().enumerate().for_each(|(j, s)| s.backward(self, &shard_grads(j), grads, scope)),
             || {
                 rest.par_chunks_mut(per_thread).zip(private.par_iter_mut()).enumerate().for_each(|(ti, (chunk, g))| {
                     g.resize(np, 0.0);
                     g.fill(0.0);
                     for (jj, s) in chunk.iter_mut().enumerate() {
-                        s.backward(self, &shard_grads((ti + 1) * per_thread + jj), g);
+                        s.backward(self, &shard_grads((ti + 1) * per_thread + jj), g, scope);
                     }
                 })
             },
