@@ -201,6 +201,8 @@ fn prepare(args: &Args) -> anyhow::Result<(RunDir, RunConfig, bool, std::fs::Fil
         let model = shared::nn::checkpoint::load_model(init, None).with_context(|| format!("--init {}", init.display()))?;
         cfg.model = model.config().with_std_scale(cfg.ppo.init_std_scale);
         cfg.validate()?;
+    } else if cfg.ppo.kl_prior_coef > 0.0 {
+        bail!("ppo.kl_prior_coef = {} pulls towards a pretrained policy: give it with --init CHECKPOINT", cfg.ppo.kl_prior_coef);
     }
     let name = args.name.clone().unwrap_or_else(timestamp_name);
     let run = RunDir::new(args.runs_dir.join(&name));
