@@ -199,3 +199,31 @@ print(json.dumps({"ends": ends, "demos": int(meta["demos"]), "synthetic_from": i
     assert!(e.contains("--model") || e.contains("--jitter"), "{e}");
     assert!(!p("x.mcap").exists() && !p("y.mcap").exists() && !p("z.mcap").exists());
 }
+
+/// `liftrl experiment augment` on a tiny budget: every condition gets its dataset, both
+/// pretrainings and both evaluations, the fine-tuning runs report their update time, and a
+/// second invocation reuses every step.
+#[test]
+fn the_augment_experiment_runs_end_to_end_and_resumes() {
+    let dir = TempDir::new("aug-exp");
+    let out = dir.path().join("exp");
+    let args = [
+        "experiment", "augment", "--out", s(&out), "--aug-seeds", "1", "--aug-demos", "40", "--aug-ratio", "1", "--pretrain-steps", "20", "--batch", "32",
+        "--gen-steps", "30", "--small-eval-envs", "4", "--online-iterations", "1", "--envs", "8", "--freeze", "0", "--ramp", "0",
+    ];
+    ok(&args);
+    let md = std::fs::read_to_string(out.join("augment.md")).unwrap();
+    for row in ["No-Gen (real only)", "Gaussian jitter (control)", "RealNVP", "Diffusion, no VG", "Diffusion + VG", "Real ×10 (ceiling)"] {
+        let line = md.lines().find(|l| l.starts_with(&format!("| {row} |"))).unwrap_or_else(|| panic!("no row {row}:\n{md}"));
+        assert_eq!(line.matches(" % [").count(), 4, "{line}");
+    }
+    let ft: Vec<&str> = md.lines().filter(|l| l.starts_with("| nogen |") || l.starts_with("| diffusion_vg |")).collect();
+    assert_eq!(ft.len(), 6, "{md}");
+    for name in ["s1_real", "s1_jitter", "s1_flow", "s1_diffusion", "s1_diffusion_vg", "s1_ceiling"] {
+        assert!(Demos::read(&out.join(format!("data/{name}.mcap"))).is_ok(), "{name}");
+    }
+    assert!(std::fs::read_to_string(out.join("results.md")).unwrap().contains("## Augmentation"));
+    let again = run(&args, T);
+    let err = String::from_utf8_lossy(&again.stderr);
+    assert!(again.status.success() && !err.contains(": liftrl "), "the rerun reuses every step:\n{err}");
+}

@@ -113,6 +113,34 @@ pub struct Args {
     /// Master seed of every step.
     #[arg(long, default_value_t = 0)]
     pub seed: u64,
+    /// augment: real demonstrations of the small set (the ceiling has 10×).
+    #[arg(long, default_value_t = 1000)]
+    pub aug_demos: u64,
+    /// augment: expert action noise of its demonstrations (a noisier expert leaves the
+    /// filters something to select).
+    #[arg(long, default_value_t = 0.3)]
+    pub aug_noise: f32,
+    /// augment: seeds (each a fresh real set, generators and pretrainings).
+    #[arg(long, value_delimiter = ',', default_value = "1,2,3")]
+    pub aug_seeds: Vec<u64>,
+    /// augment: synthetic control steps per real one.
+    #[arg(long, default_value_t = 9.0)]
+    pub aug_ratio: f64,
+    /// augment: the jitter control's noise (per-dimension standard deviations).
+    #[arg(long, default_value_t = 0.05)]
+    pub aug_jitter: f32,
+    /// augment: the fraction value guidance keeps.
+    #[arg(long, default_value_t = 0.5)]
+    pub aug_vg_keep: f64,
+    /// augment: generator training steps.
+    #[arg(long, default_value_t = 10_000)]
+    pub gen_steps: u64,
+    /// augment: PPO iterations of each fine-tuning run (0: the offline table only).
+    #[arg(long, default_value_t = 0)]
+    pub online_iterations: u64,
+    /// augment: β of the KL-to-prior fine-tuning runs.
+    #[arg(long, default_value_t = 0.05)]
+    pub kl_prior_coef: f32,
     /// Rerun steps whose outputs exist.
     #[arg(long)]
     pub force: bool,
@@ -128,7 +156,9 @@ Examples:
   liftrl experiment table1 --out experiments --iterations 400 --threshold 0.9
   liftrl experiment chunks --out experiments --chunks 1,4,8 --chunk-iterations 400
   liftrl experiment all --out /tmp/quick --demos 500 --pretrain-steps 300 --eval-envs 16 \\
-      --eval-episodes 1 --iterations 20 --chunk-iterations 10 --envs 16";
+      --eval-episodes 1 --iterations 20 --chunk-iterations 10 --envs 16
+  liftrl experiment augment --out experiments/augment --pretrain-steps 3000 --small-eval-envs 200
+  liftrl experiment augment --out experiments/augment --online-iterations 200";
 
 /// The comparison to run.
 #[derive(clap::ValueEnum, Clone, Copy, Debug, PartialEq, Eq)]
@@ -139,29 +169,33 @@ pub enum Which {
     Table2,
     /// Chunk length 1/4/8.
     Chunks,
-    /// All three.
+    /// All three of seed 1.
     All,
+    /// Seed 2: generative augmentation of a small noisy set (No-Gen, jitter, RealNVP,
+    /// Diffusion, Diffusion + VG, 10× real), offline BC-NLL and ArCHer; optionally ArCHer → PPO
+    /// with PET and KL-to-prior (`--online-iterations`).
+    Augment,
 }
 
 /// What a step did (saved in `steps/<name>.json`).
 #[derive(Clone, Debug, Serialize, Deserialize)]
-struct StepRecord {
-    name: String,
-    command: String,
-    wall_s: f64,
-    load_start: Option<f64>,
-    load_end: Option<f64>,
-    stdout: String,
+pub(super) struct StepRecord {
+    pub(super) name: String,
+    pub(super) command: String,
+    pub(super) wall_s: f64,
+    pub(super) load_start: Option<f64>,
+    pub(super) load_end: Option<f64>,
+    pub(super) stdout: String,
 }
 
 /// Runs the steps and remembers them.
-struct Runner {
+pub(super) struct Runner {
     exe: PathBuf,
     dir: PathBuf,
     force: bool,
     /// `--set` overrides of `env.*` keys, passed to every `eval`.
     env_sets: Vec<String>,
-    done: Vec<StepRecord>,
+    pub(super) done: Vec<StepRecord>,
 }
 
 /// Shell-quotes an argument for display.
@@ -188,13 +222,13 @@ impl Runner {
         })
     }
 
-    fn path(&self, rel: &str) -> PathBuf {
+    pub(super) fn path(&self, rel: &str) -> PathBuf {
         self.dir.join(rel)
     }
 
     /// Runs `liftrl args…` unless `output` exists (and a record of the step does), returning
     /// the record.
-    fn step(&mut self, name: &str, args: &[String], output: &Path) -> anyhow::Result<StepRecord> {
+    pub(super) fn step(&mut self, name: &str, args: &[String], output: &Path) -> anyhow::Result<StepRecord> {
         let record_path = self.path(&format!("steps/{name}.json"));
         let command = std::iter::once("liftrl".to_string()).chain(args.iter().map(|a| quote(a))).collect::<Vec<_>>().join(" ");
         if !self.force && output.exists() {
@@ -238,7 +272,7 @@ impl Runner {
     }
 
     /// `liftrl eval … --json` of a checkpoint (or `--policy expert`).
-    fn eval(
+    pub(super) fn eval(
         &mut self,
         name: &str,
         policy: &[String],
@@ -274,13 +308,13 @@ impl Runner {
 
 /// The fields of `liftrl eval --json` the tables use.
 #[derive(Clone, Debug, Deserialize)]
-struct Eval {
-    success_rate: f64,
-    ci95: [f64; 2],
-    episodes: u64,
-    threshold_m: f64,
-    lift_rate: f64,
-    mean_return: f64,
+pub(super) struct Eval {
+    pub(super) success_rate: f64,
+    pub(super) ci95: [f64; 2],
+    pub(super) episodes: u64,
+    pub(super) threshold_m: f64,
+    pub(super) lift_rate: f64,
+    pub(super) mean_return: f64,
 }
 
 /// Runs `liftrl experiment`.
@@ -291,10 +325,17 @@ pub fn run(args: Args) -> anyhow::Result<()> {
     let started = Instant::now();
     let mut sections = Vec::new();
     type Section = fn(&mut Runner, &Args) -> anyhow::Result<String>;
-    let plan: [(Which, &str, Section); 3] =
-        [(Which::Table2, "table2", table2), (Which::Table1, "table1", table1), (Which::Chunks, "chunks", chunks)];
+    if args.which == Which::Augment {
+        super::experiment_augment::check(&args)?;
+    }
+    let plan: [(Which, &str, Section); 4] = [
+        (Which::Table2, "table2", table2),
+        (Which::Table1, "table1", table1),
+        (Which::Chunks, "chunks", chunks),
+        (Which::Augment, "augment", super::experiment_augment::augment),
+    ];
     for (which, name, section) in plan {
-        if args.which == which || args.which == Which::All {
+        if args.which == which || (args.which == Which::All && which != Which::Augment) {
             let md = section(&mut r, &args)?;
             // Written as soon as the section is done: a long experiment shows its tables early.
             let p = r.path(&format!("{name}.md"));
@@ -312,7 +353,7 @@ pub fn run(args: Args) -> anyhow::Result<()> {
         b["git_dirty"],
         b["cargo_lock_sha256"].as_str().unwrap_or("?")
     );
-    for name in ["table2", "table1", "chunks"] {
+    for name in ["table2", "table1", "chunks", "augment"] {
         if let Ok(t) = std::fs::read_to_string(r.path(&format!("{name}.md"))) {
             all.push_str(&t);
             all.push('\n');
@@ -390,7 +431,7 @@ fn demos(r: &mut Runner, a: &Args) -> anyhow::Result<PathBuf> {
     Ok(path)
 }
 
-fn pct(x: f64) -> String {
+pub(super) fn pct(x: f64) -> String {
     format!("{:.1} %", 100.0 * x)
 }
 
@@ -398,13 +439,13 @@ fn with_ci(e: &Eval) -> String {
     format!("{} [{:.1}, {:.1}]", pct(e.success_rate), 100.0 * e.ci95[0], 100.0 * e.ci95[1])
 }
 
-fn load(rec: &StepRecord) -> String {
+pub(super) fn load(rec: &StepRecord) -> String {
     let f = |l: Option<f64>| l.map_or("?".into(), |l| format!("{l:.1}"));
     format!("load {}→{}", f(rec.load_start), f(rec.load_end))
 }
 
 /// The "Commands" list of a table: every step it used, with wall-clock and load.
-fn commands(recs: &[StepRecord]) -> String {
+pub(super) fn commands(recs: &[StepRecord]) -> String {
     let mut s = String::from("Commands (wall-clock on this machine, 1-minute load average at start→end):\n\n");
     let mut seen = std::collections::HashSet::new();
     for rec in recs.iter().filter(|r| seen.insert(r.name.clone())) {
@@ -502,11 +543,11 @@ fn table2(r: &mut Runner, a: &Args) -> anyhow::Result<String> {
 }
 
 /// First iteration whose rolling success reaches `thr`.
-fn first_reaching(csv: &Csv, thr: f64) -> Option<f64> {
+pub(super) fn first_reaching(csv: &Csv, thr: f64) -> Option<f64> {
     csv.series("iteration", "train/success_rate").into_iter().find(|&(_, s)| s >= thr).map(|(i, _)| i)
 }
 
-fn train_args(r: &Runner, a: &Args, name: &str, iterations: u64, extra: &[String]) -> Vec<String> {
+pub(super) fn train_args(r: &Runner, a: &Args, name: &str, iterations: u64, extra: &[String]) -> Vec<String> {
     let mut v: Vec<String> = vec![
         "train".into(),
         "--runs-dir".into(),
@@ -531,12 +572,12 @@ fn train_args(r: &Runner, a: &Args, name: &str, iterations: u64, extra: &[String
 }
 
 /// `--set K=V` for every experiment-wide override.
-fn sets(a: &Args) -> Vec<String> {
+pub(super) fn sets(a: &Args) -> Vec<String> {
     a.set.iter().flat_map(|s| ["--set".to_string(), s.clone()]).collect()
 }
 
 /// Runs a PPO training step; an unfinished run directory (interrupted) is removed first.
-fn train(r: &mut Runner, name: &str, args: &[String]) -> anyhow::Result<(Csv, StepRecord)> {
+pub(super) fn train(r: &mut Runner, name: &str, args: &[String]) -> anyhow::Result<(Csv, StepRecord)> {
     let run = r.path(&format!("runs/{name}"));
     let fin = run.join("checkpoints/final.safetensors");
     if run.exists() && (r.force || !fin.exists()) {

@@ -7,6 +7,7 @@ mod bench_sim;
 mod demos;
 mod eval;
 mod experiment;
+mod experiment_augment;
 mod export;
 pub(crate) mod machine;
 mod plot;
