@@ -209,7 +209,7 @@ pub fn augment(r: &mut Runner, a: &Args) -> anyhow::Result<String> {
         md.push_str("| start | variant | seed | first ≥ threshold | env steps then | final success | s / update |\n|---|---|---|---|---|---|---|\n");
         let variants: [(&str, &str, Vec<String>); 3] = [
             ("plain", "plain", vec![]),
-            ("PET (last block)", "pet", vec!["--set".into(), "ppo.trainable=\"last_block\"".into()]),
+            ("PET (last block)", "pet", vec!["--set".into(), "ppo.trainable=last_block".into()]),
             ("KL-to-prior", "kl", vec!["--set".into(), format!("ppo.kl_prior_coef={}", a.kl_prior_coef)]),
         ];
         for (seed, cond, ck) in &starts {
