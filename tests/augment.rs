@@ -16,26 +16,6 @@ use util::*;
 
 const T: Duration = Duration::from_secs(300);
 
-fn ok(args: &[&str]) -> std::process::Output {
-    let out = run(args, T);
-    assert!(out.status.success(), "liftrl {args:?} failed:\n{}", String::from_utf8_lossy(&out.stderr));
-    out
-}
-
-fn fails(args: &[&str]) -> String {
-    let out = run(args, T);
-    let err = String::from_utf8_lossy(&out.stderr).into_owned();
-    assert!(!out.status.success(), "liftrl {args:?} succeeded; stderr:\n{err}");
-    err
-}
-
-fn json(out: &std::process::Output) -> serde_json::Value {
-    serde_json::from_slice(&out.stdout).unwrap_or_else(|e| panic!("not JSON ({e}): {}", String::from_utf8_lossy(&out.stdout)))
-}
-
-fn s(p: &Path) -> &str {
-    p.to_str().unwrap()
-}
 
 fn demos(dir: &Path) -> std::path::PathBuf {
     let p = dir.join("demos.mcap");

@@ -5,35 +5,11 @@ mod util;
 
 use std::collections::BTreeMap;
 use std::path::Path;
-use std::time::Duration;
 
 use shared::dataset::{Demos, Ending, END_TOPIC, STEP_TOPIC};
 use shared::layout::{ACT_DIM, OBS_DIM};
 use util::*;
 
-const T: Duration = Duration::from_secs(300);
-
-fn ok(args: &[&str]) -> std::process::Output {
-    let out = run(args, T);
-    assert!(out.status.success(), "liftrl {args:?} failed:\n{}", String::from_utf8_lossy(&out.stderr));
-    out
-}
-
-/// Runs a command that must fail; returns its stderr.
-fn fails(args: &[&str]) -> String {
-    let out = run(args, T);
-    let err = String::from_utf8_lossy(&out.stderr).into_owned();
-    assert!(!out.status.success(), "liftrl {args:?} succeeded; stderr:\n{err}");
-    err
-}
-
-fn json(out: &std::process::Output) -> serde_json::Value {
-    serde_json::from_slice(&out.stdout).unwrap_or_else(|e| panic!("not JSON ({e}): {}", String::from_utf8_lossy(&out.stdout)))
-}
-
-fn s(p: &Path) -> &str {
-    p.to_str().unwrap()
-}
 
 /// Every float the file holds is the simulator's, bit for bit: the test replays the same
 /// expert on the same envs (seed, env count, noise) and compares observations, actions,

@@ -33,6 +33,31 @@ pub fn run(args: &[&str], timeout: Duration) -> Output {
     }
 }
 
+/// Runs `liftrl args…` (5-minute deadline), which must succeed; returns its output.
+pub fn ok(args: &[&str]) -> Output {
+    let out = run(args, Duration::from_secs(300));
+    assert!(out.status.success(), "liftrl {args:?} failed:\n{}", String::from_utf8_lossy(&out.stderr));
+    out
+}
+
+/// Runs a command that must fail; returns its stderr.
+pub fn fails(args: &[&str]) -> String {
+    let out = run(args, Duration::from_secs(300));
+    let err = String::from_utf8_lossy(&out.stderr).into_owned();
+    assert!(!out.status.success(), "liftrl {args:?} succeeded; stderr:\n{err}");
+    err
+}
+
+/// The JSON object a `--json` command printed.
+pub fn json(out: &Output) -> serde_json::Value {
+    serde_json::from_slice(&out.stdout).unwrap_or_else(|e| panic!("not JSON ({e}): {}", String::from_utf8_lossy(&out.stdout)))
+}
+
+/// A path as a command-line argument.
+pub fn s(p: &Path) -> &str {
+    p.to_str().unwrap()
+}
+
 /// Sends `sig` to `pid`.
 pub fn signal(pid: u32, sig: i32) {
     // SAFETY: kill(2) has no memory effects on this process.

@@ -351,7 +351,6 @@ pub struct DdpmTrainer {
     eps: Vec<f32>,
     xt: Vec<f32>,
     steps: Vec<usize>,
-    steps_done: u64,
 }
 
 impl DdpmTrainer {
@@ -377,7 +376,6 @@ impl DdpmTrainer {
             eps: vec![0.0; batch * d],
             xt: vec![0.0; batch * d],
             steps: vec![0; batch],
-            steps_done: 0,
             model,
         }
     }
@@ -385,14 +383,6 @@ impl DdpmTrainer {
     /// The model being trained.
     pub fn model(&self) -> &Ddpm {
         &self.model
-    }
-    /// Consumes the trainer.
-    pub fn into_model(self) -> Ddpm {
-        self.model
-    }
-    /// Gradient steps taken.
-    pub fn steps_done(&self) -> u64 {
-        self.steps_done
     }
 
     /// Sets the learning rate (a schedule is the caller's).
@@ -445,7 +435,6 @@ impl DdpmTrainer {
             .collect();
         reduce_grads(&mut self.grads);
         let st = self.opt.step(&mut self.model.params, &mut self.grads[0])?;
-        self.steps_done += 1;
         Ok(DdpmStats { loss: losses.iter().sum::<f64>() / (b * d) as f64, grad_norm: st.grad_norm as f64 })
     }
 }

@@ -351,7 +351,6 @@ pub struct FlowTrainer {
     batch: usize,
     caches: Vec<FlowCache>,
     grads: Vec<Vec<f32>>,
-    steps_done: u64,
 }
 
 impl FlowTrainer {
@@ -361,20 +360,12 @@ impl FlowTrainer {
         let n_shards = threads.clamp(1, batch.max(1));
         let caches = (0..n_shards).map(|i| model.cache(shard_rows(batch, n_shards, i).len())).collect();
         let grads = vec![vec![0.0; model.params.len()]; n_shards];
-        Self { model, opt, batch, caches, grads, steps_done: 0 }
+        Self { model, opt, batch, caches, grads }
     }
 
     /// The flow being trained.
     pub fn model(&self) -> &RealNvp {
         &self.model
-    }
-    /// Consumes the trainer.
-    pub fn into_model(self) -> RealNvp {
-        self.model
-    }
-    /// Gradient steps taken.
-    pub fn steps_done(&self) -> u64 {
-        self.steps_done
     }
 
     /// Sets the learning rate (a schedule is the caller's).
@@ -404,7 +395,6 @@ impl FlowTrainer {
             .sum();
         reduce_grads(&mut self.grads);
         let st = self.opt.step(&mut self.model.params, &mut self.grads[0])?;
-        self.steps_done += 1;
         Ok(FlowStats { nll, grad_norm: st.grad_norm as f64 })
     }
 }
