@@ -116,9 +116,11 @@ pub struct Args {
     /// augment: real demonstrations of the small set (the ceiling has 10×).
     #[arg(long, default_value_t = 1000)]
     pub aug_demos: u64,
-    /// augment: expert action noise of its demonstrations (a noisier expert leaves the
-    /// filters something to select).
-    #[arg(long, default_value_t = 0.3)]
+    /// augment: expert action noise of its demonstrations. A noisier expert leaves the
+    /// filters something to select; at 0.15 it still succeeds in 82.5 % of its episodes, at
+    /// 0.3 in 13.3 %, where everything pretrained on 1,000 demonstrations stayed at 0–0.5 %
+    /// success (2,000 steps, 200 envs; docs/augment.md).
+    #[arg(long, default_value_t = 0.15)]
     pub aug_noise: f32,
     /// augment: seeds (each a fresh real set, generators and pretrainings).
     #[arg(long, value_delimiter = ',', default_value = "1,2,3")]
