@@ -161,8 +161,9 @@ pub struct SampleArgs {
     /// Fraction of the valid candidates value-guided filtering keeps.
     #[arg(long, default_value_t = 0.5)]
     pub vg_keep: f64,
-    /// Discount per control step of the advantage.
-    #[arg(long, default_value_t = 0.99)]
+    /// Discount per control step of the advantage: the critic's own (`ppo.gamma` of the run
+    /// config `pretrain` used, 0.98 by default).
+    #[arg(long, default_value_t = shared::config::RunConfig::default().ppo.gamma)]
     pub gamma: f32,
     /// Candidates drawn per segment needed, before the validity filters (more if many are
     /// rejected).
