@@ -101,6 +101,7 @@ pub fn run<T: OfflineTrainer>(
     let mut n = 0u64;
     let mut last = vec![f64::NAN; columns.len()];
     let mut last_eval = None;
+    let blank = vec![f64::NAN; eval_columns.len()];
     let t0 = Instant::now();
     let mut step = 0u64;
     while step < cfg.steps && !stop.load(Ordering::Relaxed) {
@@ -117,7 +118,6 @@ pub fn run<T: OfflineTrainer>(
             last = sums.iter().map(|s| s / n as f64).collect();
             let wall_s = t0.elapsed().as_secs_f64();
             let mut row = format!("{step},{wall_s:.3}");
-            let blank = vec![f64::NAN; eval_columns.len()];
             for v in last.iter().chain(evals.as_deref().unwrap_or(&blank)) {
                 if v.is_finite() {
                     let _ = write!(row, ",{v:.6}");

@@ -84,6 +84,9 @@ pub enum PpoError {
     /// `ppo.kl_prior_coef > 0` without a pretrained policy.
     #[error("ppo.kl_prior_coef > 0 pulls towards the pretrained policy: start with `train --init CHECKPOINT` (a resumed run keeps the prior its checkpoint carries, `ppo.prior`)")]
     NoPrior,
+    /// The prior has another architecture than the model it pulls.
+    #[error("the KL-to-prior policy must have the trained model's architecture (model config fingerprints differ)")]
+    PriorArchitecture,
     /// `--resume` found no checkpoint.
     #[error("no checkpoint to resume from in {0}")]
     NoCheckpoint(PathBuf),
@@ -293,10 +296,10 @@ impl MinibatchBuf {
 }
 
 /// The frozen pretrained policy of the KL-to-prior term, and its teacher-forced μ and log σ
-/// on every sample of the current update (evaluated once per sample, at the update's start).
+/// on every sample of the current update (evaluated once per sample, at the update's start, on
+/// the learner's own training workspace: the prior has the model's architecture).
 struct Prior {
     model: ActorCritic,
-    ws: TrainWorkspace,
     mu: Vec<f32>,
     log_std: Vec<f32>,
 }
@@ -454,11 +457,15 @@ impl Ppo {
         Ok(Self::with_model(cfg, model, None, None))
     }
 
-    /// PPO on `model` (as it is: no re-initialisation, no conversion), with `prior` as the
-    /// KL-to-prior policy (required when `ppo.kl_prior_coef > 0`): benchmarks and tests.
+    /// PPO on `model` (as it is: no re-initialisation, no conversion), with `prior` (of the
+    /// same architecture) as the KL-to-prior policy (required when `ppo.kl_prior_coef > 0`):
+    /// benchmarks and tests.
     pub fn from_models(cfg: &RunConfig, model: ActorCritic, prior: Option<ActorCritic>) -> Result<Self, PpoError> {
         if cfg.ppo.kl_prior_coef > 0.0 && prior.is_none() {
             return Err(PpoError::NoPrior);
+        }
+        if prior.as_ref().is_some_and(|p| p.fingerprint() != model.fingerprint()) {
+            return Err(PpoError::PriorArchitecture);
         }
         Ok(Self::with_model(cfg, model, None, prior.filter(|_| cfg.ppo.kl_prior_coef > 0.0)))
     }
@@ -473,7 +480,7 @@ impl Ppo {
             (true, Some((params, norm))) => {
                 let mut m = ck.model.clone();
                 if params.len() != m.num_params() || norm.len() != 2 * OBS_DIM + 1 {
-                    return Err(PpoError::NoPrior);
+                    return Err(PpoError::PriorArchitecture);
                 }
                 m.params_mut().copy_from_slice(params);
                 m.obs_norm_mut().set_stats(&norm[..OBS_DIM], &norm[OBS_DIM..2 * OBS_DIM], norm[2 * OBS_DIM] as f64);
@@ -553,9 +560,7 @@ impl Ppo {
             model,
         };
         let prior_len = if prior.is_some() { cap * ka } else { 0 };
-        let prior = prior.map(|m| {
-            Box::new(Prior { ws: TrainWorkspace::with_threads(&m, cap, threads), mu: vec![0.0; n * ka], log_std: vec![0.0; n * ka], model: m })
-        });
+        let prior = prior.map(|m| Box::new(Prior { mu: vec![0.0; n * ka], log_std: vec![0.0; n * ka], model: m }));
         let probe = PROBE.min(n);
         Self {
             cfg: cfg.ppo.clone(),
@@ -817,7 +822,7 @@ impl Ppo {
             self.gather_rows(data, lo, b);
             let m = self.mb.view(b);
             let p = self.prior.as_mut().expect("checked above");
-            let h = p.model.forward_train(&mut p.ws, m.obs, m.actions, false)?;
+            let h = p.model.forward_train(&mut self.net.ws, m.obs, m.actions, false)?;
             p.mu[lo * ka..(lo + b) * ka].copy_from_slice(h.mu);
             p.log_std[lo * ka..(lo + b) * ka].copy_from_slice(h.log_std);
         }

@@ -11,7 +11,7 @@
 //! critic's n-step advantage ([`learner::augment::vg`]), and writes the real demonstrations
 //! followed by the kept synthetic ones, with their provenance in the metadata.
 
-use std::path::{Path, PathBuf};
+use std::path::PathBuf;
 use std::time::Instant;
 
 use anyhow::{bail, Context};
@@ -206,21 +206,9 @@ pub fn run(cmd: Command) -> anyhow::Result<()> {
     }
 }
 
-fn check_out(out: &Path, what: &str) -> anyhow::Result<()> {
-    if let Some(dir) = out.parent().filter(|d| !d.as_os_str().is_empty()) {
-        if !dir.is_dir() {
-            bail!("{what} {}: the folder {} does not exist", out.display(), dir.display());
-        }
-    }
-    if out.is_dir() {
-        bail!("{what} {} is a folder; give a file name", out.display());
-    }
-    Ok(())
-}
-
 fn train(args: TrainArgs) -> anyhow::Result<()> {
     let stop = crate::launch::stop_flag()?;
-    check_out(&args.out, "--out")?;
+    super::check_out_file(&args.out, "--out")?;
     if args.batch == 0 || args.steps == 0 || args.stride == 0 {
         bail!("--batch, --steps and --stride must be at least 1");
     }
@@ -332,7 +320,7 @@ enum Source {
 }
 
 fn sample(args: SampleArgs) -> anyhow::Result<()> {
-    check_out(&args.out, "--out")?;
+    super::check_out_file(&args.out, "--out")?;
     if !(args.ratio.is_finite() && args.ratio > 0.0) {
         bail!("--ratio must be a number > 0 (got {})", args.ratio);
     }

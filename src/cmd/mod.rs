@@ -82,6 +82,19 @@ enum Bench {
     Pipeline(bench_pipeline::Args),
 }
 
+/// An output file argument (`flag`) must name a file in an existing folder.
+pub(crate) fn check_out_file(out: &std::path::Path, flag: &str) -> anyhow::Result<()> {
+    if let Some(dir) = out.parent().filter(|d| !d.as_os_str().is_empty()) {
+        if !dir.is_dir() {
+            anyhow::bail!("{flag} {}: the folder {} does not exist", out.display(), dir.display());
+        }
+    }
+    if out.is_dir() {
+        anyhow::bail!("{flag} {} is a folder; give a file name", out.display());
+    }
+    Ok(())
+}
+
 /// Dispatches a parsed command line.
 pub fn run(cli: Cli) -> anyhow::Result<()> {
     match cli.command {

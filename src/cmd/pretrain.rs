@@ -181,14 +181,7 @@ pub fn run(args: Args) -> anyhow::Result<()> {
         overrides.push(format!("run.seed={s}"));
     }
     let cfg = RunConfig::resolve(&args.preset, args.config.as_deref(), &overrides)?;
-    if let Some(dir) = args.out.parent().filter(|d| !d.as_os_str().is_empty()) {
-        if !dir.is_dir() {
-            bail!("--out {}: the folder {} does not exist", args.out.display(), dir.display());
-        }
-    }
-    if args.out.is_dir() {
-        bail!("--out {} is a folder; give a file name", args.out.display());
-    }
+    super::check_out_file(&args.out, "--out")?;
     let metrics = args.metrics.clone().unwrap_or_else(|| args.out.with_extension("csv"));
     let demos = Demos::read(&args.demos).context("--demos")?;
     let k = cfg.model.chunk_len;

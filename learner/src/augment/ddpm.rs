@@ -30,7 +30,7 @@ use shared::nn::checkpoint::{CheckpointError, CheckpointErrorKind, ModelFile};
 use shared::nn::{AdamW, AdamWConfig, LayoutBuilder, OptimError, ParamLayout};
 
 use super::mlp::{MlpCache, MlpShape, ResMlp};
-use super::norm::{reduce_grads, shard_rows, DataNorm};
+use super::norm::{shard_rows, sharded_gradients, to_feature_major, DataNorm};
 
 /// Checkpoint kind.
 pub const KIND: &str = "ddpm";
@@ -150,17 +150,6 @@ impl NoiseSchedule {
     }
 }
 
-/// The sinusoidal features of step t: `[sin(t·ω_i), cos(t·ω_i)]`, `ω_i = 1000^(−i/(F/2))`.
-fn time_features(t: usize, out: &mut [f32]) {
-    let half = out.len() / 2;
-    for i in 0..half {
-        let w = (-(1000f64.ln()) * i as f64 / half as f64).exp();
-        let (s, c) = (t as f64 * w).sin_cos();
-        out[i] = s as f32;
-        out[half + i] = c as f32;
-    }
-}
-
 /// A diffusion model: config, schedule, ε-network weights and the data normaliser.
 #[derive(Clone, Debug)]
 pub struct Ddpm {
@@ -214,15 +203,17 @@ impl Ddpm {
         self.net.macs_per_row()
     }
 
-    /// Fills the network input `[D + F, n]` (feature-major) from `x [D, n]` and each row's step.
-    fn input(&self, x: &[f32], steps: &[usize], xin: &mut [f32]) {
-        let (d, f, n) = (self.cfg.dim, self.cfg.time_features, steps.len());
-        xin[..d * n].copy_from_slice(&x[..d * n]);
-        let mut feats = vec![0.0f32; f];
-        for (r, &t) in steps.iter().enumerate() {
-            time_features(t, &mut feats);
-            for (i, &v) in feats.iter().enumerate() {
-                xin[(d + i) * n + r] = v;
+    /// Writes the sinusoidal features of each row's step, `[sin(t·ω_i), cos(t·ω_i)]` with
+    /// `ω_i = 1000^(−i/(F/2))`, into the rows after the data of the network input
+    /// `xin [D + F, n]` (feature-major); the caller puts `x_t` in its first D rows.
+    fn time_features(&self, step_of: impl Fn(usize) -> usize, n: usize, xin: &mut [f32]) {
+        let (d, half) = (self.cfg.dim, self.cfg.time_features / 2);
+        for i in 0..half {
+            let w = (-(1000f64.ln()) * i as f64 / half as f64).exp();
+            for r in 0..n {
+                let (s, c) = (step_of(r) as f64 * w).sin_cos();
+                xin[(d + i) * n + r] = s as f32;
+                xin[(d + half + i) * n + r] = c as f32;
             }
         }
     }
@@ -241,7 +232,8 @@ impl Ddpm {
             let mut x: Vec<f32> = (0..d * m).map(|_| StandardNormal.sample(&mut rng)).collect(); // [D, m]
             let mut xin = vec![0.0f32; (d + self.cfg.time_features) * m];
             for t in (1..=self.cfg.steps).rev() {
-                self.input(&x, &vec![t; m], &mut xin);
+                xin[..d * m].copy_from_slice(&x);
+                self.time_features(|_| t, m, &mut xin);
                 self.net.forward(&self.params, &mut cache, &xin, m);
                 let eps = cache.output(m);
                 let (ab, ab_prev, beta) = (self.sched.alpha_bar(t), self.sched.alpha_bar(t - 1), self.sched.beta[t - 1]);
@@ -275,10 +267,9 @@ impl Ddpm {
         let eps: Vec<f32> = (0..n * d).map(|_| StandardNormal.sample(&mut rng)).collect();
         let mut xt = vec![0.0f32; n * d];
         self.sched.q_sample(x0, &eps, t, &mut xt);
-        let mut x = vec![0.0f32; n * d];
-        super::norm::to_feature_major(&xt, d, &mut x);
         let mut xin = vec![0.0f32; (d + self.cfg.time_features) * n];
-        self.input(&x, &vec![t; n], &mut xin);
+        super::norm::to_feature_major(&xt, d, &mut xin[..d * n]);
+        self.time_features(|_| t, n, &mut xin);
         let mut cache = MlpCache::new(&self.net, n);
         self.net.forward(&self.params, &mut cache, &xin, n);
         let out = cache.output(n);
@@ -346,6 +337,8 @@ pub struct DdpmTrainer {
     batch: usize,
     shards: Vec<Shard>,
     grads: Vec<Vec<f32>>,
+    /// Each shard's share of the loss (reused).
+    shares: Vec<f64>,
     rng: rand_pcg::Pcg64,
     /// `[B, D]`: the drawn noise, then `x_t` (sample-major), and the steps.
     eps: Vec<f32>,
@@ -372,6 +365,7 @@ impl DdpmTrainer {
             batch,
             shards,
             grads,
+            shares: Vec::with_capacity(n_shards),
             rng: rand_pcg::Pcg64::seed_from_u64(seed),
             eps: vec![0.0; batch * d],
             xt: vec![0.0; batch * d],
@@ -403,39 +397,28 @@ impl DdpmTrainer {
             let rows = r * d..(r + 1) * d;
             self.model.sched.q_sample(&x0[rows.clone()], &self.eps[rows.clone()], *t, &mut self.xt[rows]);
         }
-        let n_shards = self.shards.len();
         let model = &self.model;
         let (eps, xt, steps) = (&self.eps, &self.xt, &self.steps);
         let scale = 2.0 / (b * d) as f32;
-        let losses: Vec<f64> = self
-            .shards
-            .par_iter_mut()
-            .zip(self.grads.par_iter_mut())
-            .enumerate()
-            .map(|(i, (s, grad))| {
-                let rows = shard_rows(b, n_shards, i);
-                let n = rows.len();
-                let mut x = vec![0.0f32; d * n];
-                super::norm::to_feature_major(&xt[rows.start * d..rows.end * d], d, &mut x);
-                model.input(&x, &steps[rows.clone()], &mut s.xin);
-                model.net.forward(&model.params, &mut s.cache, &s.xin, n);
-                let out = s.cache.output(n);
-                let mut loss = 0.0f64;
-                for f in 0..d {
-                    for (j, r) in rows.clone().enumerate() {
-                        let diff = out[f * n + j] - eps[r * d + f];
-                        loss += (diff as f64).powi(2);
-                        s.dy[f * n + j] = scale * diff;
-                    }
+        let loss = sharded_gradients(&mut self.shards, &mut self.grads, b, &mut self.shares, |rows, s, grad| {
+            let n = rows.len();
+            to_feature_major(&xt[rows.start * d..rows.end * d], d, &mut s.xin[..d * n]);
+            model.time_features(|j| steps[rows.start + j], n, &mut s.xin);
+            model.net.forward(&model.params, &mut s.cache, &s.xin, n);
+            let out = s.cache.output(n);
+            let mut loss = 0.0f64;
+            for f in 0..d {
+                for (j, r) in rows.clone().enumerate() {
+                    let diff = out[f * n + j] - eps[r * d + f];
+                    loss += (diff as f64).powi(2);
+                    s.dy[f * n + j] = scale * diff;
                 }
-                grad.fill(0.0);
-                model.net.backward(&model.params, grad, &mut s.cache, &s.xin, &s.dy[..d * n], n, None);
-                loss
-            })
-            .collect();
-        reduce_grads(&mut self.grads);
+            }
+            model.net.backward(&model.params, grad, &mut s.cache, &s.xin, &s.dy[..d * n], n, None);
+            loss
+        });
         let st = self.opt.step(&mut self.model.params, &mut self.grads[0])?;
-        Ok(DdpmStats { loss: losses.iter().sum::<f64>() / (b * d) as f64, grad_norm: st.grad_norm as f64 })
+        Ok(DdpmStats { loss: loss / (b * d) as f64, grad_norm: st.grad_norm as f64 })
     }
 }
 

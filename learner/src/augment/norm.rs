@@ -108,14 +108,37 @@ pub fn shard_rows(batch: usize, shards: usize, i: usize) -> std::ops::Range<usiz
     start..start + base + usize::from(i < extra)
 }
 
-/// Sums every shard's gradient slab into the first.
-pub fn reduce_grads(grads: &mut [Vec<f32>]) {
+/// One data-parallel gradient pass over a minibatch of `batch` rows, as both generators'
+/// trainers make it: shard `i` gets the rows [`shard_rows`]`(batch, states.len(), i)`, its own
+/// state and its own gradient slab (zeroed first), and `f` returns the shard's share of the loss.
+/// The slabs are then summed into `grads[0]` (ready for the optimiser) and the shares are summed
+/// in shard order, so the result does not depend on the thread schedule. `shares` is the
+/// caller's buffer, reused from step to step.
+pub fn sharded_gradients<S: Send>(
+    states: &mut [S],
+    grads: &mut [Vec<f32>],
+    batch: usize,
+    shares: &mut Vec<f64>,
+    f: impl Fn(std::ops::Range<usize>, &mut S, &mut [f32]) -> f64 + Sync,
+) -> f64 {
+    use rayon::prelude::*;
+    let n = states.len();
+    states
+        .par_iter_mut()
+        .zip(grads.par_iter_mut())
+        .enumerate()
+        .map(|(i, (s, g))| {
+            g.fill(0.0);
+            f(shard_rows(batch, n, i), s, g)
+        })
+        .collect_into_vec(shares);
     let (first, rest) = grads.split_first_mut().expect("at least one shard");
     for g in rest {
         for (a, b) in first.iter_mut().zip(g.iter()) {
             *a += *b;
         }
     }
+    shares.iter().sum()
 }
 
 #[cfg(test)]

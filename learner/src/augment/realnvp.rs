@@ -25,7 +25,7 @@ use shared::nn::checkpoint::{CheckpointError, CheckpointErrorKind, ModelFile};
 use shared::nn::{AdamW, AdamWConfig, LayoutBuilder, OptimError, ParamLayout};
 
 use super::mlp::{MlpCache, MlpShape, ResMlp};
-use super::norm::{reduce_grads, shard_rows, to_feature_major, to_sample_major, DataNorm};
+use super::norm::{shard_rows, sharded_gradients, to_feature_major, to_sample_major, DataNorm};
 
 /// Checkpoint kind.
 pub const KIND: &str = "realnvp";
@@ -351,6 +351,8 @@ pub struct FlowTrainer {
     batch: usize,
     caches: Vec<FlowCache>,
     grads: Vec<Vec<f32>>,
+    /// Each shard's share of the loss (reused).
+    shares: Vec<f64>,
 }
 
 impl FlowTrainer {
@@ -360,7 +362,7 @@ impl FlowTrainer {
         let n_shards = threads.clamp(1, batch.max(1));
         let caches = (0..n_shards).map(|i| model.cache(shard_rows(batch, n_shards, i).len())).collect();
         let grads = vec![vec![0.0; model.params.len()]; n_shards];
-        Self { model, opt, batch, caches, grads }
+        Self { model, opt, batch, caches, grads, shares: Vec::with_capacity(n_shards) }
     }
 
     /// The flow being trained.
@@ -377,23 +379,12 @@ impl FlowTrainer {
     pub fn step(&mut self, x: &[f32]) -> Result<FlowStats, OptimError> {
         let (d, b) = (self.model.cfg.dim, self.batch);
         assert_eq!(x.len(), b * d, "a minibatch of {b} rows of {d}");
-        let n_shards = self.caches.len();
         let model = &self.model;
         let denom = (b * d) as f64;
-        let nll: f64 = self
-            .caches
-            .par_iter_mut()
-            .zip(self.grads.par_iter_mut())
-            .enumerate()
-            .map(|(i, (c, g))| {
-                let rows = shard_rows(b, n_shards, i);
-                let n = rows.len();
-                to_feature_major(&x[rows.start * d..rows.end * d], d, &mut c.u[0]);
-                g.fill(0.0);
-                model.nll_backward(&model.params, g, c, n, denom)
-            })
-            .sum();
-        reduce_grads(&mut self.grads);
+        let nll = sharded_gradients(&mut self.caches, &mut self.grads, b, &mut self.shares, |rows, c, g| {
+            to_feature_major(&x[rows.start * d..rows.end * d], d, &mut c.u[0]);
+            model.nll_backward(&model.params, g, c, rows.len(), denom)
+        });
         let st = self.opt.step(&mut self.model.params, &mut self.grads[0])?;
         Ok(FlowStats { nll, grad_norm: st.grad_norm as f64 })
     }
