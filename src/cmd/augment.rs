@@ -421,6 +421,7 @@ fn sample(args: SampleArgs) -> anyhow::Result<()> {
 
     // Value-guided filtering.
     let mut vg_report = serde_json::Value::Null;
+    let mut n_after_vg = valid.len();
     if let Some((critic, critic_scale)) = &critic {
         let units = critic_scale / env.reward.scale;
         let scaled: Vec<Vec<f32>> = valid.iter().map(|&(i, len, _)| rewards[i * h..i * h + len].iter().map(|r| r * units).collect()).collect();
@@ -462,12 +463,11 @@ fn sample(args: SampleArgs) -> anyhow::Result<()> {
             "advantage_mean_kept": mean(&mut keep.iter().map(|&k| adv[k])),
             "advantage_threshold": keep.last().map(|&k| adv[k]),
         });
-        let mut kept: Vec<(usize, usize, bool)> = keep.iter().map(|&k| valid[k]).collect();
-        kept.sort_unstable(); // generation order
-        valid = kept;
+        valid = vg::select(&adv, args.vg_keep, want).into_iter().map(|k| valid[k]).collect();
+        n_after_vg = keep.len();
+    } else {
+        valid.truncate(want);
     }
-    let n_after_vg = valid.len();
-    valid.truncate(want);
 
     // Write: the real demonstrations, then the synthetic ones.
     let horizon = demos.meta.horizon.max(h as u32);

@@ -55,6 +55,16 @@ pub fn top_fraction(scores: &[f64], keep: f64) -> Vec<usize> {
     idx
 }
 
+/// What value guidance writes: the top `keep` fraction of `scores` ([`top_fraction`]), cut to the
+/// `want` best of those when there are more, returned in generation (index) order. The cut is by
+/// score: cutting the generation-ordered list instead would drop kept segments at random.
+pub fn select(scores: &[f64], keep: f64, want: usize) -> Vec<usize> {
+    let mut idx = top_fraction(scores, keep);
+    idx.truncate(want);
+    idx.sort_unstable();
+    idx
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -90,5 +100,9 @@ mod tests {
         assert_eq!(top_fraction(&adv, 1.0), vec![4, 1, 3, 2, 0]);
         assert_eq!(top_fraction(&adv, 0.01), vec![4], "at least one");
         assert!(top_fraction(&[], 0.5).is_empty());
+        // More kept than wanted: the best ones by score, written in generation order.
+        assert_eq!(select(&adv, 0.6, 2), vec![1, 4]);
+        assert_eq!(select(&adv, 0.6, 10), vec![1, 3, 4]);
+        assert_eq!(select(&[1.0, 5.0, 2.0, 4.0, 3.0, 0.0], 1.0, 3), vec![1, 3, 4]);
     }
 }
