@@ -69,7 +69,8 @@ pub enum Pushed {
     /// From an older incarnation than the one in progress, or a re-send of a sample already
     /// held: ignored.
     Stale,
-    /// Out of order (should never happen on a lossless service): the stream was reset.
+    /// Out of order, or the re-send of a step that never arrived (it can happen only when a
+    /// bridge to another host died with samples in flight): the stream was reset.
     Gap {
         /// Seq expected.
         expected: u64,
@@ -152,7 +153,10 @@ impl WorkerStream {
             self.actions_base = h.seq;
         } else if h.seq < expected {
             return Pushed::Stale; // a re-send (to a restarted actor) of a step already held
-        } else if h.seq != expected {
+        } else if h.seq != expected || h.resend != 0 {
+            // A re-send of a step this stream never received (it was lost on its way, in a
+            // bridge to another host that died): its observation is good, but the rewards of
+            // the chunk before it are gone, so the stream starts again from it.
             self.reset(Some(h.incarnation));
             self.steps_base = h.seq;
             self.actions_base = h.seq;

@@ -38,8 +38,14 @@ impl Rig {
     /// Worker sends step `seq` (segment, step), actor answers it with `version`; both land in
     /// the stream.
     fn exchange(&self, stream: &mut WorkerStream, incarnation: u32, seq: u64, segment: u64, step: u32, version: u64) -> (Pushed, Pushed) {
+        self.exchange_as(stream, StepHeader { incarnation, seq, segment, step_in_segment: step, envs: 1, ..Default::default() }, version)
+    }
+
+    /// The same with the step header given whole.
+    fn exchange_as(&self, stream: &mut WorkerStream, h: StepHeader, version: u64) -> (Pushed, Pushed) {
+        let (incarnation, seq) = (h.incarnation, h.seq);
         let mut s = self.step_pub.loan_slice_uninit(4).unwrap().write_from_fn(|_| seq as f32);
-        *s.user_header_mut() = StepHeader { incarnation, seq, segment, step_in_segment: step, envs: 1, ..Default::default() };
+        *s.user_header_mut() = h;
         s.send().unwrap();
         let mut a = self.act_pub.loan_slice_uninit(4).unwrap().write_from_fn(|_| seq as f32);
         *a.user_header_mut() = ActionHeader { incarnation, seq, version, envs: 1, ..Default::default() };
@@ -100,4 +106,26 @@ fn a_restart_drops_and_counts_the_unfinished_segment_and_ignores_the_old_incarna
     let s = st.take().expect("segment 5 of incarnation 1");
     assert_eq!(s.index, 5);
     assert_eq!(s.steps[0].user_header().incarnation, 1);
+}
+
+/// A re-send of a step the stream already holds is ignored; a re-send of one it never received
+/// (lost in a bridge that died) resets the stream: the chunk before it has no rewards.
+#[test]
+fn a_resend_of_a_step_that_never_arrived_resets_the_stream() {
+    let r = rig("resend");
+    let mut st = WorkerStream::new(0, T);
+    let h = |seq: u64, resend: u32| StepHeader { seq, segment: seq / T as u64, step_in_segment: (seq % T as u64) as u32, envs: 1, resend, ..Default::default() };
+    for seq in 0..2 {
+        assert_eq!(r.exchange_as(&mut st, h(seq, 0), 0).0, Pushed::Appended);
+    }
+    // seq 1 again, re-sent: already held.
+    let mut s = r.step_pub.loan_slice_uninit(4).unwrap().write_from_fn(|_| 1.0);
+    *s.user_header_mut() = h(1, 1);
+    s.send().unwrap();
+    assert_eq!(st.push_step(r.step_sub.receive().unwrap().unwrap()), Pushed::Stale);
+    // seq 2 never arrived; its re-send does: a gap, not an append.
+    assert_eq!(r.exchange_as(&mut st, h(2, 1), 0).0, Pushed::Gap { expected: 2, got: 2 });
+    assert_eq!(st.held(), (1, 1), "the stream restarts from the re-sent step");
+    // and goes on from there.
+    assert_eq!(r.exchange_as(&mut st, h(3, 0), 0).0, Pushed::Appended);
 }

@@ -94,6 +94,19 @@ pub struct PipelineConfig {
     /// at once (default: `true`, as Isaac Lab's rsl_rl training script's
     /// `init_at_random_ep_len`).
     pub spread_episode_ends: bool,
+    /// How many of the `workers` slots run on other hosts (default: `0`): the last
+    /// `remote_workers` slots are stepped by `liftrl workers --connect` on another machine, whose
+    /// samples reach this host's actor and learner through `liftrl bridge` (zenoh over TCP). The
+    /// launcher starts the bridge instead of those simworkers.
+    pub remote_workers: usize,
+    /// The zenoh endpoint the bridge listens on for the other hosts (default:
+    /// `"tcp/0.0.0.0:7447"`, zenoh's port, every interface). Only TCP is supported.
+    pub remote_listen: String,
+}
+
+/// `tcp/HOST:PORT` with a port number: the only zenoh endpoint liftrl's bridge uses.
+pub fn is_tcp_endpoint(e: &str) -> bool {
+    e.strip_prefix("tcp/").and_then(|hp| hp.rsplit_once(':')).is_some_and(|(h, port)| !h.is_empty() && port.parse::<u16>().is_ok())
 }
 
 /// The machine's cores (2 if unknown), at most 8: the default for process and thread counts.
@@ -113,6 +126,8 @@ impl Default for PipelineConfig {
             sync: false,
             worker_timeout_s: 30.0,
             spread_episode_ends: true,
+            remote_workers: 0,
+            remote_listen: "tcp/0.0.0.0:7447".into(),
         }
     }
 }
@@ -421,6 +436,12 @@ impl RunConfig {
         }
         if p.envs_per_worker == 0 || p.envs_per_worker > 65536 {
             return Err(invalid("pipeline.envs_per_worker", p.envs_per_worker.to_string(), "expected 1..=65536"));
+        }
+        if p.remote_workers > p.workers {
+            return Err(invalid("pipeline.remote_workers", p.remote_workers.to_string(), &format!("expected at most pipeline.workers = {}", p.workers)));
+        }
+        if p.remote_workers > 0 && !is_tcp_endpoint(&p.remote_listen) {
+            return Err(invalid("pipeline.remote_listen", format!("{:?}", p.remote_listen), "expected a TCP endpoint tcp/HOST:PORT"));
         }
         for (f, v) in [
             ("pipeline.threads_per_worker", p.threads_per_worker),

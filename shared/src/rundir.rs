@@ -11,6 +11,7 @@
 //!   logs/<role>.log      stdout+stderr of each process (appended across restarts)
 //!   recordings/          evaluation episodes (`--record-every`)
 //!   processes.json       role → pid and incarnation of every live process
+//!   run_id               (another host's workers only) the id of the run they serve
 //! ```
 
 use std::path::{Path, PathBuf};
@@ -34,9 +35,19 @@ impl RunDir {
         &self.root
     }
 
-    /// The run id its services are named under.
+    /// The run id its services are named under: the one in `run_id` if the folder has that
+    /// file (a host that serves another host's run, `liftrl workers --connect`), else derived
+    /// from the folder's path.
     pub fn run_id(&self) -> RunId {
-        RunId::for_run_dir(&self.root)
+        std::fs::read_to_string(self.run_id_file())
+            .ok()
+            .and_then(|t| RunId::parse(t.trim()).ok())
+            .unwrap_or_else(|| RunId::for_run_dir(&self.root))
+    }
+
+    /// `run_id`: the id of a run served from another host.
+    pub fn run_id_file(&self) -> PathBuf {
+        self.root.join("run_id")
     }
 
     /// Creates the folder and its subfolders.

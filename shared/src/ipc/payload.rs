@@ -59,7 +59,7 @@ impl CpuLap {
 
 /// Fixed-size, NUL-padded UTF-8 text for headers (a refusal reason, a checkpoint name).
 #[repr(C)]
-#[derive(Clone, Copy, ZeroCopySend)]
+#[derive(Clone, Copy, ZeroCopySend, bytemuck::Pod, bytemuck::Zeroable)]
 #[type_name("liftrl::Text256")]
 pub struct Text256 {
     bytes: [u8; 256],
@@ -107,7 +107,7 @@ impl core::fmt::Debug for Text256 {
 /// that chunk earned. Sample `seq` carries the observation the actor answers with action
 /// sample `seq`; the reward fields describe the chunk driven by action sample `seq − 1`.
 #[repr(C)]
-#[derive(Debug, Clone, Copy, Default, ZeroCopySend)]
+#[derive(Debug, Clone, Copy, Default, ZeroCopySend, bytemuck::Pod, bytemuck::Zeroable)]
 #[type_name("liftrl::StepHeader")]
 pub struct StepHeader {
     /// Worker slot, `0..workers`.
@@ -294,7 +294,7 @@ impl StepLayout {
 
 /// Header of one action batch: the actor's answer to step sample `seq` of worker `worker`.
 #[repr(C)]
-#[derive(Debug, Clone, Copy, Default, ZeroCopySend)]
+#[derive(Debug, Clone, Copy, Default, ZeroCopySend, bytemuck::Pod, bytemuck::Zeroable)]
 #[type_name("liftrl::ActionHeader")]
 pub struct ActionHeader {
     /// Worker slot the actions are for.
@@ -441,7 +441,7 @@ pub struct WeightsHeader {
 /// The actor's state, republished after every weights sample it handles (accepted or refused)
 /// and whenever it (re)starts.
 #[repr(C)]
-#[derive(Debug, Clone, Copy, Default, ZeroCopySend)]
+#[derive(Debug, Clone, Copy, Default, ZeroCopySend, bytemuck::Pod, bytemuck::Zeroable)]
 #[type_name("liftrl::ActorStatus")]
 pub struct ActorStatus {
     /// Version of the policy in use.

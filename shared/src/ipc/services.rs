@@ -58,6 +58,15 @@ impl RunId {
         Self(format!("{name}-{:016x}", fnv1a(abs.to_string_lossy().as_bytes())))
     }
 
+    /// A run id given as text (another host's, `liftrl workers --run-id`): 1–80 characters of
+    /// `A–Z a–z 0–9 - _`.
+    pub fn parse(text: &str) -> Result<Self, String> {
+        if text.is_empty() || text.len() > 80 || !text.chars().all(|c| c.is_ascii_alphanumeric() || c == '-' || c == '_') {
+            return Err(format!("run id {text:?}: expected 1-80 characters of A-Z a-z 0-9 - _"));
+        }
+        Ok(Self(text.to_string()))
+    }
+
     /// The id as text.
     pub fn as_str(&self) -> &str {
         &self.0
@@ -68,6 +77,25 @@ impl core::fmt::Display for RunId {
     fn fmt(&self, f: &mut core::fmt::Formatter<'_>) -> core::fmt::Result {
         f.write_str(&self.0)
     }
+}
+
+/// The environment variable that names this process's iceoryx2 *domain*: the prefix of every
+/// shared-memory file and service entry it creates. Processes of different domains never see
+/// each other, which is how two "hosts" share one machine in the tests (`liftrl workers
+/// --ipc-domain`). Unset or empty: iceoryx2's default prefix. Children inherit it.
+pub const IPC_DOMAIN_ENV: &str = "LIFTRL_IPC_DOMAIN";
+
+/// The iceoryx2 config of this process's domain ([`IPC_DOMAIN_ENV`]).
+pub fn ipc_config() -> Result<iceoryx2::config::Config, IpcError> {
+    let mut config = iceoryx2::config::Config::global_config().clone();
+    if let Some(domain) = std::env::var(IPC_DOMAIN_ENV).ok().filter(|d| !d.is_empty()) {
+        if domain.len() > 32 || !domain.chars().all(|c| c.is_ascii_alphanumeric() || c == '_') {
+            return Err(IpcError::new("use domain", &domain, format!("{IPC_DOMAIN_ENV}: expected 1-32 characters of A-Z a-z 0-9 _")));
+        }
+        let prefix = format!("iox2_{domain}_");
+        config.global.prefix = prefix.as_str().try_into().map_err(|e| IpcError::new("use domain", &domain, e))?;
+    }
+    Ok(config)
 }
 
 /// FNV-1a, 64 bit: a stable hash for ids and fingerprints (std's hasher is not stable across
@@ -148,7 +176,9 @@ impl RunServices {
     pub fn new(run: RunId, limits: TransportLimits, role: &str) -> Result<Self, IpcError> {
         let node_name = format!("liftrl/{run}/{role}");
         let name: NodeName = node_name.as_str().try_into().map_err(|e| IpcError::new("name node", &node_name, e))?;
+        let config = ipc_config()?;
         let node = NodeBuilder::new()
+            .config(&config)
             .name(&name)
             .signal_handling_mode(SignalHandlingMode::Disabled)
             .create::<Ipc>()
@@ -179,7 +209,8 @@ impl RunServices {
     /// node creation, or [`cleanup_dead_nodes`](Self::cleanup_dead_nodes), removes it).
     pub fn leftovers(run: &RunId) -> Vec<String> {
         let prefix = format!("liftrl/{run}/");
-        let config = iceoryx2::config::Config::global_config();
+        let Ok(config) = ipc_config() else { return Vec::new() };
+        let config = &config;
         let mut found = Vec::new();
         let _ = Node::<Ipc>::list(config, |state| {
             let details = match &state {
