@@ -12,7 +12,9 @@ fn git(args: &[&str]) -> Option<String> {
 
 fn main() {
     // Rebuild the facts whenever the tree or git's view of it changes.
-    for p in [".git/HEAD", ".git/index", ".git/refs", "Cargo.lock", "Cargo.toml", "src", "shared", "actor", "learner", "simworker", "assets"] {
+    for p in
+        [".git/HEAD", ".git/index", ".git/refs", "Cargo.lock", "Cargo.toml", "src", "shared", "actor", "learner", "simworker", "assets"]
+    {
         if Path::new(p).exists() {
             println!("cargo:rerun-if-changed={p}");
         }

@@ -31,6 +31,8 @@ pub enum Role {
     Actor,
     /// Simworker slot `w`.
     Worker(usize),
+    /// One side of the bridge to another host.
+    Bridge,
 }
 
 impl Role {
@@ -40,6 +42,7 @@ impl Role {
             Role::Learner => "learner".into(),
             Role::Actor => "actor".into(),
             Role::Worker(w) => format!("worker-{w}"),
+            Role::Bridge => "bridge".into(),
         }
     }
 
@@ -49,6 +52,7 @@ impl Role {
             Role::Learner => "learner".into(),
             Role::Actor => "actor".into(),
             Role::Worker(w) => format!("worker/{w}"),
+            Role::Bridge => "bridge".into(),
         }
     }
 
@@ -57,6 +61,7 @@ impl Role {
             Role::Learner => "learner",
             Role::Actor => "actor",
             Role::Worker(_) => "simworker",
+            Role::Bridge => "bridge",
         }
     }
 
@@ -316,7 +321,8 @@ impl Launched {
         let with_learner = !matches!(topology.learner, Learner::None);
         let external = matches!(topology.learner, Learner::External);
         let no_learner: Vec<OsString> = if with_learner { Vec::new() } else { vec!["--no-learner".into()] };
-        let mut started = Self { sup, run: run.clone(), svc, inbox, workers: cfg.pipeline.workers, with_learner, external, external_done: false };
+        let mut started =
+            Self { sup, run: run.clone(), svc, inbox, workers: cfg.pipeline.workers, with_learner, external, external_done: false };
         let mut stages = Vec::new();
         match topology.learner {
             Learner::Process(args) => stages.push((Role::Learner, args, event::LEARNER_READY)),
@@ -339,7 +345,23 @@ impl Launched {
                 return Ok(None);
             }
         }
-        for w in 0..cfg.pipeline.workers {
+        let remote = bridge::remote_slots(cfg);
+        if !remote.is_empty() && !with_learner {
+            bail!("pipeline.remote_workers = {}: workers on another host serve training runs only (`liftrl train`)", remote.len());
+        }
+        if !remote.is_empty() {
+            let mut args: Vec<OsString> = vec!["--side".into(), "a".into()];
+            args.extend(no_learner.iter().cloned());
+            started.sup.spawn(Role::Bridge, args)?;
+            eprintln!(
+                "liftrl: worker slots {}..{} are on another host: there, run `liftrl workers --connect {}` (this host's address for {})",
+                remote.start,
+                remote.end,
+                cfg.pipeline.remote_listen.replace("0.0.0.0", "<this host>"),
+                cfg.pipeline.remote_listen
+            );
+        }
+        for w in 0..remote.start {
             started.sup.spawn(Role::Worker(w), no_learner.clone())?;
         }
         Ok(Some(started))

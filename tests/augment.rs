@@ -16,7 +16,6 @@ use util::*;
 
 const T: Duration = Duration::from_secs(300);
 
-
 fn demos(dir: &Path) -> std::path::PathBuf {
     let p = dir.join("demos.mcap");
     ok(&["demos", "--episodes", "40", "--envs", "8", "--noise", "0.3", "--seed", "4", "--out", s(&p), "--quiet"]);
@@ -32,7 +31,13 @@ fn check_synthetic(path: &Path, real: &Demos) -> Demos {
     assert_eq!(&aug.obs[..real.obs.len()], &real.obs[..], "the real demonstrations come first, unchanged");
     assert!((0..n_real).all(|i| !aug.is_synthetic(i)) && (n_real..aug.num_demos()).all(|i| aug.is_synthetic(i)));
     let model = RobotModel::embedded().unwrap();
-    let judge = SegmentJudge::new(&aug.meta.env, &model, aug.meta.curriculum_switched, RealBounds::of(&real.meta.env, &real.obs, &real.actions), 1.0);
+    let judge = SegmentJudge::new(
+        &aug.meta.env,
+        &model,
+        aug.meta.curriculum_switched,
+        RealBounds::of(&real.meta.env, &real.obs, &real.actions),
+        1.0,
+    );
     for i in n_real..aug.num_demos() {
         let d = aug.demo(i);
         let n = d.len();
@@ -62,7 +67,21 @@ fn zero_jitter_copies_real_segments_with_their_real_rewards() {
     let d = demos(dir.path());
     let real = Demos::read(&d).unwrap();
     let out = dir.path().join("j.mcap");
-    let j = json(&ok(&["augment", "sample", "--jitter", "0", "--horizon", "4", "--demos", s(&d), "--ratio", "0.5", "--out", s(&out), "--json"]));
+    let j = json(&ok(&[
+        "augment",
+        "sample",
+        "--jitter",
+        "0",
+        "--horizon",
+        "4",
+        "--demos",
+        s(&d),
+        "--ratio",
+        "0.5",
+        "--out",
+        s(&out),
+        "--json",
+    ]));
     assert_eq!(j["valid"], j["candidates"], "{j}");
     assert_eq!(j["rejected"].as_object().unwrap().values().map(|v| v.as_u64().unwrap()).sum::<u64>(), 0);
     let aug = check_synthetic(&out, &real);
@@ -96,20 +115,56 @@ fn train_sample_value_guide_and_pretrain_on_the_augmented_file() {
     let (ddpm, flow) = (p("ddpm.safetensors"), p("flow.safetensors"));
     let small = ["--blocks", "1", "--steps", "60", "--batch", "64", "--log-every", "20", "--horizon", "4", "--quiet", "--json"];
     // The ε-network is at least as wide as a segment (152 floats at H = 4).
-    let e = fails(&[&["augment", "train", "--demos", s(&d), "--gen", "diffusion", "--width", "64", "--out", s(&ddpm)][..], &small].concat());
+    let e =
+        fails(&[&["augment", "train", "--demos", s(&d), "--gen", "diffusion", "--width", "64", "--out", s(&ddpm)][..], &small].concat());
     assert!(e.contains("--width") && e.contains("152 floats"), "{e}");
-    let t = json(&ok(&[&["augment", "train", "--demos", s(&d), "--gen", "diffusion", "--width", "152", "--diffusion-steps", "10", "--out", s(&ddpm)][..], &small].concat()));
+    let t =
+        json(&ok(
+            &[
+                &[
+                    "augment",
+                    "train",
+                    "--demos",
+                    s(&d),
+                    "--gen",
+                    "diffusion",
+                    "--width",
+                    "152",
+                    "--diffusion-steps",
+                    "10",
+                    "--out",
+                    s(&ddpm),
+                ][..],
+                &small,
+            ]
+            .concat(),
+        ));
     assert_eq!((t["generator"].as_str(), t["steps"].as_u64(), t["dim"].as_u64()), (Some("ddpm"), Some(60), Some(7 + 8 + 21 * 5 + 8 * 4)));
     let rows = read_csv(&ddpm.with_extension("csv"));
     assert_eq!(column::<u64>(&rows, "step"), [20, 40, 60]);
     let loss = column::<f64>(&rows, "loss");
     assert!(loss[2] < loss[0], "the ε-loss falls: {loss:?}");
-    ok(&[&["augment", "train", "--demos", s(&d), "--gen", "flow", "--width", "32", "--couplings", "2", "--out", s(&flow)][..], &small].concat());
+    ok(&[&["augment", "train", "--demos", s(&d), "--gen", "flow", "--width", "32", "--couplings", "2", "--out", s(&flow)][..], &small]
+        .concat());
 
     // Sample from both; every count adds up, and the stored rewards are the env's.
     for (model, seed) in [(&ddpm, "3"), (&flow, "4")] {
         let out = p(&format!("{seed}.mcap"));
-        let j = json(&ok(&["augment", "sample", "--model", s(model), "--demos", s(&d), "--ratio", "0.3", "--seed", seed, "--out", s(&out), "--json"]));
+        let j = json(&ok(&[
+            "augment",
+            "sample",
+            "--model",
+            s(model),
+            "--demos",
+            s(&d),
+            "--ratio",
+            "0.3",
+            "--seed",
+            seed,
+            "--out",
+            s(&out),
+            "--json",
+        ]));
         let rejected: u64 = j["rejected"].as_object().unwrap().values().map(|v| v.as_u64().unwrap()).sum();
         assert_eq!(rejected + j["valid"].as_u64().unwrap(), j["candidates"].as_u64().unwrap(), "{j}");
         let aug = check_synthetic(&out, &real);
@@ -129,8 +184,23 @@ fn train_sample_value_guide_and_pretrain_on_the_augmented_file() {
     ok(&["pretrain", "--algo", "archer", "--demos", s(&d), "--steps", "30", "--batch", "64", "--out", s(&archer), "--quiet"]);
     let vg = p("vg.mcap");
     let j = json(&ok(&[
-        "augment", "sample", "--jitter", "0.05", "--horizon", "4", "--demos", s(&d), "--ratio", "0.3", "--vg-critic", s(&archer), "--vg-keep", "0.5",
-        "--out", s(&vg), "--json",
+        "augment",
+        "sample",
+        "--jitter",
+        "0.05",
+        "--horizon",
+        "4",
+        "--demos",
+        s(&d),
+        "--ratio",
+        "0.3",
+        "--vg-critic",
+        s(&archer),
+        "--vg-keep",
+        "0.5",
+        "--out",
+        s(&vg),
+        "--json",
     ]));
     let v = &j["value_guided"];
     assert_eq!(v["scored"], j["valid"]);
@@ -139,7 +209,21 @@ fn train_sample_value_guide_and_pretrain_on_the_augmented_file() {
     check_synthetic(&vg, &real);
 
     // The consumers are unchanged: pretrain reads the augmented file.
-    let o = json(&ok(&["pretrain", "--algo", "bc", "--demos", s(&vg), "--steps", "5", "--batch", "32", "--out", s(&p("bc.safetensors")), "--quiet", "--json"]));
+    let o = json(&ok(&[
+        "pretrain",
+        "--algo",
+        "bc",
+        "--demos",
+        s(&vg),
+        "--steps",
+        "5",
+        "--batch",
+        "32",
+        "--out",
+        s(&p("bc.safetensors")),
+        "--quiet",
+        "--json",
+    ]));
     assert!(o["demos"].as_u64().unwrap() > real.num_demos() as u64);
 
     // Python's mcap reads it: the message counts and the synthetic marker.
@@ -188,8 +272,32 @@ fn the_augment_experiment_runs_end_to_end_and_resumes() {
     let dir = TempDir::new("aug-exp");
     let out = dir.path().join("exp");
     let args = [
-        "experiment", "augment", "--out", s(&out), "--aug-seeds", "1", "--aug-demos", "40", "--aug-ratio", "1", "--pretrain-steps", "20", "--batch", "32",
-        "--gen-steps", "30", "--small-eval-envs", "4", "--online-iterations", "1", "--envs", "8", "--freeze", "0", "--ramp", "0",
+        "experiment",
+        "augment",
+        "--out",
+        s(&out),
+        "--aug-seeds",
+        "1",
+        "--aug-demos",
+        "40",
+        "--aug-ratio",
+        "1",
+        "--pretrain-steps",
+        "20",
+        "--batch",
+        "32",
+        "--gen-steps",
+        "30",
+        "--small-eval-envs",
+        "4",
+        "--online-iterations",
+        "1",
+        "--envs",
+        "8",
+        "--freeze",
+        "0",
+        "--ramp",
+        "0",
     ];
     ok(&args);
     let md = std::fs::read_to_string(out.join("augment.md")).unwrap();

@@ -53,7 +53,9 @@ fn a_run_under_random_kills_stops_and_resumes_loses_nothing() {
     let run_dir = dir.path().join("run");
     let mut first = small_train_args(dir.path(), "run", "1000000");
     first.extend(["--set".into(), "run.checkpoint_every=3".into()]);
-    let resume = |iterations: &str| vec!["train".to_string(), "--resume".into(), run_dir.display().to_string(), "--iterations".into(), iterations.into()];
+    let resume = |iterations: &str| {
+        vec!["train".to_string(), "--resume".into(), run_dir.display().to_string(), "--iterations".into(), iterations.into()]
+    };
 
     let mut faults: BTreeMap<&str, u64> = BTreeMap::new();
     let mut kills: HashMap<String, Vec<Instant>> = HashMap::new();
@@ -178,7 +180,12 @@ fn a_run_under_random_kills_stops_and_resumes_loses_nothing() {
         for r in rs.iter() {
             *fates.entry(r["fate"].clone()).or_default() += 1;
             if r["fate"] == "trained" {
-                assert!(trained_at.insert((num(r, "iteration"), num(r, "worker"))), "iteration {} trained worker {} twice", r["iteration"], r["worker"]);
+                assert!(
+                    trained_at.insert((num(r, "iteration"), num(r, "worker"))),
+                    "iteration {} trained worker {} twice",
+                    r["iteration"],
+                    r["worker"]
+                );
             }
             if r["fate"] != "lost" {
                 if let Some(prev) = last_seq {

@@ -182,7 +182,8 @@ fn bad_input_is_a_clear_error_and_writes_nothing() {
         assert!(!out.status.success(), "{args:?} should fail");
         assert!(stderr.contains("error") && stderr.contains(says), "{args:?}: the error should name `{says}`:\n{stderr}");
     }
-    let mut files: Vec<String> = std::fs::read_dir(dir.path()).unwrap().map(|e| e.unwrap().file_name().to_string_lossy().into_owned()).collect();
+    let mut files: Vec<String> =
+        std::fs::read_dir(dir.path()).unwrap().map(|e| e.unwrap().file_name().to_string_lossy().into_owned()).collect();
     files.sort();
     assert_eq!(files, ["junk.safetensors"], "nothing is written on an error");
 }

@@ -200,7 +200,8 @@ fn header_edit() -> impl Strategy<Value = HeaderEdit> {
     ];
     let number = prop_oneof![Just(0u64), Just(1u64 << 16), Just(1u64 << 31), Just(u64::MAX >> 1), 0u64..100_000];
     let key = prop_oneof![Just("liftrl.format_version"), Just("liftrl.kind"), Just("liftrl.model_config"), Just("liftrl.obs_norm")];
-    let text = prop_oneof![Just(String::new()), Just("{}".to_string()), Just("{\"count\": -1, \"frozen\": false}".to_string()), "[ -~]{0,40}"];
+    let text =
+        prop_oneof![Just(String::new()), Just("{}".to_string()), Just("{\"count\": -1, \"frozen\": false}".to_string()), "[ -~]{0,40}"];
     prop_oneof![
         (any::<usize>(), any::<u64>(), any::<u64>()).prop_map(|(t, a, b)| HeaderEdit::Offsets(t, a % (1 << 24), b % (1 << 24))),
         (any::<usize>(), any::<usize>()).prop_map(|(a, b)| HeaderEdit::Overlap(a, b)),
@@ -437,7 +438,18 @@ fn run_configs_are_refused_with_the_key_or_load_valid() {
 
 /// Structured damage to the URDF: one numeric attribute value replaced.
 fn urdf_number() -> impl Strategy<Value = &'static str> {
-    prop_oneof![Just("nan"), Just("inf"), Just("-inf"), Just("-1"), Just("0"), Just("1e30"), Just("-1e30"), Just(""), Just("abc"), Just("1 2")]
+    prop_oneof![
+        Just("nan"),
+        Just("inf"),
+        Just("-inf"),
+        Just("-1"),
+        Just("0"),
+        Just("1e30"),
+        Just("-1e30"),
+        Just(""),
+        Just("abc"),
+        Just("1 2")
+    ]
 }
 
 /// Replaces the `n`-th number-looking attribute value of `text` (modulo their count).

@@ -10,7 +10,6 @@ use shared::dataset::{Demos, Ending, END_TOPIC, STEP_TOPIC};
 use shared::layout::{ACT_DIM, OBS_DIM};
 use util::*;
 
-
 /// Every float the file holds is the simulator's, bit for bit: the test replays the same
 /// expert on the same envs (seed, env count, noise) and compares observations, actions,
 /// rewards and next observations; the file is a standard MCAP with the documented channels.
@@ -266,7 +265,8 @@ fn an_archer_checkpoint_starts_ppo_and_evaluates() {
     let fin = dir.path().join("online/checkpoints/final.safetensors");
     let e = json(&ok(&["eval", "--checkpoint", s(&fin), "--envs", "2", "--episodes-per-env", "1", "--json", "--quiet"]));
     assert_eq!(e["episodes"], 2);
-    let e = json(&ok(&["eval", "--checkpoint", s(&fin), "--envs", "2", "--episodes-per-env", "1", "--std-scale", "0.5", "--json", "--quiet"]));
+    let e =
+        json(&ok(&["eval", "--checkpoint", s(&fin), "--envs", "2", "--episodes-per-env", "1", "--std-scale", "0.5", "--json", "--quiet"]));
     assert_eq!((e["episodes"].as_u64(), e["std_scale"].as_f64()), (Some(2), Some(0.5)));
     let err = fails(&["eval", "--checkpoint", s(&fin), "--envs", "2", "--std-scale", "0", "--quiet"]);
     assert!(err.contains("--std-scale 0") && err.contains("log_std"), "{err}");

@@ -4,34 +4,12 @@
 
 mod util;
 
-use std::collections::HashMap;
 use std::path::Path;
 use std::time::Duration;
 
 use util::*;
 
 const LONG: Duration = Duration::from_secs(240);
-
-/// Every trained segment of each worker incarnation arrives once, in order, with contiguous
-/// step sequence numbers.
-fn assert_segments_once_in_order(run: &Path) {
-    let rows = segments(run);
-    assert!(!rows.is_empty(), "no segments logged");
-    let mut last: HashMap<(String, String), (u64, u64)> = HashMap::new();
-    let mut seen = std::collections::HashSet::new();
-    for r in rows.iter().filter(|r| r["fate"] == "trained") {
-        let key = (r["worker"].clone(), r["incarnation"].clone());
-        let seg: u64 = r["segment"].parse().unwrap();
-        let first: u64 = r["first_seq"].parse().unwrap();
-        let last_seq: u64 = r["last_seq"].parse().unwrap();
-        assert!(seen.insert((key.clone(), seg)), "segment {seg} of {key:?} trained twice");
-        if let Some(&(prev_seg, prev_last)) = last.get(&key) {
-            assert_eq!(seg, prev_seg + 1, "segments of {key:?} out of order or missing: {prev_seg} then {seg}");
-            assert_eq!(first, prev_last + 1, "steps of {key:?} not contiguous: {prev_last} then {first}");
-        }
-        last.insert(key, (seg, last_seq));
-    }
-}
 
 #[test]
 fn train_runs_end_to_end_and_every_segment_arrives_once_in_order() {
@@ -216,7 +194,10 @@ fn signals_to_the_launcher_or_its_group_are_clean_stops() {
             (sig, to, rng.random_range(0..2500u64), rng.random_bool(0.3).then(|| rng.random_range(0..300u64)))
         })
         .collect();
-    let trials = trials.into_iter().map(|(sig, to, after, twice)| (sig, to, after, 0, twice)).chain(random.into_iter().map(|(sig, to, ms, twice)| (sig, to, 0, ms, twice)));
+    let trials = trials
+        .into_iter()
+        .map(|(sig, to, after, twice)| (sig, to, after, 0, twice))
+        .chain(random.into_iter().map(|(sig, to, ms, twice)| (sig, to, 0, ms, twice)));
     for (trial, (sig, to, after, delay_ms, twice)) in trials.enumerate() {
         let name = format!("run{trial}");
         let mut a = small_train_args(dir.path(), &name, "100000");
@@ -242,7 +223,10 @@ fn signals_to_the_launcher_or_its_group_are_clean_stops() {
             send();
         }
         let status = p.wait(Duration::from_secs(60)).expect("train stops after the signal");
-        let what = format!("trial {trial}: signal {sig} to the {to} after {after} iterations + {delay_ms} ms{}", if twice.is_some() { ", twice" } else { "" });
+        let what = format!(
+            "trial {trial}: signal {sig} to the {to} after {after} iterations + {delay_ms} ms{}",
+            if twice.is_some() { ", twice" } else { "" }
+        );
         assert!(status.success(), "{what}: {status}\n{}", p.log());
         assert!(p.log().contains("stopped"), "{what}: {}", p.log());
         let ck = run_dir.join("checkpoints/final.safetensors");
@@ -356,20 +340,6 @@ fn a_learner_that_stops_consuming_makes_the_workers_wait() {
     signal(p.pid(), SIGINT);
     assert!(p.wait(Duration::from_secs(60)).expect("stops").success(), "{}", p.log());
     assert_segments_once_in_order(&run_dir);
-}
-
-/// utime + stime of a process, in clock ticks.
-fn cpu_ticks(pid: u32) -> u64 {
-    let stat = std::fs::read_to_string(format!("/proc/{pid}/stat")).unwrap();
-    let after = &stat[stat.rfind(')').unwrap() + 2..];
-    let f: Vec<&str> = after.split(' ').collect();
-    f[11].parse::<u64>().unwrap() + f[12].parse::<u64>().unwrap()
-}
-
-/// Resident set size of a process, kB.
-fn rss_kb(pid: u32) -> u64 {
-    let status = std::fs::read_to_string(format!("/proc/{pid}/status")).unwrap();
-    status.lines().find(|l| l.starts_with("VmRSS:")).and_then(|l| l.split_whitespace().nth(1)).unwrap().parse().unwrap()
 }
 
 #[test]

@@ -62,6 +62,10 @@ fn the_python_package_installs_with_pip_and_passes_its_pytest_suite() {
     // Every test ran but the two that need PyTorch (not installed here): a suite that skipped
     // itself fails.
     let summary = stdout.lines().last().unwrap_or_default();
-    let count = |word: &str| summary.split(", ").find_map(|p| p.split_whitespace().collect::<Vec<_>>().windows(2).find(|w| w[1].starts_with(word)).map(|w| w[0].parse::<u32>().unwrap()));
+    let count = |word: &str| {
+        summary.split(", ").find_map(|p| {
+            p.split_whitespace().collect::<Vec<_>>().windows(2).find(|w| w[1].starts_with(word)).map(|w| w[0].parse::<u32>().unwrap())
+        })
+    };
     assert!(count("passed").unwrap_or(0) >= 21 && count("skipped").unwrap_or(0) <= 2, "{summary}");
 }

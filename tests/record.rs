@@ -398,7 +398,11 @@ fn an_mp4_of_an_episode_decodes_cleanly_in_ffmpeg_and_shows_the_gifs_frames() {
     std::fs::write(dir.path().join("short.toml"), "[env]\nepisode_length_s = 1.0\n").unwrap();
     let common = ["render", "--policy", "expert", "--seed", "3", "--config", "short.toml", "--fps", "10"];
     let out = ok(dir.path(), &[&common[..], &["--out", "ep.mp4"]].concat());
-    assert!(String::from_utf8_lossy(&out.stdout).contains("MP4 (H.264) of 11 frames, 100 ms each"), "{}", String::from_utf8_lossy(&out.stdout));
+    assert!(
+        String::from_utf8_lossy(&out.stdout).contains("MP4 (H.264) of 11 frames, 100 ms each"),
+        "{}",
+        String::from_utf8_lossy(&out.stdout)
+    );
     assert!(String::from_utf8_lossy(&out.stderr).is_empty(), "the encoder printed: {}", String::from_utf8_lossy(&out.stderr));
     ok(dir.path(), &[&common[..], &["--out", "ep.gif"]].concat());
     let python = util::python_venv("video-venv", &["imageio==2.38.2", "pillow==13.0.0", "imageio-ffmpeg==0.8.2", "numpy==2.4.6"]);
@@ -408,7 +412,11 @@ fn an_mp4_of_an_episode_decodes_cleanly_in_ffmpeg_and_shows_the_gifs_frames() {
     let v: Value = serde_json::from_slice(&read.stdout).unwrap();
     assert_eq!(v["codec"], "h264", "{v}");
     assert_eq!(v["errors"], "", "ffmpeg found errors decoding the stream");
-    assert_eq!((v["size"].clone(), v["frames"].as_u64(), v["gif_frames"].as_u64()), (serde_json::json!([2 * 260, 28 + 40 + 260]), Some(11), Some(11)), "{v}");
+    assert_eq!(
+        (v["size"].clone(), v["frames"].as_u64(), v["gif_frames"].as_u64()),
+        (serde_json::json!([2 * 260, 28 + 40 + 260]), Some(11), Some(11)),
+        "{v}"
+    );
     // 11 frames of 0.1 s: real time, like the GIF.
     assert_eq!(v["fps"].as_f64(), Some(10.0), "{v}");
     assert!((v["duration"].as_f64().unwrap() - 1.1).abs() < 0.01, "{v}");

@@ -39,7 +39,8 @@ use iceoryx2::sample::Sample;
 use rand::SeedableRng;
 use shared::config::RunConfig;
 use shared::ipc::payload::{
-    now_ns, weights_source, ActionHeader, ActionLayout, ActorStatus, CpuLap, IterationMetrics, StepHeader, StepLayout, Text256, WeightsHeader,
+    now_ns, weights_source, ActionHeader, ActionLayout, ActorStatus, CpuLap, IterationMetrics, StepHeader, StepLayout, Text256,
+    WeightsHeader,
 };
 use shared::ipc::{event, stream_publisher, stream_subscriber, Backpressure, Doorbell, Ipc, IpcError, RunServices};
 use shared::nn::{ActMode, ActorCritic, InferWorkspace};

@@ -74,7 +74,8 @@ impl External {
                 run.root().display()
             )));
         }
-        let cfg = RunConfig::load(&run.config()).map_err(|e| LearnerError::Usage(format!("run directory {}: {e:#}", run.root().display())))?;
+        let cfg =
+            RunConfig::load(&run.config()).map_err(|e| LearnerError::Usage(format!("run directory {}: {e:#}", run.root().display())))?;
         // Before this learner's node exists: is there a run to join, and no learner in it yet?
         let probe = RunServices::new(run.run_id(), cfg.transport_limits(), "attach")?;
         if probe.node_liveness("launcher") != NodeLiveness::Alive {
@@ -85,7 +86,10 @@ impl External {
             )));
         }
         if probe.node_liveness("learner") == NodeLiveness::Alive {
-            return Err(LearnerError::Usage(format!("a learner is already attached to {}; only one can train a run", run.root().display())));
+            return Err(LearnerError::Usage(format!(
+                "a learner is already attached to {}; only one can train a run",
+                run.root().display()
+            )));
         }
         // `train --learner external` starts the actor only once a learner attached; an actor
         // without a learner is a `liftrl serve` run, which has nothing to train.
@@ -107,8 +111,12 @@ impl External {
             }
             None => (ActorCritic::new(cfg.model.clone(), cfg.run.seed).map_err(PpoError::from)?, Counters::default()),
         };
-        let start =
-            Start { iteration: counters.iteration, env_steps: counters.env_steps, wall_s: counters.wall_ms as f64 * 1e-3, resumed: latest.is_some() };
+        let start = Start {
+            iteration: counters.iteration,
+            env_steps: counters.env_steps,
+            wall_s: counters.wall_ms as f64 * 1e-3,
+            resumed: latest.is_some(),
+        };
         let session = Session::open(run, &cfg, start, model.flat_len(), true)?;
         session.publish_weights(&flat_weights(&model), start.iteration, model.fingerprint())?;
         session.announce_ready()?;
@@ -165,7 +173,6 @@ impl External {
         }
         Ok(p)
     }
-
 
     /// Receives what is waiting without blocking (call it during a long update so the workers
     /// collecting the next segment do not wait on the learner).

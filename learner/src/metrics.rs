@@ -66,7 +66,8 @@ pub const COLUMNS: &[&str] = &[
 /// TensorBoard tags of the reward terms, in [`REWARD_TERMS`] order.
 ///
 /// [`REWARD_TERMS`]: shared::layout::REWARD_TERMS
-const REWARD_TAGS: [&str; shared::layout::REWARD_TERMS.len()] = ["Reward/reach", "Reward/lift", "Reward/goal", "Reward/precise", "Reward/action_rate", "Reward/joint_vel"];
+const REWARD_TAGS: [&str; shared::layout::REWARD_TERMS.len()] =
+    ["Reward/reach", "Reward/lift", "Reward/goal", "Reward/precise", "Reward/action_rate", "Reward/joint_vel"];
 
 /// Time spent in each pipeline stage by the processes that produced an iteration's data,
 /// summed over all its chunks (seconds of process time, so with W workers the physics sum can
@@ -314,9 +315,11 @@ pub fn keep_rows(path: &Path, column: &str, keep: impl Fn(u64) -> bool) -> std::
     };
     let mut lines = text.split_inclusive('\n');
     let Some(header) = lines.next() else { return Ok(0) };
-    let col = header.trim_end().split(',').position(|c| c == column).ok_or_else(|| {
-        std::io::Error::new(std::io::ErrorKind::InvalidData, format!("{}: no `{column}` column", path.display()))
-    })?;
+    let col = header
+        .trim_end()
+        .split(',')
+        .position(|c| c == column)
+        .ok_or_else(|| std::io::Error::new(std::io::ErrorKind::InvalidData, format!("{}: no `{column}` column", path.display())))?;
     let mut kept = header.to_string();
     let mut dropped = 0;
     for line in lines {

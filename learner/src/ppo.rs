@@ -42,7 +42,9 @@ use shared::ipc::payload::{ActionLayout, StepLayout};
 use shared::layout::OBS_DIM;
 use shared::nn::checkpoint::{self, CheckpointError, TrainState};
 use shared::nn::loss::{gaussian_entropy, gaussian_log_prob, gaussian_log_prob_backward, kl_to_prior, ppo_clip_loss, value_loss};
-use shared::nn::{ActorCritic, AdamW, AdamWConfig, BackwardScope, HeadGradBuf, InferWorkspace, NnError, OptimError, ParamGroup, TrainWorkspace};
+use shared::nn::{
+    ActorCritic, AdamW, AdamWConfig, BackwardScope, HeadGradBuf, InferWorkspace, NnError, OptimError, ParamGroup, TrainWorkspace,
+};
 
 use crate::rollout::Rollout;
 
@@ -474,7 +476,10 @@ impl Ppo {
     /// iteration and env-step counters, RNG, adaptive-KL state.
     pub fn resume(cfg: &RunConfig, path: &Path) -> Result<Self, PpoError> {
         let ck = checkpoint::load(path, Some(&cfg.model))?;
-        let prior = match (cfg.ppo.kl_prior_coef > 0.0, ck.train.as_ref().and_then(|t| t.extra.get(EXTRA_PRIOR).zip(t.extra.get(EXTRA_PRIOR_NORM)))) {
+        let prior = match (
+            cfg.ppo.kl_prior_coef > 0.0,
+            ck.train.as_ref().and_then(|t| t.extra.get(EXTRA_PRIOR).zip(t.extra.get(EXTRA_PRIOR_NORM))),
+        ) {
             (false, _) => None,
             (true, None) => return Err(PpoError::NoPrior),
             (true, Some((params, norm))) => {
@@ -938,7 +943,15 @@ impl Ppo {
             }
         }
         let c = count.max(1) as f64;
-        for x in [&mut st.policy_loss, &mut st.value_loss, &mut st.entropy, &mut st.approx_kl, &mut st.clip_fraction, &mut st.grad_norm, &mut st.kl_prior] {
+        for x in [
+            &mut st.policy_loss,
+            &mut st.value_loss,
+            &mut st.entropy,
+            &mut st.approx_kl,
+            &mut st.clip_fraction,
+            &mut st.grad_norm,
+            &mut st.kl_prior,
+        ] {
             *x /= c;
         }
         if self.prior.is_none() {

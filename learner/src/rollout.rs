@@ -222,6 +222,14 @@ impl WorkerStream {
         self.front_segment()
     }
 
+    /// The segment of the oldest sample held (after dropping a partial segment at the front):
+    /// when it is past the one a learner waits for, that one will never come from this stream
+    /// (it was lost in a gap, or the worker joined later).
+    pub fn first_segment(&mut self) -> Option<u64> {
+        self.align();
+        Some(self.steps.front()?.user_header().segment)
+    }
+
     /// Takes the oldest complete segment out of the stream (its boundary sample stays, as step
     /// 0 of the next segment).
     pub fn take(&mut self) -> Option<Segment> {

@@ -202,4 +202,3 @@ pub(crate) fn save_error(run: &RunDir, cause: PpoError) -> LearnerError {
         run: run.root().display().to_string(),
     }
 }
-

@@ -24,7 +24,9 @@ use iceoryx2::port::publisher::Publisher;
 use iceoryx2::port::subscriber::Subscriber;
 use iceoryx2::port::update_connections::UpdateConnections;
 use shared::config::RunConfig;
-use shared::ipc::payload::{now_ns, weights_source, ActionHeader, CpuLap, IterationMetrics, StepHeader, StepLayout, Text256, WeightsHeader};
+use shared::ipc::payload::{
+    now_ns, weights_source, ActionHeader, CpuLap, IterationMetrics, StepHeader, StepLayout, Text256, WeightsHeader,
+};
 use shared::ipc::{event, stream_subscriber, Doorbell, Inbox, Ipc, IpcError, RunServices};
 use shared::layout::REWARD_TERMS;
 use shared::rundir::RunDir;
@@ -104,7 +106,8 @@ impl Session {
             // Rows logged after that checkpoint belong to updates that were lost with it.
             let it = start.iteration;
             let metrics = crate::metrics::keep_rows(&run.metrics(), "iteration", |i| i <= it).map_err(|e| log_error(&run.metrics(), e))?;
-            let segments = crate::metrics::keep_rows(&run.segments(), "iteration", |i| i < it).map_err(|e| log_error(&run.segments(), e))?;
+            let segments =
+                crate::metrics::keep_rows(&run.segments(), "iteration", |i| i < it).map_err(|e| log_error(&run.segments(), e))?;
             if metrics + segments > 0 {
                 eprintln!("learner: dropped {metrics} metrics and {segments} segment rows logged after that checkpoint (their updates were not saved)");
             }
@@ -121,7 +124,8 @@ impl Session {
                 EventWriter::create(&tb_dir, start.resumed.then_some(start.iteration + 1)).map_err(|e| log_error(&tb_dir, e))?,
                 // By whole seconds: the checkpoint's own second goes too (no orphan survives; up
                 // to a second of valid points before the checkpoint may go with it).
-                EventWriter::create(&tb_dir.join("time"), start.resumed.then_some(start.wall_s as u64)).map_err(|e| log_error(&tb_dir.join("time"), e))?,
+                EventWriter::create(&tb_dir.join("time"), start.resumed.then_some(start.wall_s as u64))
+                    .map_err(|e| log_error(&tb_dir.join("time"), e))?,
             ))
         } else {
             None
@@ -208,12 +212,32 @@ impl Session {
             }
         }
         let have = self.got.iter().filter(|g| g.is_some()).count();
-        let silent = self.streams.iter().enumerate().filter(|(w, st)| self.got[*w].is_none() && st.last_seen.elapsed() > self.worker_timeout).count();
-        if !(have == workers || (have > 0 && have + silent == workers)) {
+        let silent = self
+            .streams
+            .iter()
+            .enumerate()
+            .filter(|(w, st)| self.got[*w].is_none() && st.last_seen.elapsed() > self.worker_timeout)
+            .count();
+        // A worker whose stream already starts past this segment lost it (a gap: samples lost in
+        // a bridge to another host that died) and will not send it.
+        let got = &self.got;
+        let mut past = 0;
+        for (w, st) in self.streams.iter_mut().enumerate() {
+            if got[w].is_none() && st.first_segment().is_some_and(|s| s > iteration) {
+                past += 1;
+            }
+        }
+        if !(have == workers || (have > 0 && have + silent + past == workers)) {
             return Ok(Poll::Pending);
         }
         if silent > 0 && have < workers {
-            eprintln!("learner: iteration {iteration}: {silent} worker(s) silent for {} s, training without them", self.worker_timeout.as_secs());
+            eprintln!(
+                "learner: iteration {iteration}: {silent} worker(s) silent for {} s, training without them",
+                self.worker_timeout.as_secs()
+            );
+        }
+        if past > 0 && have < workers {
+            eprintln!("learner: iteration {iteration}: {past} worker(s) lost this segment and sent the next one; training without them");
         }
         let got: Vec<Segment> = self.got.iter_mut().filter_map(Option::take).collect();
         let (segments, lag) = bound_lag(got, iteration, self.lag_bound, &mut self.acc);
@@ -483,7 +507,11 @@ impl Accounting {
                 self.log(&row, Fate::Lost);
             }
             Pushed::Gap { expected, got } => {
-                eprintln!("learner: worker {worker} skipped from seq {expected} to {got}; stream reset");
+                if expected == got {
+                    eprintln!("learner: worker {worker}: step {got} was lost on its way (its re-send arrived); stream reset");
+                } else {
+                    eprintln!("learner: worker {worker} skipped from seq {expected} to {got}; stream reset");
+                }
                 self.lost_segments += 1;
             }
             Pushed::Restarted { lost: None } | Pushed::Appended | Pushed::Stale => {}
@@ -611,7 +639,13 @@ const EPISODE_WINDOW: usize = 100;
 
 impl EpisodeTally {
     fn new() -> Self {
-        Self { window: std::collections::VecDeque::with_capacity(EPISODE_WINDOW), episodes: 0, env_steps: 0, reward: 0.0, reward_terms: [0.0; REWARD_TERMS.len()] }
+        Self {
+            window: std::collections::VecDeque::with_capacity(EPISODE_WINDOW),
+            episodes: 0,
+            env_steps: 0,
+            reward: 0.0,
+            reward_terms: [0.0; REWARD_TERMS.len()],
+        }
     }
 
     /// Starts a new iteration (the window carries over).

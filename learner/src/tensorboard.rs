@@ -99,7 +99,13 @@ impl EventWriter {
         std::fs::create_dir_all(dir)?;
         let since_epoch = std::time::SystemTime::now().duration_since(std::time::UNIX_EPOCH).unwrap_or_default();
         let now = since_epoch.as_secs_f64();
-        let name = format!("events.out.tfevents.{:010}.{}.{:09}.{}", since_epoch.as_secs(), hostname(), since_epoch.subsec_nanos(), std::process::id());
+        let name = format!(
+            "events.out.tfevents.{:010}.{}.{:09}.{}",
+            since_epoch.as_secs(),
+            hostname(),
+            since_epoch.subsec_nanos(),
+            std::process::id()
+        );
         let path = dir.join(name);
         let out = BufWriter::new(std::fs::OpenOptions::new().create_new(true).write(true).open(&path)?);
         let mut w = Self { out, path, buf: Vec::with_capacity(4096) };
@@ -172,7 +178,10 @@ pub fn read_events(path: &Path) -> std::io::Result<Vec<Event>> {
             return Err(bad(format!("length CRC mismatch at byte {at}")));
         }
         let len = u64::from_le_bytes(len_bytes.try_into().expect("8 bytes"));
-        let len = usize::try_from(len).ok().filter(|&l| l <= bytes.len() - at - 12).ok_or_else(|| bad(format!("record of {len} bytes at byte {at}")))?;
+        let len = usize::try_from(len)
+            .ok()
+            .filter(|&l| l <= bytes.len() - at - 12)
+            .ok_or_else(|| bad(format!("record of {len} bytes at byte {at}")))?;
         let data = bytes.get(at + 12..at + 12 + len).ok_or_else(|| bad(format!("torn record at byte {at}")))?;
         let crc = bytes.get(at + 12 + len..at + 16 + len).ok_or_else(|| bad(format!("torn record CRC at byte {at}")))?;
         if masked_crc32c(data) != u32::from_le_bytes(crc.try_into().expect("4 bytes")) {

@@ -43,7 +43,10 @@ fn check(what: &str, samples: &[f32]) {
     let truth = mixture(40_000, 99);
     for (part, pick) in [("all", (|_| true) as fn(f32) -> bool), ("mode 0", |x| x < 0.0), ("mode 1", |x| x >= 0.0)] {
         let (got, want) = (moments(samples, pick), moments(&truth, pick));
-        let ctx = format!("{what} {part}: weight {:.3} vs {:.3}, mean {:?} vs {:?}, cov {:?} vs {:?}", got.weight, want.weight, got.mean, want.mean, got.cov, want.cov);
+        let ctx = format!(
+            "{what} {part}: weight {:.3} vs {:.3}, mean {:?} vs {:?}, cov {:?} vs {:?}",
+            got.weight, want.weight, got.mean, want.mean, got.cov, want.cov
+        );
         assert!((got.weight - want.weight).abs() < 0.05, "{ctx}");
         for i in 0..2 {
             assert!((got.mean[i] - want.mean[i]).abs() < 0.12, "{ctx}");

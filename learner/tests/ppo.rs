@@ -173,7 +173,8 @@ fn train_minibatch_refuses_mismatched_slices() {
     let mut ppo = Ppo::new(&cfg).unwrap();
     let (b, ka) = (8, cfg.model.chunk_len * ACT_DIM);
     let (obs, act, z) = (vec![0.1; b * OBS_DIM], vec![0.0; b * ka], vec![0.0; b]);
-    let ok = Minibatch { obs: &obs, actions: &act, logp_old: &z, v_old: &z, advantages: &z, returns: &z, prior_mu: &[], prior_log_std: &[] };
+    let ok =
+        Minibatch { obs: &obs, actions: &act, logp_old: &z, v_old: &z, advantages: &z, returns: &z, prior_mu: &[], prior_log_std: &[] };
     ppo.train_minibatch(&ok).unwrap();
     let short = Minibatch { actions: &act[..ka], ..ok };
     let e = ppo.train_minibatch(&short).unwrap_err().to_string();

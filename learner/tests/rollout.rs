@@ -114,7 +114,14 @@ fn a_restart_drops_and_counts_the_unfinished_segment_and_ignores_the_old_incarna
 fn a_resend_of_a_step_that_never_arrived_resets_the_stream() {
     let r = rig("resend");
     let mut st = WorkerStream::new(0, T);
-    let h = |seq: u64, resend: u32| StepHeader { seq, segment: seq / T as u64, step_in_segment: (seq % T as u64) as u32, envs: 1, resend, ..Default::default() };
+    let h = |seq: u64, resend: u32| StepHeader {
+        seq,
+        segment: seq / T as u64,
+        step_in_segment: (seq % T as u64) as u32,
+        envs: 1,
+        resend,
+        ..Default::default()
+    };
     for seq in 0..2 {
         assert_eq!(r.exchange_as(&mut st, h(seq, 0), 0).0, Pushed::Appended);
     }

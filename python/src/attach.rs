@@ -85,7 +85,8 @@ impl Attached {
     /// normaliser's `obs_norm.mean` and `obs_norm.var` come last.
     fn layout(&self) -> Vec<(String, usize, Vec<usize>)> {
         let model = self.ext.model();
-        let mut v: Vec<(String, usize, Vec<usize>)> = model.layout().entries().iter().map(|e| (e.name.clone(), e.offset, e.shape.clone())).collect();
+        let mut v: Vec<(String, usize, Vec<usize>)> =
+            model.layout().entries().iter().map(|e| (e.name.clone(), e.offset, e.shape.clone())).collect();
         let np = model.num_params();
         v.push(("obs_norm.mean".into(), np, vec![OBS_DIM]));
         v.push(("obs_norm.var".into(), np + OBS_DIM, vec![OBS_DIM]));
@@ -186,9 +187,13 @@ impl Attached {
         if let Some(d) = stats {
             for (k, v) in d.iter() {
                 let key: String = k.extract()?;
-                let value: f64 = v.extract().map_err(|_| PyValueError::new_err(format!("push_weights: stats[{key:?}] must be a number")))?;
+                let value: f64 =
+                    v.extract().map_err(|_| PyValueError::new_err(format!("push_weights: stats[{key:?}] must be a number")))?;
                 if !s.set(&key, value) {
-                    return Err(PyValueError::new_err(format!("push_weights: unknown stat {key:?}; known: {}", UpdateStats::COLUMNS.join(", "))));
+                    return Err(PyValueError::new_err(format!(
+                        "push_weights: unknown stat {key:?}; known: {}",
+                        UpdateStats::COLUMNS.join(", ")
+                    )));
                 }
             }
         }
@@ -240,7 +245,12 @@ type ActionField = for<'a> fn(&ActionLayout, &'a [f32]) -> &'a [f32];
 
 impl Segment {
     /// One view per step sample `t ∈ range`, of the field `pick` selects.
-    fn step_views<'py>(slf: &Bound<'py, Self>, range: std::ops::Range<usize>, shape: &[usize], pick: StepField) -> PyResult<Bound<'py, PyTuple>> {
+    fn step_views<'py>(
+        slf: &Bound<'py, Self>,
+        range: std::ops::Range<usize>,
+        shape: &[usize],
+        pick: StepField,
+    ) -> PyResult<Bound<'py, PyTuple>> {
         let me = slf.borrow();
         let views = range.map(|t| view(slf, pick(&me.step_layout, me.held.steps[t].payload()), shape)).collect::<PyResult<Vec<_>>>()?;
         PyTuple::new(slf.py(), views)

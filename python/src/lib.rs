@@ -192,7 +192,11 @@ impl Envs {
             env.step_chunk_into_here(a, 1, 1.0, view, helpers);
         });
         let v = self.layout.view(&self.scratch);
-        let (reward, terminated, truncated) = (reward.as_slice_mut().map_err(value_error)?, terminated.as_slice_mut().map_err(value_error)?, truncated.as_slice_mut().map_err(value_error)?);
+        let (reward, terminated, truncated) = (
+            reward.as_slice_mut().map_err(value_error)?,
+            terminated.as_slice_mut().map_err(value_error)?,
+            truncated.as_slice_mut().map_err(value_error)?,
+        );
         let (ep_return, ep_length) = (ep_return.as_slice_mut().map_err(value_error)?, ep_length.as_slice_mut().map_err(value_error)?);
         let (ep_success, ep_lifted) = (ep_success.as_slice_mut().map_err(value_error)?, ep_lifted.as_slice_mut().map_err(value_error)?);
         let final_obs = final_obs.as_slice_mut().map_err(value_error)?;
@@ -263,12 +267,7 @@ impl Policy {
     /// (fed back autoregressively, as `liftrl record --mean-action`); otherwise actions are
     /// sampled from the policy's generator.
     #[pyo3(signature = (obs, mean=false))]
-    fn act<'py>(
-        &mut self,
-        py: Python<'py>,
-        obs: PyReadonlyArray2<'py, f32>,
-        mean: bool,
-    ) -> PyResult<(F32s<'py>, F32s<'py>, F32s<'py>)> {
+    fn act<'py>(&mut self, py: Python<'py>, obs: PyReadonlyArray2<'py, f32>, mean: bool) -> PyResult<(F32s<'py>, F32s<'py>, F32s<'py>)> {
         let b = obs.shape()[0];
         check_shape("obs", obs.shape(), b, OBS_DIM)?;
         let o = obs.as_slice().map_err(value_error)?;

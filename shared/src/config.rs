@@ -438,7 +438,11 @@ impl RunConfig {
             return Err(invalid("pipeline.envs_per_worker", p.envs_per_worker.to_string(), "expected 1..=65536"));
         }
         if p.remote_workers > p.workers {
-            return Err(invalid("pipeline.remote_workers", p.remote_workers.to_string(), &format!("expected at most pipeline.workers = {}", p.workers)));
+            return Err(invalid(
+                "pipeline.remote_workers",
+                p.remote_workers.to_string(),
+                &format!("expected at most pipeline.workers = {}", p.workers),
+            ));
         }
         if p.remote_workers > 0 && !is_tcp_endpoint(&p.remote_listen) {
             return Err(invalid("pipeline.remote_listen", format!("{:?}", p.remote_listen), "expected a TCP endpoint tcp/HOST:PORT"));

@@ -863,7 +863,15 @@ impl DemoWriter {
         let step_channel = channel(STEP_TOPIC, STEP_SCHEMA_NAME, STEP_SCHEMA)?;
         let end_channel = channel(END_TOPIC, END_SCHEMA_NAME, END_SCHEMA)?;
         let step_ns = (f64::from(meta.env.physics_dt) * f64::from(meta.env.decimation) * 1e9).round() as u64;
-        let meta = DemoMeta { format_version: FORMAT_VERSION, demos: 0, steps: 0, source_episodes: 0, synthetic_from: None, augment: None, ..meta };
+        let meta = DemoMeta {
+            format_version: FORMAT_VERSION,
+            demos: 0,
+            steps: 0,
+            source_episodes: 0,
+            synthetic_from: None,
+            augment: None,
+            ..meta
+        };
         Ok(Self {
             path: path.to_path_buf(),
             tmp,

@@ -206,7 +206,14 @@ impl BatchEnv {
     /// thread of `helpers` one more, instead of handing the whole batch to a pool and sleeping
     /// until it is done (two thread wake-ups per call). `None`: all envs on the calling thread.
     /// Results are the same as `step_chunk_into`'s, bit for bit.
-    pub fn step_chunk_into_here(&mut self, actions: &[f32], k: usize, gamma: f32, out: StepViewMut<'_>, helpers: Option<&rayon::ThreadPool>) -> u64 {
+    pub fn step_chunk_into_here(
+        &mut self,
+        actions: &[f32],
+        k: usize,
+        gamma: f32,
+        out: StepViewMut<'_>,
+        helpers: Option<&rayon::ThreadPool>,
+    ) -> u64 {
         assert_eq!(out.reward.len(), self.envs.len(), "the step view has another number of envs");
         self.play(actions, k, gamma, out.obs, Runner::Here(helpers));
         self.write_outcome(out)
@@ -510,9 +517,15 @@ mod tests {
             }
             let terms = batch.chunk_reward_terms();
             let sum: f64 = terms.iter().sum();
-            assert!((sum - undiscounted).abs() <= 1e-5 * undiscounted.abs().max(1.0), "chunk {c}: terms add up to {sum}, the rewards to {undiscounted}");
+            assert!(
+                (sum - undiscounted).abs() <= 1e-5 * undiscounted.abs().max(1.0),
+                "chunk {c}: terms add up to {sum}, the rewards to {undiscounted}"
+            );
             assert!((terms[0] - reach).abs() <= 1e-6 * reach.abs().max(1.0), "chunk {c}: reach {} vs {reach}", terms[0]);
-            assert!(terms[0] > 0.0 && terms[4] <= 0.0 && terms[5] <= 0.0, "reach is a reward, action rate and joint velocity penalties: {terms:?}");
+            assert!(
+                terms[0] > 0.0 && terms[4] <= 0.0 && terms[5] <= 0.0,
+                "reach is a reward, action rate and joint velocity penalties: {terms:?}"
+            );
         }
         assert!(short_chunks > 0, "5-step episodes must cut some 4-step chunks short");
     }
@@ -525,7 +538,11 @@ mod tests {
         let cfg = EnvConfig { episode_length_s: 0.1, ..EnvConfig::default() };
         let (n, k) = (5, 3);
         let layout = StepLayout::new(n);
-        let helpers = [None, Some(rayon::ThreadPoolBuilder::new().num_threads(1).build().unwrap()), Some(rayon::ThreadPoolBuilder::new().num_threads(3).build().unwrap())];
+        let helpers = [
+            None,
+            Some(rayon::ThreadPoolBuilder::new().num_threads(1).build().unwrap()),
+            Some(rayon::ThreadPoolBuilder::new().num_threads(3).build().unwrap()),
+        ];
         let mut reference = BatchEnv::new(&cfg, n, 8).unwrap();
         let mut here: Vec<BatchEnv> = helpers.iter().map(|_| BatchEnv::new(&cfg, n, 8).unwrap()).collect();
         for c in 0..6u64 {

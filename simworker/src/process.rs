@@ -205,7 +205,8 @@ fn run_in_pool(opts: WorkerOptions, stop: &AtomicBool) -> Result<WorkerSummary, 
                 actions_sub.update_connections().map_err(|e| IpcError::new("connect", "actions", e))?;
                 let mut again = steps_pub.loan_slice(step_layout.len()).map_err(|e| IpcError::new("loan", "steps", e))?;
                 env.observe_into(step_layout.view_mut(again.payload_mut()).obs);
-                *again.user_header_mut() = StepHeader { resend: 1, has_reward: 0, reward_terms: Default::default(), sent_at_ns: now_ns(), ..header };
+                *again.user_header_mut() =
+                    StepHeader { resend: 1, has_reward: 0, reward_terms: Default::default(), sent_at_ns: now_ns(), ..header };
                 again.send().map_err(|e| IpcError::new("send", "steps", e))?;
                 ring(event::STEP)?;
             }

@@ -239,7 +239,11 @@ mod tests {
             env.observe(&mut obs[(t + 1) * OBS_DIM..(t + 2) * OBS_DIM]);
         }
         let bounds = RealBounds::of(&cfg, &obs, &actions);
-        assert!(bounds.cube_floor > 0.5 * cfg.scene.cube_size - 0.012, "the cube sinks {} m into the table", 0.5 * cfg.scene.cube_size - bounds.cube_floor);
+        assert!(
+            bounds.cube_floor > 0.5 * cfg.scene.cube_size - 0.012,
+            "the cube sinks {} m into the table",
+            0.5 * cfg.scene.cube_size - bounds.cube_floor
+        );
         let judge = SegmentJudge::new(&cfg, &model, false, bounds, 0.0);
         let mut rewards = vec![0.0f32; steps];
         assert_eq!(judge.judge(&obs, &actions, &mut rewards), Ok(Judged { len: steps, terminated: false }));
@@ -270,7 +274,20 @@ mod tests {
         assert_eq!(bad(&|o, _| o[40] = f32::NAN), Reject::NonFinite);
         assert_eq!(bad(&|o, _| o[OBS_DIM + 3] = 3.0), Reject::JointLimits); // joint 4 far past its limit
         assert_eq!(bad(&|o, _| o[OBS_DIM + 20] = 0.0), Reject::CubeBelowTable); // centre at the table top
-        assert!(judge.judge(&{ let mut o = o.clone(); o[OBS_DIM + 20] = 0.006; o }, &a, &mut r).is_ok(), "within the margin of the floor");
+        assert!(
+            judge
+                .judge(
+                    &{
+                        let mut o = o.clone();
+                        o[OBS_DIM + 20] = 0.006;
+                        o
+                    },
+                    &a,
+                    &mut r
+                )
+                .is_ok(),
+            "within the margin of the floor"
+        );
         assert_eq!(bad(&|_, a| a[2] = 1.5), Reject::ActionRange);
         // Past the drop height off the table: kept, and terminated there.
         let (mut o2, a2) = (o.clone(), a);

@@ -222,7 +222,12 @@ fn train(args: TrainArgs) -> anyhow::Result<()> {
     let dim = spec.dim();
     let n = rows.len() / dim;
     if n == 0 {
-        bail!("--demos {}: no segment of {} steps fits in its demonstrations (horizon {})", args.demos.display(), args.horizon, demos.meta.horizon);
+        bail!(
+            "--demos {}: no segment of {} steps fits in its demonstrations (horizon {})",
+            args.demos.display(),
+            args.horizon,
+            demos.meta.horizon
+        );
     }
     let norm = DataNorm::fit(&rows, dim);
     let (pool, threads) = pool(args.threads)?;
@@ -238,7 +243,9 @@ fn train(args: TrainArgs) -> anyhow::Result<()> {
                 },
                 ..DdpmConfig::new(dim)
             };
-            let m = Ddpm::new(cfg, norm, args.seed).map_err(|e| anyhow::anyhow!("--width/--blocks/--diffusion-steps: {e}; segments of --horizon {} have {dim} floats", args.horizon))?;
+            let m = Ddpm::new(cfg, norm, args.seed).map_err(|e| {
+                anyhow::anyhow!("--width/--blocks/--diffusion-steps: {e}; segments of --horizon {} have {dim} floats", args.horizon)
+            })?;
             GenTrainerKind::Diffusion(Box::new(DdpmTrainer::new(m, args.lr, args.batch, threads, args.seed ^ 0xd1ff)))
         }
         Gen::Flow => {
@@ -269,14 +276,20 @@ fn train(args: TrainArgs) -> anyhow::Result<()> {
     let mut progress = StepLine::new(args.steps, args.quiet);
     let summary = pool
         .install(|| {
-            offline::run(&mut trainer, &loop_cfg, &stop, &[], |_, _| Ok(Vec::new()), |r| {
-                progress.update(r.step, &format!("loss {:.4} | grad {:.3} | lr {:.2e}", r.means[0], r.means[1], r.means[2]))
-            })
+            offline::run(
+                &mut trainer,
+                &loop_cfg,
+                &stop,
+                &[],
+                |_, _| Ok(Vec::new()),
+                |r| progress.update(r.step, &format!("loss {:.4} | grad {:.3} | lr {:.2e}", r.means[0], r.means[1], r.means[2])),
+            )
         })
         .map_err(|e| anyhow::anyhow!("{e}"))?;
     progress.finish();
     let g = trainer.generator();
-    g.save(&args.out, &spec, Some(&crate::provenance::for_checkpoint(None))).with_context(|| format!("cannot save {}", args.out.display()))?;
+    g.save(&args.out, &spec, Some(&crate::provenance::for_checkpoint(None)))
+        .with_context(|| format!("cannot save {}", args.out.display()))?;
     let steps_per_s = summary.steps as f64 / summary.wall_s.max(1e-9);
     eprintln!(
         "liftrl: {} the {name} generator after {} steps in {:.1} s ({steps_per_s:.1} steps/s, {:.0} segments/s); loss {:.4}; checkpoint {}, metrics {}",
@@ -364,10 +377,18 @@ fn sample(args: SampleArgs) -> anyhow::Result<()> {
             let ck = checkpoint::load(p, None).with_context(|| format!("--vg-critic {}", p.display()))?;
             let train = ck.train.unwrap_or_default();
             if train.counters.get(learner::archer::COUNTER_CRITIC) != Some(&1) {
-                bail!("--vg-critic {}: not an ArCHer checkpoint (no trained critic: counter {} missing)", p.display(), learner::archer::COUNTER_CRITIC);
+                bail!(
+                    "--vg-critic {}: not an ArCHer checkpoint (no trained critic: counter {} missing)",
+                    p.display(),
+                    learner::archer::COUNTER_CRITIC
+                );
             }
             let Some(&scale) = train.extra.get(learner::archer::EXTRA_REWARD_SCALE).and_then(|v| v.first()) else {
-                bail!("--vg-critic {}: the checkpoint does not say its critic's reward scale ({})", p.display(), learner::archer::EXTRA_REWARD_SCALE);
+                bail!(
+                    "--vg-critic {}: the checkpoint does not say its critic's reward scale ({})",
+                    p.display(),
+                    learner::archer::EXTRA_REWARD_SCALE
+                );
             };
             Some((ck.model, scale))
         }
@@ -410,7 +431,11 @@ fn sample(args: SampleArgs) -> anyhow::Result<()> {
     let mut valid: Vec<(usize, usize, bool)> = Vec::new(); // (candidate, len, terminated)
     let mut snapped = 0usize;
     for (i, row) in rows.chunks_exact(dim).enumerate() {
-        let (o, a, r) = (&mut obs[i * (h + 1) * OBS_DIM..(i + 1) * (h + 1) * OBS_DIM], &mut actions[i * h * ACT_DIM..(i + 1) * h * ACT_DIM], &mut rewards[i * h..(i + 1) * h]);
+        let (o, a, r) = (
+            &mut obs[i * (h + 1) * OBS_DIM..(i + 1) * (h + 1) * OBS_DIM],
+            &mut actions[i * h * ACT_DIM..(i + 1) * h * ACT_DIM],
+            &mut rewards[i * h..(i + 1) * h],
+        );
         snapped += spec.decode(row, o, a);
         match judge.judge(o, a, r) {
             Ok(j) => valid.push((i, j.len, j.terminated)),
@@ -424,7 +449,8 @@ fn sample(args: SampleArgs) -> anyhow::Result<()> {
     let mut n_after_vg = valid.len();
     if let Some((critic, critic_scale)) = &critic {
         let units = critic_scale / env.reward.scale;
-        let scaled: Vec<Vec<f32>> = valid.iter().map(|&(i, len, _)| rewards[i * h..i * h + len].iter().map(|r| r * units).collect()).collect();
+        let scaled: Vec<Vec<f32>> =
+            valid.iter().map(|&(i, len, _)| rewards[i * h..i * h + len].iter().map(|r| r * units).collect()).collect();
         let cands: Vec<vg::Candidate<'_>> = valid
             .iter()
             .zip(&scaled)

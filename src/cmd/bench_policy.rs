@@ -308,7 +308,11 @@ pub fn run(args: Args) -> anyhow::Result<()> {
         }
         if let Some(r) = &train {
             let g = gflops(r, flops.train_step_per_sample);
-            let gf = if args.trainable == TrainablePart::All { format!("  {g:.1} GFLOP/s{}", pct(g)) } else { format!(" (trainable: {:?})", args.trainable) };
+            let gf = if args.trainable == TrainablePart::All {
+                format!("  {g:.1} GFLOP/s{}", pct(g))
+            } else {
+                format!(" (trainable: {:?})", args.trainable)
+            };
             println!(
                 "training   batch {:>5}: {:>9.0} samples/s [{:.0} – {:.0}]{gf}; {} samples per CPU-second",
                 args.minibatch,

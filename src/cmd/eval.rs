@@ -365,7 +365,13 @@ pub fn run(args: Args) -> anyhow::Result<()> {
         println!("policy        {name} ({actions} actions, k = {k})");
         if let Some(p) = provenance.as_object() {
             let s = |k: &str| p.get(k).map_or("?".to_string(), |v| v.as_str().map_or(v.to_string(), str::to_string));
-            println!("made by       liftrl {} (commit {}, dirty {}) in run {}", s("liftrl_version"), s("git_commit"), s("git_dirty"), s("run"));
+            println!(
+                "made by       liftrl {} (commit {}, dirty {}) in run {}",
+                s("liftrl_version"),
+                s("git_commit"),
+                s("git_dirty"),
+                s("run")
+            );
         }
         println!("episodes      {} ({} envs × {})", r.episodes, r.envs, r.episodes_per_env);
         println!(

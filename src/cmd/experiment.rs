@@ -137,6 +137,10 @@ pub struct Args {
     /// augment: generator training steps.
     #[arg(long, default_value_t = 10_000)]
     pub gen_steps: u64,
+    /// augment: RealNVP's training steps (default: `--gen-steps`). The flow trains ~5× slower
+    /// per step than the diffusion model here (docs/results/augment.md).
+    #[arg(long)]
+    pub flow_steps: Option<u64>,
     /// augment: PPO iterations of each fine-tuning run (0: the offline table only).
     #[arg(long, default_value_t = 0)]
     pub online_iterations: u64,

@@ -42,8 +42,19 @@ fn real_demos(r: &mut Runner, a: &Args, name: &str, n: u64, seed: u64) -> anyhow
     let path = r.path(&format!("data/{name}.mcap"));
     std::fs::create_dir_all(r.path("data"))?;
     let args: Vec<String> = [
-        "demos", "--episodes", &n.to_string(), "--horizon", &a.horizon.to_string(), "--noise", &a.aug_noise.to_string(), "--seed", &seed.to_string(),
-        "--out", &s(&path), "--json", "--quiet",
+        "demos",
+        "--episodes",
+        &n.to_string(),
+        "--horizon",
+        &a.horizon.to_string(),
+        "--noise",
+        &a.aug_noise.to_string(),
+        "--seed",
+        &seed.to_string(),
+        "--out",
+        &s(&path),
+        "--json",
+        "--quiet",
     ]
     .map(String::from)
     .to_vec();
@@ -55,9 +66,10 @@ fn real_demos(r: &mut Runner, a: &Args, name: &str, n: u64, seed: u64) -> anyhow
 fn pretrain(r: &mut Runner, a: &Args, algo: &str, demos: &std::path::Path, tag: &str, seed: u64) -> anyhow::Result<PathBuf> {
     let ck = r.path(&format!("pre/{tag}_{algo}.safetensors"));
     std::fs::create_dir_all(r.path("pre"))?;
-    let mut args: Vec<String> = ["pretrain", "--algo", algo, "--demos", &s(demos), "--steps", &a.pretrain_steps.to_string(), "--lr", &a.lr.to_string()]
-        .map(String::from)
-        .to_vec();
+    let mut args: Vec<String> =
+        ["pretrain", "--algo", algo, "--demos", &s(demos), "--steps", &a.pretrain_steps.to_string(), "--lr", &a.lr.to_string()]
+            .map(String::from)
+            .to_vec();
     if algo == "bc" {
         args.extend(["--bc-loss".into(), "nll".into()]);
     }
@@ -68,14 +80,34 @@ fn pretrain(r: &mut Runner, a: &Args, algo: &str, demos: &std::path::Path, tag: 
 }
 
 /// The augmented dataset of condition `cond` for one seed (the real set for No-Gen).
-fn dataset(r: &mut Runner, a: &Args, cond: &str, real: &std::path::Path, critic: &std::path::Path, seed: u64) -> anyhow::Result<(PathBuf, Vec<StepRecord>)> {
+fn dataset(
+    r: &mut Runner,
+    a: &Args,
+    cond: &str,
+    real: &std::path::Path,
+    critic: &std::path::Path,
+    seed: u64,
+) -> anyhow::Result<(PathBuf, Vec<StepRecord>)> {
     let mut recs = Vec::new();
     let gen = |r: &mut Runner, kind: &str, recs: &mut Vec<StepRecord>| -> anyhow::Result<PathBuf> {
         let out = r.path(&format!("gen/s{seed}_{kind}.safetensors"));
         std::fs::create_dir_all(r.path("gen"))?;
+        let steps = if kind == "flow" { a.flow_steps.unwrap_or(a.gen_steps) } else { a.gen_steps };
         let args: Vec<String> = [
-            "augment", "train", "--demos", &s(real), "--gen", kind, "--steps", &a.gen_steps.to_string(), "--seed", &seed.to_string(), "--out", &s(&out),
-            "--json", "--quiet",
+            "augment",
+            "train",
+            "--demos",
+            &s(real),
+            "--gen",
+            kind,
+            "--steps",
+            &steps.to_string(),
+            "--seed",
+            &seed.to_string(),
+            "--out",
+            &s(&out),
+            "--json",
+            "--quiet",
         ]
         .map(String::from)
         .to_vec();
@@ -84,9 +116,10 @@ fn dataset(r: &mut Runner, a: &Args, cond: &str, real: &std::path::Path, critic:
     };
     let sample = |r: &mut Runner, source: Vec<String>, name: &str, recs: &mut Vec<StepRecord>| -> anyhow::Result<PathBuf> {
         let out = r.path(&format!("data/s{seed}_{name}.mcap"));
-        let mut args: Vec<String> = ["augment", "sample", "--demos", &s(real), "--ratio", &a.aug_ratio.to_string(), "--seed", &seed.to_string()]
-            .map(String::from)
-            .to_vec();
+        let mut args: Vec<String> =
+            ["augment", "sample", "--demos", &s(real), "--ratio", &a.aug_ratio.to_string(), "--seed", &seed.to_string()]
+                .map(String::from)
+                .to_vec();
         args.extend(source);
         args.extend(["--out".into(), s(&out), "--json".into()]);
         recs.push(r.step(&format!("sample_s{seed}_{name}"), &args, &out)?);
@@ -115,7 +148,8 @@ fn dataset(r: &mut Runner, a: &Args, cond: &str, real: &std::path::Path, critic:
 
 /// Pooled successes of several evaluations: rate, Wilson interval, per-seed rates.
 fn pooled(evals: &[Eval]) -> String {
-    let (succ, n): (u64, u64) = evals.iter().fold((0, 0), |(s, n), e| (s + (e.success_rate * e.episodes as f64).round() as u64, n + e.episodes));
+    let (succ, n): (u64, u64) =
+        evals.iter().fold((0, 0), |(s, n), e| (s + (e.success_rate * e.episodes as f64).round() as u64, n + e.episodes));
     let ci = wilson(succ, n.max(1), 1.96);
     let per: Vec<String> = evals.iter().map(|e| format!("{:.0}", 100.0 * e.success_rate)).collect();
     format!("{} [{:.1}, {:.1}] ({})", pct(succ as f64 / n.max(1) as f64), 100.0 * ci[0], 100.0 * ci[1], per.join("/"))
@@ -181,11 +215,20 @@ pub fn augment(r: &mut Runner, a: &Args) -> anyhow::Result<String> {
         ee,
         ep
     );
-    md.push_str("| condition | BC-NLL sampled | BC-NLL mean | ArCHer sampled | ArCHer mean | kept / candidates |\n|---|---|---|---|---|---|\n");
+    md.push_str(
+        "| condition | BC-NLL sampled | BC-NLL mean | ArCHer sampled | ArCHer mean | kept / candidates |\n|---|---|---|---|---|---|\n",
+    );
     for (ci, (label, cond)) in CONDITIONS.iter().enumerate() {
         let cell = |algo: &str, mean: bool| cells.get(&(ci, algo, mean)).map_or("—".into(), |v| pooled(v));
         let k = kept.get(cond).map_or("—".into(), |v| v.join(", "));
-        let _ = writeln!(md, "| {label} | {} | {} | {} | {} | {k} |", cell("bc", false), cell("bc", true), cell("archer", false), cell("archer", true));
+        let _ = writeln!(
+            md,
+            "| {label} | {} | {} | {} | {} | {k} |",
+            cell("bc", false),
+            cell("bc", true),
+            cell("archer", false),
+            cell("archer", true)
+        );
     }
     md.push_str("\nGenerators (per seed: training wall-clock, training steps/s, generated segments/s):\n\n");
     for (cond, v) in &gen_time {
@@ -206,7 +249,9 @@ pub fn augment(r: &mut Runner, a: &Args) -> anyhow::Result<String> {
             a.envs,
             100.0 * a.threshold
         );
-        md.push_str("| start | variant | seed | first ≥ threshold | env steps then | final success | s / update |\n|---|---|---|---|---|---|---|\n");
+        md.push_str(
+            "| start | variant | seed | first ≥ threshold | env steps then | final success | s / update |\n|---|---|---|---|---|---|---|\n",
+        );
         let variants: [(&str, &str, Vec<String>); 3] = [
             ("plain", "plain", vec![]),
             ("PET (last block)", "pet", vec!["--set".into(), "ppo.trainable=last_block".into()]),

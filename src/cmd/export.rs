@@ -49,7 +49,8 @@ pub struct Args {
 /// Runs `liftrl export`.
 pub fn run(args: Args) -> anyhow::Result<()> {
     output::check(&args.out)?;
-    let ck = checkpoint::load(&args.checkpoint, None).with_context(|| format!("--checkpoint {}: cannot export it", args.checkpoint.display()))?;
+    let ck = checkpoint::load(&args.checkpoint, None)
+        .with_context(|| format!("--checkpoint {}: cannot export it", args.checkpoint.display()))?;
     let model = &ck.model;
     let mut metadata = vec![
         ("liftrl.model_config".to_string(), serde_json::to_string(model.config())?),

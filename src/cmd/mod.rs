@@ -18,6 +18,7 @@ mod roles;
 mod serve;
 mod swap;
 mod train;
+mod workers;
 
 use clap::{Parser, Subcommand};
 
@@ -70,6 +71,12 @@ enum Command {
     Actor(roles::ActorArgs),
     /// Role process (started by `train`): PPO updates, weights, checkpoints, metrics.
     Learner(roles::LearnerArgs),
+    /// Role process (started by `train` with remote workers, and by `workers`): carries steps
+    /// and actions between this host and another over zenoh.
+    Bridge(roles::BridgeArgs),
+    /// Serve a run's remote worker slots from this host: connect to the host that runs
+    /// `liftrl train` (pipeline.remote_workers > 0), start a bridge and the simworkers.
+    Workers(workers::Args),
 }
 
 #[derive(Subcommand, Debug)]
@@ -116,5 +123,7 @@ pub fn run(cli: Cli) -> anyhow::Result<()> {
         Command::Simworker(a) => roles::simworker(a),
         Command::Actor(a) => roles::actor(a),
         Command::Learner(a) => roles::learner(a),
+        Command::Bridge(a) => roles::bridge(a),
+        Command::Workers(a) => workers::run(a),
     }
 }

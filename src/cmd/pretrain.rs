@@ -245,24 +245,25 @@ pub fn run(args: Args) -> anyhow::Result<()> {
     };
     let mut progress = StepLine::new(args.steps, args.quiet);
     let (mut eval_s, mut eval_m): (Option<EvalReport>, Option<EvalReport>) = (None, None);
-    let summary = pool.install(|| {
-        offline::run(
-            &mut trainer,
-            &loop_cfg,
-            &stop,
-            EVAL_COLUMNS,
-            |t, _| {
-                let m = t.model();
-                let s = evaluate(&EvalPolicy::Model { model: m, mean: false }, &eval_opts, |_, _| {})?;
-                let mm = evaluate(&EvalPolicy::Model { model: m, mean: true }, &eval_opts, |_, _| {})?;
-                let row = vec![s.success_rate, mm.success_rate, s.lift_rate, mm.lift_rate, mm.mean_return];
-                (eval_s, eval_m) = (Some(s), Some(mm));
-                Ok(row)
-            },
-            |r| progress.update(r.step, &describe(args.algo, r.means, r.eval)),
-        )
-    })
-    .map_err(|e| anyhow::anyhow!("{e}"))?;
+    let summary = pool
+        .install(|| {
+            offline::run(
+                &mut trainer,
+                &loop_cfg,
+                &stop,
+                EVAL_COLUMNS,
+                |t, _| {
+                    let m = t.model();
+                    let s = evaluate(&EvalPolicy::Model { model: m, mean: false }, &eval_opts, |_, _| {})?;
+                    let mm = evaluate(&EvalPolicy::Model { model: m, mean: true }, &eval_opts, |_, _| {})?;
+                    let row = vec![s.success_rate, mm.success_rate, s.lift_rate, mm.lift_rate, mm.mean_return];
+                    (eval_s, eval_m) = (Some(s), Some(mm));
+                    Ok(row)
+                },
+                |r| progress.update(r.step, &describe(args.algo, r.means, r.eval)),
+            )
+        })
+        .map_err(|e| anyhow::anyhow!("{e}"))?;
     progress.finish();
     trainer
         .save(&args.out, Some(&crate::provenance::for_checkpoint(None)))

@@ -89,6 +89,11 @@ pub fn run(args: Args) -> anyhow::Result<()> {
             (video::SIZE, format!("{kind} of {} frames, {:.0} ms each", video.frames, 1000.0 * video.frame_s))
         }
     };
-    println!("wrote {} ({what}, {w}×{h} px; episode of {} steps, return {:.2})", args.out.display(), episode.frames.len(), episode.end.ep_return);
+    println!(
+        "wrote {} ({what}, {w}×{h} px; episode of {} steps, return {:.2})",
+        args.out.display(),
+        episode.frames.len(),
+        episode.end.ep_return
+    );
     Ok(())
 }

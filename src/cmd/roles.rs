@@ -131,3 +131,36 @@ pub fn learner(args: LearnerArgs) -> anyhow::Result<()> {
     );
     Ok(())
 }
+
+/// Arguments of `liftrl bridge`.
+#[derive(clap::Args, Debug)]
+pub struct BridgeArgs {
+    #[command(flatten)]
+    common: Common,
+    /// `a`: the learner's host (listens on `pipeline.remote_listen`); `b`: the workers' host.
+    #[arg(long, value_parser = ["a", "b"])]
+    side: String,
+    /// Side b: the endpoint of side a, `tcp/HOST:PORT`.
+    #[arg(long, value_name = "ENDPOINT")]
+    connect: Option<String>,
+    /// The run has no learner (serve).
+    #[arg(long)]
+    no_learner: bool,
+}
+
+/// Runs one side of the bridge.
+pub fn bridge(args: BridgeArgs) -> anyhow::Result<()> {
+    let (run, config) = args.common.load()?;
+    let side = if args.side == "a" { bridge::Side::A } else { bridge::Side::B };
+    if side == bridge::Side::B && args.connect.is_none() {
+        anyhow::bail!("--side b needs --connect tcp/HOST:PORT (the learner's host)");
+    }
+    if config.pipeline.remote_workers == 0 {
+        anyhow::bail!("run {}: pipeline.remote_workers is 0, so there is nothing to bridge", run.root().display());
+    }
+    let stop = stop_flag()?;
+    let opts =
+        bridge::BridgeOptions { run, config, incarnation: args.common.incarnation, connect: args.connect, no_learner: args.no_learner };
+    bridge::run(opts, side, &stop)?;
+    Ok(())
+}

@@ -67,10 +67,7 @@ pub fn export(model: &ActorCritic, metadata: &[(String, String)]) -> (Vec<u8>, S
              actions: [batch, {k}, {ACT_DIM}], the means fed back autoregressively. value: V(s) [batch]."
         ),
         input: vec![value_info("obs", &[Dim::Batch, Dim::Fixed(OBS_DIM as i64)])],
-        output: vec![
-            value_info("actions", &[Dim::Batch, Dim::Fixed(k), Dim::Fixed(ACT_DIM as i64)]),
-            value_info("value", &[Dim::Batch]),
-        ],
+        output: vec![value_info("actions", &[Dim::Batch, Dim::Fixed(k), Dim::Fixed(ACT_DIM as i64)]), value_info("value", &[Dim::Batch])],
         node: std::mem::take(&mut g.nodes),
         initializer: std::mem::take(&mut g.inits),
     };
@@ -187,7 +184,9 @@ impl<'m> Builder<'m> {
 
     /// A node with `outputs` fresh outputs.
     fn node_n(&mut self, op: &str, inputs: &[&str], attribute: Vec<AttributeProto>, outputs: usize) -> Vec<String> {
-        let output: Vec<String> = (0..outputs).map(|o| format!("{}_{}{}", op.to_lowercase(), self.next, if outputs > 1 { format!(".{o}") } else { String::new() })).collect();
+        let output: Vec<String> = (0..outputs)
+            .map(|o| format!("{}_{}{}", op.to_lowercase(), self.next, if outputs > 1 { format!(".{o}") } else { String::new() }))
+            .collect();
         self.nodes.push(NodeProto {
             input: inputs.iter().map(|s| s.to_string()).collect(),
             output: output.clone(),
@@ -218,7 +217,10 @@ impl<'m> Builder<'m> {
     /// transposed for MatMul).
     fn linear(&mut self, x: &str, name: &str, bias: bool) -> String {
         let weight = format!("{name}.weight");
-        let (out, inp) = { let s = self.tensor(&weight).0; (s[0], s[1]) };
+        let (out, inp) = {
+            let s = self.tensor(&weight).0;
+            (s[0], s[1])
+        };
         let wt = self.constant(format!("{weight}.T"), &[inp as i64, out as i64], proto::FLOAT, |b| {
             let w = b.tensor(&weight).1;
             le_bytes(&(0..inp * out).map(|j| w[(j % out) * inp + j / out]).collect::<Vec<_>>())
@@ -242,7 +244,8 @@ impl<'m> Builder<'m> {
     }
     /// GELU, tanh approximation: `x/2 · (1 + tanh(√(2/π)·(x + 0.044715·x³)))`.
     fn gelu(&mut self, x: &str) -> String {
-        let (c, s, half, one) = (self.scalar(0.044_715), self.scalar((2.0 / std::f32::consts::PI).sqrt()), self.scalar(0.5), self.scalar(1.0));
+        let (c, s, half, one) =
+            (self.scalar(0.044_715), self.scalar((2.0 / std::f32::consts::PI).sqrt()), self.scalar(0.5), self.scalar(1.0));
         let x2 = self.op("Mul", &[x, x]);
         let x3 = self.op("Mul", &[&x2, x]);
         let cx3 = self.op("Mul", &[&x3, &c]);
@@ -372,7 +375,9 @@ impl<'m> Builder<'m> {
                 let (q, k, v) = (self.heads(&q, 1, false), self.heads(&k, 1, true), self.heads(&v, 1, false));
                 let (k, v) = match cache[l].take() {
                     None => (k, v),
-                    Some((pk, pv)) => (self.node("Concat", &[&pk, &k], vec![int("axis", 3)]), self.node("Concat", &[&pv, &v], vec![int("axis", 2)])),
+                    Some((pk, pv)) => {
+                        (self.node("Concat", &[&pk, &k], vec![int("axis", 3)]), self.node("Concat", &[&pv, &v], vec![int("axis", 2)]))
+                    }
                 };
                 let y = self.attend(&q, &k, &v, 1);
                 cache[l] = Some((k, v));
@@ -436,7 +441,18 @@ mod tests {
         // The constants hold the policy path and V head: every parameter except the Q head's
         // (and log σ's, unused by the greedy chunk) is in the file once, plus the block-matrix
         // embedding, the normaliser and k − 1 position rows.
-        let skipped: usize = m.layout().entries().iter().filter(|e| e.name.starts_with("head.q.") || e.name.starts_with("head.log_std") || e.name.starts_with("enc.embed.") || e.name == "dec.pos_embed").map(|e| e.len()).sum();
+        let skipped: usize = m
+            .layout()
+            .entries()
+            .iter()
+            .filter(|e| {
+                e.name.starts_with("head.q.")
+                    || e.name.starts_with("head.log_std")
+                    || e.name.starts_with("enc.embed.")
+                    || e.name == "dec.pos_embed"
+            })
+            .map(|e| e.len())
+            .sum();
         let k = m.config().chunk_len;
         let c = m.config().d_model;
         let expected = m.num_params() - skipped + OBS_DIM * 5 * c + 2 * OBS_DIM + (k - 1) * c + 7 /* scalars: clip ±, GELU 4, attention scale */;

@@ -88,7 +88,13 @@ fn draw_frames(
             continue;
         }
         next.next();
-        let phase = if lifted { "lift" } else if grasped { "grasp" } else { "reach" };
+        let phase = if lifted {
+            "lift"
+        } else if grasped {
+            "grasp"
+        } else {
+            "reach"
+        };
         rgb.fill(255);
         {
             let root = BitMapBackend::with_buffer(&mut rgb, (w, h)).into_drawing_area();
@@ -183,8 +189,13 @@ pub fn render_mp4(episode: &Episode, cfg: &EnvConfig, title: &str, fps: f32) -> 
     };
     let mut mp4 = mp4::Mp4Writer::write_start(std::io::Cursor::new(Vec::new()), &mp4_config).context("writing the MP4")?;
     let avc = mp4::AvcConfig { width: w as u16, height: h as u16, seq_param_set: sps, pic_param_set: pps };
-    mp4.add_track(&mp4::TrackConfig { track_type: mp4::TrackType::Video, timescale: TIMESCALE, language: "und".into(), media_conf: mp4::MediaConfig::AvcConfig(avc) })
-        .context("writing the MP4")?;
+    mp4.add_track(&mp4::TrackConfig {
+        track_type: mp4::TrackType::Video,
+        timescale: TIMESCALE,
+        language: "und".into(),
+        media_conf: mp4::MediaConfig::AvcConfig(avc),
+    })
+    .context("writing the MP4")?;
     let mut start_time = 0u64;
     let mut pending: Option<mp4::Mp4Sample> = None;
     for (sync, bytes) in samples {

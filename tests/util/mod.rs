@@ -214,7 +214,8 @@ pub fn python_venv(name: &str, packages: &[&str]) -> PathBuf {
     if std::fs::read_to_string(&ready).ok().as_deref() != Some(want.as_str()) {
         let ok = Command::new("python3").args(["-m", "venv"]).arg(&venv).status().is_ok_and(|s| s.success());
         assert!(ok, "cannot create a Python venv at {} (python3 -m venv)", venv.display());
-        let out = Command::new(&python).args(["-m", "pip", "install", "--quiet", "--disable-pip-version-check"]).args(packages).output().unwrap();
+        let out =
+            Command::new(&python).args(["-m", "pip", "install", "--quiet", "--disable-pip-version-check"]).args(packages).output().unwrap();
         assert!(out.status.success(), "pip install {want} failed (PyPI needed):\n{}", String::from_utf8_lossy(&out.stderr));
         std::fs::write(&ready, &want).unwrap();
     }
@@ -236,7 +237,8 @@ pub fn assert_no_process_left(run: &Path, what: &str) {
 
 /// Everything in the run's `checkpoints/`, sorted (temp files of an unfinished write too).
 pub fn checkpoint_files(run: &Path) -> Vec<PathBuf> {
-    let mut v: Vec<PathBuf> = std::fs::read_dir(run.join("checkpoints")).map(|d| d.filter_map(|e| Some(e.ok()?.path())).collect()).unwrap_or_default();
+    let mut v: Vec<PathBuf> =
+        std::fs::read_dir(run.join("checkpoints")).map(|d| d.filter_map(|e| Some(e.ok()?.path())).collect()).unwrap_or_default();
     v.sort();
     v
 }
@@ -333,4 +335,52 @@ pub fn nontrivial_model(cfg: shared::nn::ModelConfig, obs: &[f32], seed: u64) ->
     }
     m.obs_norm_mut().update(obs);
     m
+}
+
+/// Every trained segment of each worker incarnation arrives once, in order, with contiguous
+/// step sequence numbers.
+pub fn assert_segments_once_in_order(run: &Path) {
+    assert_segments_once_in_order_gaps(run, false);
+}
+
+/// The same, allowing gaps (`gaps`): segments lost in flight (a bridge that died) leave holes
+/// in a worker's sequence, but what is trained is still trained once and in order.
+pub fn assert_segments_once_in_order_gaps(run: &Path, gaps: bool) {
+    let rows = segments(run);
+    assert!(!rows.is_empty(), "no segments logged");
+    let mut last: HashMap<(String, String), (u64, u64)> = HashMap::new();
+    let mut seen = std::collections::HashSet::new();
+    for r in rows.iter().filter(|r| r["fate"] == "trained") {
+        let key = (r["worker"].clone(), r["incarnation"].clone());
+        let seg: u64 = r["segment"].parse().unwrap();
+        let first: u64 = r["first_seq"].parse().unwrap();
+        let last_seq: u64 = r["last_seq"].parse().unwrap();
+        assert!(seen.insert((key.clone(), seg)), "segment {seg} of {key:?} trained twice");
+        if let Some(&(prev_seg, prev_last)) = last.get(&key) {
+            if gaps {
+                assert!(
+                    seg > prev_seg && first > prev_last,
+                    "segments of {key:?} out of order: {prev_seg} (to seq {prev_last}) then {seg} (from {first})"
+                );
+            } else {
+                assert_eq!(seg, prev_seg + 1, "segments of {key:?} out of order or missing: {prev_seg} then {seg}");
+                assert_eq!(first, prev_last + 1, "steps of {key:?} not contiguous: {prev_last} then {first}");
+            }
+        }
+        last.insert(key, (seg, last_seq));
+    }
+}
+
+/// utime + stime of a process, in clock ticks.
+pub fn cpu_ticks(pid: u32) -> u64 {
+    let stat = std::fs::read_to_string(format!("/proc/{pid}/stat")).unwrap();
+    let after = &stat[stat.rfind(')').unwrap() + 2..];
+    let f: Vec<&str> = after.split(' ').collect();
+    f[11].parse::<u64>().unwrap() + f[12].parse::<u64>().unwrap()
+}
+
+/// Resident set size of a process, kB.
+pub fn rss_kb(pid: u32) -> u64 {
+    let status = std::fs::read_to_string(format!("/proc/{pid}/status")).unwrap();
+    status.lines().find(|l| l.starts_with("VmRSS:")).and_then(|l| l.split_whitespace().nth(1)).unwrap().parse().unwrap()
 }

@@ -249,7 +249,6 @@ impl Ddpm {
                     let z: f32 = if t > 1 { StandardNormal.sample(&mut rng) } else { 0.0 };
                     *xv = c1 * x0 + c2 * *xv + sigma * z;
                 }
-
             }
             super::norm::to_sample_major(&x, d, m, rows);
             self.norm.denormalise(rows);

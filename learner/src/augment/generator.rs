@@ -85,8 +85,12 @@ impl Generator {
                 })
             }
         };
-        let bad = |reason: String| CheckpointError { path: Some(path.to_path_buf()), kind: CheckpointErrorKind::Metadata { key: KEY_SEGMENT, reason } };
-        let spec: SegmentSpec = serde_json::from_str(meta.get(KEY_SEGMENT).ok_or_else(|| bad("missing".into()))?).map_err(|e| bad(e.to_string()))?;
+        let bad = |reason: String| CheckpointError {
+            path: Some(path.to_path_buf()),
+            kind: CheckpointErrorKind::Metadata { key: KEY_SEGMENT, reason },
+        };
+        let spec: SegmentSpec =
+            serde_json::from_str(meta.get(KEY_SEGMENT).ok_or_else(|| bad("missing".into()))?).map_err(|e| bad(e.to_string()))?;
         spec.validate().map_err(bad)?;
         if spec.dim() != g.dim() {
             return Err(bad(format!("{} floats per segment, the model generates {}", spec.dim(), g.dim())));

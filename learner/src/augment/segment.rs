@@ -155,7 +155,15 @@ mod tests {
         let mut actions = vec![0.0f32; len * ACT_DIM];
         for t in 0..len {
             for j in 0..ACT_DIM {
-                actions[t * ACT_DIM + j] = if j == GRIPPER_ACTION { if t % 3 == 0 { -1.0 } else { 1.0 } } else { (t * 10 + j) as f32 * 0.01 };
+                actions[t * ACT_DIM + j] = if j == GRIPPER_ACTION {
+                    if t % 3 == 0 {
+                        -1.0
+                    } else {
+                        1.0
+                    }
+                } else {
+                    (t * 10 + j) as f32 * 0.01
+                };
             }
         }
         for t in 0..len {
@@ -203,7 +211,8 @@ mod tests {
         // An episode that ended: the stored next observation is another episode's; no segment
         // ends there.
         assert_eq!(spec.extract(&demo(10, Ending::Truncated), 1).len(), 6 * spec.dim());
-        assert_eq!(spec.extract(&demo(10, Ending::Cut), 3).len(), 3 * spec.dim()); // starts 0, 3, 6
+        assert_eq!(spec.extract(&demo(10, Ending::Cut), 3).len(), 3 * spec.dim());
+        // starts 0, 3, 6
     }
 
     #[test]

@@ -80,11 +80,11 @@ mod tests {
         };
         // (start, end, rewards, terminated) and the advantage worked out by hand (γ = 0.5):
         let set = [
-            (o(5.0), o(0.0), vec![4.0, 4.0], false),  // return 6, adv 6 + 0.25·0 − 50 = −44
-            (o(0.0), o(1.0), vec![0.5, 0.5], false),  // return 0.75, adv 0.75 + 2.5 − 0 = 3.25
-            (o(1.0), o(1.0), vec![1.0, 0.0], false),  // adv 1 + 2.5 − 10 = −6.5
-            (o(0.0), o(9.0), vec![0.0, 0.0], true),   // terminated: no bootstrap, adv 0
-            (o(0.2), o(3.0), vec![0.0, 1.0], false),  // adv 0.5 + 7.5 − 2 = 6
+            (o(5.0), o(0.0), vec![4.0, 4.0], false), // return 6, adv 6 + 0.25·0 − 50 = −44
+            (o(0.0), o(1.0), vec![0.5, 0.5], false), // return 0.75, adv 0.75 + 2.5 − 0 = 3.25
+            (o(1.0), o(1.0), vec![1.0, 0.0], false), // adv 1 + 2.5 − 10 = −6.5
+            (o(0.0), o(9.0), vec![0.0, 0.0], true),  // terminated: no bootstrap, adv 0
+            (o(0.2), o(3.0), vec![0.0, 1.0], false), // adv 0.5 + 7.5 − 2 = 6
         ];
         let cands: Vec<Candidate<'_>> =
             set.iter().map(|(a, b, r, t)| Candidate { first: a, last: b, rewards: r, terminated: *t }).collect();

@@ -523,7 +523,8 @@ impl ModelFile {
     pub fn kind_of(path: &Path) -> Result<String> {
         let at = |e: CheckpointError| e.at(path);
         let bytes = std::fs::read(path).map_err(|e| at(CheckpointErrorKind::Io(e).into()))?;
-        let corrupt = |e: safetensors::SafeTensorError| at(CheckpointErrorKind::Corrupt { bytes: bytes.len(), reason: e.to_string() }.into());
+        let corrupt =
+            |e: safetensors::SafeTensorError| at(CheckpointErrorKind::Corrupt { bytes: bytes.len(), reason: e.to_string() }.into());
         let (_, header) = SafeTensors::read_metadata(&bytes).map_err(corrupt)?;
         let empty = HashMap::new();
         let meta = header.metadata().as_ref().unwrap_or(&empty);

@@ -8,8 +8,8 @@ use std::sync::atomic::{AtomicUsize, Ordering};
 use rand::SeedableRng;
 
 use super::checkpoint::{self, CheckpointErrorKind};
-use super::loss::{gaussian_entropy, gaussian_log_prob, gaussian_log_prob_backward, mse, ppo_clip_loss, value_loss};
 use super::gradcheck::{check_grad, project, randn};
+use super::loss::{gaussian_entropy, gaussian_log_prob, gaussian_log_prob_backward, mse, ppo_clip_loss, value_loss};
 use super::*;
 
 // ---------------------------------------------------------------------------------------------
@@ -162,7 +162,11 @@ fn scoped_backward_is_the_full_gradient_on_its_tensors() {
                 assert!(g[e.range()].iter().all(|&v| v == 0.0), "{t:?}: {} is outside the scope", e.name);
             }
         }
-        let want = |n: &str| n.starts_with("head.") || n.starts_with("dec.ln_f.") || (t == Trainable::LastBlock && n.starts_with(&format!("dec.{}.", layers - 1)));
+        let want = |n: &str| {
+            n.starts_with("head.")
+                || n.starts_with("dec.ln_f.")
+                || (t == Trainable::LastBlock && n.starts_with(&format!("dec.{}.", layers - 1)))
+        };
         assert_eq!(trained, model.layout().entries().iter().filter(|e| want(&e.name)).count(), "{t:?}");
     }
     assert!(model.layout().entries().iter().all(|e| BackwardScope::FULL.trains(&e.name)));

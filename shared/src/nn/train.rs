@@ -715,7 +715,13 @@ impl ActorCritic {
     }
 
     /// [`backward`](Self::backward) reaching only the layers of `scope`.
-    pub fn backward_scoped(&self, ws: &mut TrainWorkspace, d: &HeadGrads<'_>, grads: &mut [f32], scope: BackwardScope) -> Result<(), NnError> {
+    pub fn backward_scoped(
+        &self,
+        ws: &mut TrainWorkspace,
+        d: &HeadGrads<'_>,
+        grads: &mut [f32],
+        scope: BackwardScope,
+    ) -> Result<(), NnError> {
         if ws.fingerprint != self.fingerprint() {
             return Err(NnError::WorkspaceMismatch);
         }
