@@ -140,6 +140,7 @@ pub fn run(opts: BridgeOptions, stop: &AtomicBool) -> Result<(), BridgeError> {
         }
     }
     eprintln!("bridge A: {}", ctx.counters.line());
+    let _ = shared::fsutil::write_atomic(&crate::counters_file(&opts.run), ctx.counters.json().to_string().as_bytes());
     let _ = session.close().wait();
     result
 }
@@ -272,6 +273,7 @@ fn in_thread(c: &Ctx, envs: usize, no_learner: bool, ready: &mpsc::Receiver<usiz
         *s.user_header_mut() = header;
         s.send().map_err(|e| IpcError::new("send", "steps", e))?;
         ring(event::STEP)?;
+        c.counters.env_steps.fetch_add(header.env_steps, Ordering::Relaxed);
     }
     Ok(())
 }

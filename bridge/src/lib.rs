@@ -135,6 +135,8 @@ pub struct WireCounters {
     pub sent_messages: AtomicU64,
     /// Samples taken.
     pub received_messages: AtomicU64,
+    /// Env steps of the step samples that crossed (their `env_steps`, summed).
+    pub env_steps: AtomicU64,
 }
 
 impl WireCounters {
@@ -146,6 +148,18 @@ impl WireCounters {
     fn received(&self, bytes: usize) {
         self.received.fetch_add(bytes as u64, Ordering::Relaxed);
         self.received_messages.fetch_add(1, Ordering::Relaxed);
+    }
+
+    /// The counters as JSON (`liftrl bench pipeline --remote` reads the file bridge A writes).
+    pub fn json(&self) -> serde_json::Value {
+        let g = |a: &AtomicU64| a.load(Ordering::Relaxed);
+        serde_json::json!({
+            "sent_bytes": g(&self.sent),
+            "received_bytes": g(&self.received),
+            "sent_messages": g(&self.sent_messages),
+            "received_messages": g(&self.received_messages),
+            "env_steps": g(&self.env_steps),
+        })
     }
 
     /// One line for the log.
@@ -178,6 +192,12 @@ pub fn zenoh_config(listen: Option<&str>, connect: Option<&str>) -> Result<zenoh
         c.insert_json5(key, &value).map_err(|e| BridgeError::zenoh(format!("set zenoh's {key} to {value}"), e))?;
     }
     Ok(c)
+}
+
+/// Where bridge A leaves its counters when it stops: `<run>/logs/bridge-a.json` (one object per
+/// incarnation would overwrite; the file holds the last bridge's).
+pub fn counters_file(run: &RunDir) -> std::path::PathBuf {
+    run.logs().join("bridge-a.json")
 }
 
 /// Opens a zenoh session.

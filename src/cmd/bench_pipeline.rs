@@ -42,6 +42,10 @@ pub struct Args {
     /// Warm-up seconds before measuring.
     #[arg(long, default_value_t = 3.0)]
     warmup: f64,
+    /// The last this many workers run as on another host: behind a bridge pair over zenoh on
+    /// loopback, in their own iceoryx2 domain (`liftrl workers`), as two machines would.
+    #[arg(long, default_value_t = 0)]
+    remote: usize,
     /// Override one config value (repeatable), e.g. `--set model.chunk_len=8`.
     #[arg(long = "set", value_name = "KEY=VALUE")]
     set: Vec<String>,
@@ -64,10 +68,17 @@ taken unchanged from the env state and the per-env outcome scalars, the actor's 
 and V (computed in its workspace, then copied in). The learner's copies out of the samples
 (minibatch gathers) are `data/learner_copied_bytes` in a training run's metrics.csv (this
 benchmark's learner only accounts). The weights published once per update are reported
-separately.
+separately. round_trip_us_per_chunk is what a worker waits per chunk for its actions (both
+transport legs, the actor's inference, queueing behind other workers).
 
-Example:
-  liftrl bench pipeline --workers 2 --envs 64 --seconds 10 --json";
+With --remote N the last N workers run behind the bridge (zenoh over TCP on loopback, a second
+iceoryx2 domain): wire_bytes_per_remote_env_step counts the bytes bridge A put on and took from
+the network (its counters, written when it stops) per env step of the remote workers. Compare
+`--remote` with the same run without it for what the bridge costs.
+
+Examples:
+  liftrl bench pipeline --workers 2 --envs 64 --seconds 10 --json
+  liftrl bench pipeline --workers 2 --envs 64 --remote 2 --json";
 
 /// Runs `liftrl bench pipeline`.
 pub fn run(args: Args) -> anyhow::Result<()> {
@@ -77,11 +88,19 @@ pub fn run(args: Args) -> anyhow::Result<()> {
     if !(args.seconds > 0.0 && args.warmup >= 0.0) {
         bail!("--seconds must be positive and --warmup non-negative");
     }
+    if args.remote > args.workers {
+        bail!("--remote {}: at most --workers ({})", args.remote, args.workers);
+    }
     let mut overrides = args.set.clone();
     overrides.push(format!("pipeline.workers={}", args.workers));
     overrides.push(format!("pipeline.envs_per_worker={}", args.envs));
     overrides.push("run.iterations=1000000000".into());
     overrides.push("run.checkpoint_every=0".into());
+    if args.remote > 0 {
+        let port = std::net::TcpListener::bind("127.0.0.1:0")?.local_addr()?.port();
+        overrides.push(format!("pipeline.remote_workers={}", args.remote));
+        overrides.push(format!("pipeline.remote_listen=tcp/127.0.0.1:{port}"));
+    }
     let cfg = RunConfig::resolve("default", None, &overrides)?;
 
     let tmp = std::env::temp_dir().join(format!("liftrl-bench-pipeline-{}", std::process::id()));
@@ -114,6 +133,7 @@ fn measure(args: &Args, cfg: &RunConfig, run: &RunDir) -> anyhow::Result<serde_j
     eprintln!("bench pipeline: the same envs and model in one process for {:.0} s ...", args.warmup + args.seconds);
     let single = single_process(args, cfg)?;
     let efficiency = pipe.env_steps_per_s / single;
+    let chunks = pipe.env_steps as f64 / (args.envs * cfg.model.chunk_len) as f64;
     let per_step = |s: f64| 1e6 * s / pipe.env_steps.max(1) as f64;
     let flat_bytes = ActorCritic::new(cfg.model.clone(), 0)?.flat_len() * std::mem::size_of::<f32>();
     Ok(serde_json::json!({
@@ -129,6 +149,10 @@ fn measure(args: &Args, cfg: &RunConfig, run: &RunDir) -> anyhow::Result<serde_j
             "inference": per_step(pipe.infer_s),
             "transport": per_step(pipe.transport_s),
         },
+        "round_trip_us_per_chunk": 1e6 * pipe.wait_s / chunks.max(1.0),
+        "remote_workers": args.remote,
+        "wire_bytes_per_remote_env_step": pipe.wire.as_ref().map(|w| (w["sent_bytes"].as_f64().unwrap_or(0.0) + w["received_bytes"].as_f64().unwrap_or(0.0)) / w["env_steps"].as_f64().unwrap_or(0.0).max(1.0)),
+        "wire": pipe.wire,
         "weights_bytes_per_update": flat_bytes,
         "updates": pipe.iterations,
         "env_steps": pipe.env_steps,
@@ -153,6 +177,8 @@ struct Pipe {
     infer_s: f64,
     transport_s: f64,
     copied_bytes: u64,
+    /// Bridge A's counters (with `--remote`).
+    wire: Option<serde_json::Value>,
 }
 
 fn pipeline(args: &Args, cfg: &RunConfig, run: &RunDir, stop: &AtomicBool) -> anyhow::Result<Pipe> {
@@ -160,6 +186,8 @@ fn pipeline(args: &Args, cfg: &RunConfig, run: &RunDir, stop: &AtomicBool) -> an
     let Some(mut launched) = Launched::start(run, cfg, Topology { learner: Learner::Process(learner), actor: Vec::new() }, stop)? else {
         anyhow::bail!("stopped during start-up; nothing was measured");
     };
+    // The remote workers' host: `liftrl workers` in its own iceoryx2 domain.
+    let host_b = if args.remote > 0 { Some(start_host_b(cfg, run)?) } else { None };
     let t0 = Instant::now();
     let (warm, end) = (Duration::from_secs_f64(args.warmup), Duration::from_secs_f64(args.warmup + args.seconds));
     // (time, iteration, env steps) at the first metrics after the warm-up and after the end.
@@ -179,6 +207,15 @@ fn pipeline(args: &Args, cfg: &RunConfig, run: &RunDir, stop: &AtomicBool) -> an
         },
     );
     launched.shutdown();
+    if let Some(mut b) = host_b {
+        // Bridge A told it the run ended; it stops its workers and exits.
+        let t = Instant::now();
+        while b.try_wait()?.is_none() && t.elapsed() < Duration::from_secs(20) {
+            std::thread::sleep(Duration::from_millis(50));
+        }
+        let _ = b.kill();
+        let _ = b.wait();
+    }
     outcome?;
     let (Some((ta, ia, sa)), Some((tb, ib, sb))) = (first, last.get()) else {
         bail!("the pipeline stopped before the measurement ended (see {})", run.logs().display());
@@ -200,7 +237,36 @@ fn pipeline(args: &Args, cfg: &RunConfig, run: &RunDir, stop: &AtomicBool) -> an
         infer_s: sum("perf/infer_s"),
         transport_s: sum("perf/transport_s"),
         copied_bytes: sum("data/payload_copied_bytes") as u64,
+        wire: (args.remote > 0)
+            .then(|| std::fs::read_to_string(bridge::counters_file(run)).ok().and_then(|t| serde_json::from_str(&t).ok()))
+            .flatten(),
     })
+}
+
+/// Starts `liftrl workers --connect` for the remote slots, as another host would, in an iceoryx2
+/// domain of its own; it dies with this process.
+fn start_host_b(cfg: &RunConfig, run: &RunDir) -> anyhow::Result<std::process::Child> {
+    use std::os::unix::process::CommandExt;
+    let exe = std::env::current_exe()?;
+    let dir = run.root().with_file_name("host-b");
+    let log = std::fs::File::create(run.root().with_file_name("host-b.log"))?;
+    let mut cmd = std::process::Command::new(exe);
+    cmd.args(["workers", "--connect", &cfg.pipeline.remote_listen, "--run-dir"])
+        .arg(&dir)
+        .args(["--ipc-domain", &format!("bench{}", std::process::id()), "--connect-timeout", "60"])
+        .stdin(std::process::Stdio::null())
+        .stdout(log.try_clone()?)
+        .stderr(log);
+    // SAFETY: prctl is async-signal-safe; nothing else runs between fork and exec.
+    unsafe {
+        cmd.pre_exec(|| {
+            if libc::prctl(libc::PR_SET_PDEATHSIG, libc::SIGTERM) != 0 {
+                return Err(std::io::Error::last_os_error());
+            }
+            Ok(())
+        });
+    }
+    cmd.spawn().context("cannot start `liftrl workers` for the remote slots")
 }
 
 /// The same W × E envs and the same model in one process, every stage on all cores: the envs
@@ -263,6 +329,10 @@ fn print_table(r: &serde_json::Value) {
         r["weights_bytes_per_update"]
     );
     println!("policy lag      {:>10.2} mean, {} max", f("policy_lag_mean"), r["policy_lag_max"]);
+    println!("round trip      {:>10.0} µs per chunk (a worker waiting for its actions)", f("round_trip_us_per_chunk"));
+    if let Some(w) = r["wire_bytes_per_remote_env_step"].as_f64() {
+        println!("on the wire     {w:>10.1} bytes per env step of the {} remote workers", r["remote_workers"]);
+    }
     for stage in ["physics", "waiting", "inference", "transport"] {
         println!("  {stage:<12}  {:>8.2} µs per env step", s[stage].as_f64().unwrap_or(f64::NAN));
     }
