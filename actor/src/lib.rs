@@ -108,12 +108,7 @@ pub fn run(opts: ActorOptions, stop: &AtomicBool) -> Result<ActorSummary, ActorE
     let svc = RunServices::new(opts.run.run_id(), cfg.transport_limits(), "actor")?;
     let inbox = svc.inbox("actor")?;
     let weights_sub = stream_subscriber(&svc.weights()?, 2)?;
-    let status_pub = svc
-        .actor_status()?
-        .publisher_builder()
-        .initial_max_slice_len(1)
-        .create()
-        .map_err(|e| IpcError::new("create publisher", "actor_status", e))?;
+    let status_pub = shared::ipc::status_publisher(&svc.actor_status()?)?;
     let steps_sub = stream_subscriber(&svc.steps()?, 2)?;
     let bp = Backpressure { stop: std::sync::Arc::new(AtomicBool::new(false)), ..Default::default() };
     let mut action_pubs: Vec<Publisher<Ipc, [f32], ActionHeader>> = Vec::with_capacity(workers);

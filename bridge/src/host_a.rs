@@ -7,81 +7,39 @@
 //! - the main thread answers B's hello and logs B's comings and goings.
 
 use std::sync::atomic::{AtomicBool, Ordering};
-use std::sync::{mpsc, Arc};
+use std::sync::mpsc;
 use std::time::{Duration, Instant};
 
 use shared::ipc::payload::{ActorStatus, StepHeader, StepLayout};
-use shared::ipc::{event, stream_publisher, stream_subscriber, Backpressure, IpcError, RunId, RunServices, TransportLimits};
+use shared::ipc::{event, stream_publisher, stream_subscriber, Backpressure, IpcError, RunServices};
 use zenoh::qos::CongestionControl;
 use zenoh::Wait;
 
-use crate::wire::{self, Keys};
-use crate::{join, open, remote_slots, zenoh_config, BridgeError, BridgeOptions, WireCounters};
+use crate::wire;
+use crate::{open, zenoh_config, BridgeError, BridgeOptions, Ctx, Threads};
 
 /// How long the actor and the learner may take to answer the handshake.
 const HANDSHAKE_TIMEOUT: Duration = Duration::from_secs(120);
 /// The actor's status is sent again at least this often (B's workers read it when they start).
 const STATUS_EVERY: Duration = Duration::from_millis(250);
 
-/// What the threads share.
-struct Ctx {
-    run: RunId,
-    limits: TransportLimits,
-    session: zenoh::Session,
-    keys: Keys,
-    counters: Arc<WireCounters>,
-    quit: Arc<AtomicBool>,
-}
-
-impl Ctx {
-    fn clone_for_thread(&self) -> Self {
-        Self {
-            run: self.run.clone(),
-            limits: self.limits,
-            session: self.session.clone(),
-            keys: self.keys.clone(),
-            counters: self.counters.clone(),
-            quit: self.quit.clone(),
-        }
-    }
-
-    fn publisher(&self, key: String) -> Result<zenoh::pubsub::Publisher<'static>, BridgeError> {
-        self.session
-            .declare_publisher(key.clone())
-            .congestion_control(CongestionControl::Block)
-            .wait()
-            .map_err(|e| BridgeError::zenoh(format!("declare a publisher on {key}"), e))
-    }
-}
-
 /// Runs bridge A until `stop` is set; then tells B the run ended.
 pub fn run(opts: BridgeOptions, stop: &AtomicBool) -> Result<(), BridgeError> {
     shared::ipc::init_logging();
     let cfg = &opts.config;
-    let run = opts.run.run_id();
     let listen = cfg.pipeline.remote_listen.clone();
     let session = open(zenoh_config(Some(&listen), None)?, &format!("listen on {listen} (pipeline.remote_listen)"))?;
-    let ctx = Ctx {
-        run: run.clone(),
-        limits: cfg.transport_limits(),
-        session: session.clone(),
-        keys: Keys::new(run.as_str()),
-        counters: Arc::new(WireCounters::default()),
-        quit: Arc::new(AtomicBool::new(false)),
-    };
-    let slots = remote_slots(cfg);
+    let ctx = Ctx::new(&opts, &session);
+    let (run, slots) = (ctx.run.clone(), ctx.slots.clone());
     let (ready_tx, ready_rx) = mpsc::channel::<usize>();
-    let mut threads = Vec::new();
+    let mut threads = Threads::default();
     for w in slots.clone() {
-        let (c, tx) = (ctx.clone_for_thread(), ready_tx.clone());
-        let status = w == slots.start;
-        let h = std::thread::Builder::new().name(format!("bridge-out-{w}")).spawn(move || out_thread(&c, w, status, &tx));
-        threads.push((format!("out-{w}"), h.map_err(|e| BridgeError::Thread(format!("out-{w}"), e.to_string()))?));
+        let tx = ready_tx.clone();
+        threads.spawn(&format!("out-{w}"), &ctx, move |c| out_thread(c, w, w == c.slots.start, &tx))?;
     }
     drop(ready_tx);
-    let (c, envs, no_learner) = (ctx.clone_for_thread(), cfg.pipeline.envs_per_worker, opts.no_learner);
-    let h = std::thread::Builder::new().name("bridge-in".into()).spawn(move || in_thread(&c, envs, no_learner, &ready_rx));
-    threads.push(("in".into(), h.map_err(|e| BridgeError::Thread("in".into(), e.to_string()))?));
+    let (envs, no_learner) = (cfg.pipeline.envs_per_worker, opts.no_learner);
+    threads.spawn("in", &ctx, move |c| in_thread(c, envs, no_learner, &ready_rx))?;
 
     let config_toml = std::fs::read_to_string(opts.run.config()).unwrap_or_default();
     let queryable =
@@ -101,7 +59,7 @@ pub fn run(opts: BridgeOptions, stop: &AtomicBool) -> Result<(), BridgeError> {
         "bridge A (incarnation {}): listening on {listen} for worker slots {}..{} of run {run}",
         opts.incarnation, slots.start, slots.end
     );
-    while !stop.load(Ordering::Relaxed) && !threads.iter().any(|(_, h)| h.is_finished()) {
+    while !stop.load(Ordering::Relaxed) && !threads.any_finished() {
         match queryable.recv_timeout(Duration::from_millis(200)) {
             Ok(Some(q)) => {
                 let hello: Option<wire::Hello> = q.payload().and_then(|p| serde_json::from_slice(&p.to_bytes()).ok());
@@ -130,15 +88,7 @@ pub fn run(opts: BridgeOptions, stop: &AtomicBool) -> Result<(), BridgeError> {
         // The run ends: B's workers stop too.
         let _ = session.put(ctx.keys.stop(), Vec::<u8>::new()).congestion_control(CongestionControl::Block).wait();
     }
-    ctx.quit.store(true, Ordering::Relaxed);
-    let mut result = Ok(());
-    for (name, h) in threads {
-        if let Err(e) = join(&name, h) {
-            if result.is_ok() {
-                result = Err(e);
-            }
-        }
-    }
+    let result = threads.stop(&ctx.quit);
     eprintln!("bridge A: {}", ctx.counters.line());
     let _ = shared::fsutil::write_atomic(&crate::counters_file(&opts.run), ctx.counters.json().to_string().as_bytes());
     let _ = session.close().wait();
@@ -154,10 +104,6 @@ fn out_thread(c: &Ctx, w: usize, forward_status: bool, ready: &mpsc::Sender<usiz
     let pub_actions = c.publisher(c.keys.actions(w))?;
     let pub_events = c.publisher(c.keys.event(w))?;
     let pub_status = if forward_status { Some(c.publisher(c.keys.status())?) } else { None };
-    let put = |p: &zenoh::pubsub::Publisher<'static>, msg: Vec<u8>| -> Result<(), BridgeError> {
-        c.counters.sent(msg.len());
-        p.put(msg).wait().map_err(|e| BridgeError::zenoh(format!("send on {}", p.key_expr()), e))
-    };
     let mut latest: Option<ActorStatus> = None;
     let mut status_sent = Instant::now() - STATUS_EVERY;
     while !c.quit.load(Ordering::Relaxed) {
@@ -170,12 +116,12 @@ fn out_thread(c: &Ctx, w: usize, forward_status: bool, ready: &mpsc::Sender<usiz
         if ev.has(event::ACTOR_RESTARTED) {
             use iceoryx2::port::update_connections::UpdateConnections;
             actions.update_connections().map_err(|e| IpcError::new("connect", "actions", e))?;
-            put(&pub_events, vec![event::ACTOR_RESTARTED as u8])?;
+            c.put(&pub_events, vec![event::ACTOR_RESTARTED as u8])?;
         }
         while let Some(a) = actions.receive().map_err(|e| IpcError::new("receive", "actions", e))? {
             let mut msg = Vec::with_capacity(size_of_val(a.user_header()) + size_of_val(a.payload()));
             wire::encode(a.user_header(), a.payload(), &mut msg);
-            put(&pub_actions, msg)?;
+            c.put(&pub_actions, msg)?;
         }
         if let (Some(sub), Some(p)) = (&status, &pub_status) {
             let mut changed = false;
@@ -186,7 +132,7 @@ fn out_thread(c: &Ctx, w: usize, forward_status: bool, ready: &mpsc::Sender<usiz
             if let Some(s) = latest.filter(|_| changed || status_sent.elapsed() >= STATUS_EVERY) {
                 let mut msg = Vec::new();
                 wire::encode(&s, &[] as &[u8], &mut msg);
-                put(p, msg)?;
+                c.put(p, msg)?;
                 status_sent = Instant::now();
             }
         }

@@ -14,43 +14,16 @@ use std::time::Duration;
 
 use iceoryx2::port::update_connections::UpdateConnections;
 use shared::ipc::payload::{ActionHeader, ActionLayout, ActorStatus};
-use shared::ipc::{event, stream_publisher, stream_subscriber, Backpressure, Doorbell, IpcError, RunId, RunServices, TransportLimits};
-use zenoh::qos::CongestionControl;
+use shared::ipc::{event, stream_publisher, stream_subscriber, Backpressure, Doorbell, IpcError, RunServices};
 use zenoh::sample::SampleKind;
 use zenoh::Wait;
 
-use crate::wire::{self, A2b, Keys};
-use crate::{join, open, remote_slots, zenoh_config, BridgeError, BridgeOptions, WireCounters};
+use crate::wire::{self, A2b};
+use crate::{open, zenoh_config, BridgeError, BridgeOptions, Ctx, Threads};
 
-struct Ctx {
-    run: RunId,
-    limits: TransportLimits,
-    session: zenoh::Session,
-    keys: Keys,
-    counters: Arc<WireCounters>,
-    quit: Arc<AtomicBool>,
-    /// A's bridge is up (its liveliness token is there).
-    a_ready: Arc<AtomicBool>,
-    slots: std::ops::Range<usize>,
-}
-
-impl Ctx {
-    fn clone_for_thread(&self) -> Self {
-        Self {
-            run: self.run.clone(),
-            limits: self.limits,
-            session: self.session.clone(),
-            keys: self.keys.clone(),
-            counters: self.counters.clone(),
-            quit: self.quit.clone(),
-            a_ready: self.a_ready.clone(),
-            slots: self.slots.clone(),
-        }
-    }
-
-    fn bells(&self, svc: &RunServices) -> Result<Vec<Doorbell>, BridgeError> {
-        Ok(self.slots.clone().map(|w| svc.doorbell(&format!("worker/{w}"))).collect::<Result<_, _>>()?)
-    }
+/// The doorbells of the remote slots' workers.
+fn bells(c: &Ctx, svc: &RunServices) -> Result<Vec<Doorbell>, BridgeError> {
+    Ok(c.slots.clone().map(|w| svc.doorbell(&format!("worker/{w}"))).collect::<Result<_, _>>()?)
 }
 
 fn ring_all(bells: &[Doorbell], ids: &[usize]) -> Result<(), BridgeError> {
@@ -70,51 +43,29 @@ pub fn run(opts: BridgeOptions, stop: &AtomicBool) -> Result<(), BridgeError> {
     let Some(endpoint) = opts.connect.clone() else {
         return Err(BridgeError::zenoh("start bridge B", "no --connect endpoint"));
     };
-    let run = opts.run.run_id();
     let session = open(zenoh_config(None, Some(&endpoint))?, &format!("connect to {endpoint}"))?;
-    let ctx = Ctx {
-        run: run.clone(),
-        limits: cfg.transport_limits(),
-        session: session.clone(),
-        keys: Keys::new(run.as_str()),
-        counters: Arc::new(WireCounters::default()),
-        quit: Arc::new(AtomicBool::new(false)),
-        a_ready: Arc::new(AtomicBool::new(false)),
-        slots: remote_slots(cfg),
-    };
+    let ctx = Ctx::new(&opts, &session);
     let ended = Arc::new(AtomicBool::new(false));
-    let mut threads = Vec::new();
+    let mut threads = Threads::default();
     // The out thread's subscriber exists before anyone is told to (re)send.
     let (up_tx, up_rx) = mpsc::channel::<()>();
-    let c = ctx.clone_for_thread();
-    let h = std::thread::Builder::new().name("bridge-out".into()).spawn(move || out_thread(&c, &up_tx));
-    threads.push(("out", h.map_err(|e| BridgeError::Thread("out".into(), e.to_string()))?));
+    threads.spawn("out", &ctx, move |c| out_thread(c, &up_tx))?;
     let _ = up_rx.recv_timeout(Duration::from_secs(30));
-    let (c, e, k) = (ctx.clone_for_thread(), ended.clone(), cfg.model.chunk_len);
-    let (envs, incarnation) = (cfg.pipeline.envs_per_worker, opts.incarnation);
-    let h = std::thread::Builder::new().name("bridge-in".into()).spawn(move || in_thread(&c, envs, k, incarnation, &e));
-    threads.push(("in", h.map_err(|e| BridgeError::Thread("in".into(), e.to_string()))?));
+    let (e, k, envs, incarnation) = (ended.clone(), cfg.model.chunk_len, cfg.pipeline.envs_per_worker, opts.incarnation);
+    threads.spawn("in", &ctx, move |c| in_thread(c, envs, k, incarnation, &e))?;
     let _token = session
         .liveliness()
         .declare_token(ctx.keys.token_b())
         .wait()
         .map_err(|e| BridgeError::zenoh("declare this bridge's liveliness token", e))?;
     eprintln!(
-        "bridge B (incarnation {}): connecting to {endpoint} for worker slots {}..{} of run {run}",
-        opts.incarnation, ctx.slots.start, ctx.slots.end
+        "bridge B (incarnation {}): connecting to {endpoint} for worker slots {}..{} of run {}",
+        opts.incarnation, ctx.slots.start, ctx.slots.end, ctx.run
     );
-    while !stop.load(Ordering::Relaxed) && !ended.load(Ordering::Relaxed) && !threads.iter().any(|(_, h)| h.is_finished()) {
+    while !stop.load(Ordering::Relaxed) && !ended.load(Ordering::Relaxed) && !threads.any_finished() {
         std::thread::park_timeout(Duration::from_millis(200));
     }
-    ctx.quit.store(true, Ordering::Relaxed);
-    let mut result = Ok(());
-    for (name, h) in threads {
-        if let Err(e) = join(name, h) {
-            if result.is_ok() {
-                result = Err(e);
-            }
-        }
-    }
+    let result = threads.stop(&ctx.quit);
     if ended.load(Ordering::Relaxed) {
         eprintln!("bridge B: the run on the other host ended");
     }
@@ -128,28 +79,21 @@ fn out_thread(c: &Ctx, up: &mpsc::Sender<()>) -> Result<(), BridgeError> {
     let svc = RunServices::new(c.run.clone(), c.limits, "bridge")?;
     let inbox = svc.inbox("actor")?;
     let steps = stream_subscriber(&svc.steps()?, c.limits.stream_buffer())?;
-    let bells = c.bells(&svc)?;
-    let key = c.keys.steps();
-    let publisher = c
-        .session
-        .declare_publisher(key.clone())
-        .congestion_control(CongestionControl::Block)
-        .wait()
-        .map_err(|e| BridgeError::zenoh(format!("declare a publisher on {key}"), e))?;
+    let bells = bells(c, &svc)?;
+    let publisher = c.publisher(c.keys.steps())?;
     let _ = up.send(());
     while !c.quit.load(Ordering::Relaxed) {
         let ev = inbox.wait(Duration::from_millis(100))?;
         // A worker that started (or restarted) announced its publisher.
         steps.update_connections().map_err(|e| IpcError::new("connect", "steps", e))?;
-        if ev.has(event::WORKER_READY) && c.a_ready.load(Ordering::Relaxed) {
+        if ev.has(event::WORKER_READY) && c.peer_up.load(Ordering::Relaxed) {
             ring_all(&bells, &[event::ACTOR_READY, event::LEARNER_READY])?;
         }
         while let Some(s) = steps.receive().map_err(|e| IpcError::new("receive", "steps", e))? {
             let mut msg = Vec::with_capacity(size_of_val(s.user_header()) + size_of_val(s.payload()));
             wire::encode(s.user_header(), s.payload(), &mut msg);
-            c.counters.sent(msg.len());
             // Blocks while the network or A is slow: the worker's sample stays held meanwhile.
-            publisher.put(msg).wait().map_err(|e| BridgeError::zenoh(format!("send on {key}"), e))?;
+            c.put(&publisher, msg)?;
         }
     }
     Ok(())
@@ -166,13 +110,8 @@ fn in_thread(c: &Ctx, envs: usize, chunk_len: usize, incarnation: u32, ended: &A
     let bp = Backpressure { stop: c.quit.clone(), ..Default::default() };
     let layout = ActionLayout::new(envs, chunk_len);
     let action_pubs = c.slots.clone().map(|w| stream_publisher(&svc.actions(w)?, layout.len(), &bp)).collect::<Result<Vec<_>, _>>()?;
-    let status_pub = svc
-        .actor_status()?
-        .publisher_builder()
-        .initial_max_slice_len(1)
-        .create()
-        .map_err(|e| IpcError::new("create publisher", "actor_status", e))?;
-    let bells = c.bells(&svc)?;
+    let status_pub = shared::ipc::status_publisher(&svc.actor_status()?)?;
+    let bells = bells(c, &svc)?;
     let (tx, rx) = mpsc::sync_channel::<Msg>(64);
     let tx2 = tx.clone();
     let _sub = c
@@ -206,7 +145,7 @@ fn in_thread(c: &Ctx, envs: usize, chunk_len: usize, incarnation: u32, ended: &A
         };
         let sample = match msg {
             Msg::ALive(true) => {
-                c.a_ready.store(true, Ordering::Relaxed);
+                c.peer_up.store(true, Ordering::Relaxed);
                 let mut ids = vec![event::ACTOR_READY, event::LEARNER_READY];
                 if seen_a {
                     // The link or A's bridge came back: what was in flight is lost; the workers
@@ -221,7 +160,7 @@ fn in_thread(c: &Ctx, envs: usize, chunk_len: usize, incarnation: u32, ended: &A
                 continue;
             }
             Msg::ALive(false) => {
-                c.a_ready.store(false, Ordering::Relaxed);
+                c.peer_up.store(false, Ordering::Relaxed);
                 eprintln!("bridge B: the other host's bridge is gone; the workers wait for it");
                 continue;
             }

@@ -39,7 +39,8 @@ pub mod wire;
 mod host_a;
 mod host_b;
 
-use std::sync::atomic::{AtomicU64, Ordering};
+use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
+use std::sync::Arc;
 use std::time::{Duration, Instant};
 
 use shared::config::RunConfig;
@@ -255,13 +256,103 @@ pub fn run(opts: BridgeOptions, side: Side, stop: &std::sync::atomic::AtomicBool
     }
 }
 
-/// Joins a bridge thread, turning its panic or error into one error.
-fn join(name: &str, h: std::thread::JoinHandle<Result<(), BridgeError>>) -> Result<(), BridgeError> {
-    match h.join() {
-        Ok(r) => r,
-        Err(p) => {
-            let msg = p.downcast_ref::<String>().cloned().or_else(|| p.downcast_ref::<&str>().map(|s| s.to_string())).unwrap_or_default();
-            Err(BridgeError::Thread(name.to_string(), msg))
+/// What a bridge's threads share (each thread opens its own iceoryx2 node: the ports are not
+/// `Send`).
+struct Ctx {
+    run: shared::ipc::RunId,
+    limits: shared::ipc::TransportLimits,
+    session: zenoh::Session,
+    keys: wire::Keys,
+    counters: Arc<WireCounters>,
+    /// Set when the bridge stops: every thread ends, a blocked send gives up.
+    quit: Arc<AtomicBool>,
+    /// The remote worker slots.
+    slots: std::ops::Range<usize>,
+    /// The other side's bridge is there (its liveliness token).
+    peer_up: Arc<AtomicBool>,
+}
+
+impl Ctx {
+    fn new(opts: &BridgeOptions, session: &zenoh::Session) -> Self {
+        let run = opts.run.run_id();
+        Self {
+            keys: wire::Keys::new(run.as_str()),
+            run,
+            limits: opts.config.transport_limits(),
+            session: session.clone(),
+            counters: Arc::default(),
+            quit: Arc::default(),
+            slots: remote_slots(&opts.config),
+            peer_up: Arc::default(),
         }
+    }
+
+    fn for_thread(&self) -> Self {
+        Self {
+            run: self.run.clone(),
+            limits: self.limits,
+            session: self.session.clone(),
+            keys: self.keys.clone(),
+            counters: self.counters.clone(),
+            quit: self.quit.clone(),
+            slots: self.slots.clone(),
+            peer_up: self.peer_up.clone(),
+        }
+    }
+
+    /// A zenoh publisher that waits rather than drops.
+    fn publisher(&self, key: String) -> Result<zenoh::pubsub::Publisher<'static>, BridgeError> {
+        self.session
+            .declare_publisher(key.clone())
+            .congestion_control(zenoh::qos::CongestionControl::Block)
+            .wait()
+            .map_err(|e| BridgeError::zenoh(format!("declare a publisher on {key}"), e))
+    }
+
+    /// Puts `msg` with `p`, counted.
+    fn put(&self, p: &zenoh::pubsub::Publisher<'static>, msg: Vec<u8>) -> Result<(), BridgeError> {
+        self.counters.sent(msg.len());
+        p.put(msg).wait().map_err(|e| BridgeError::zenoh(format!("send on {}", p.key_expr()), e))
+    }
+}
+
+/// A bridge's threads.
+#[derive(Default)]
+struct Threads(Vec<(String, std::thread::JoinHandle<Result<(), BridgeError>>)>);
+
+impl Threads {
+    /// Runs `f` on a thread of its own, with a copy of `ctx`.
+    fn spawn(
+        &mut self,
+        name: &str,
+        ctx: &Ctx,
+        f: impl FnOnce(&Ctx) -> Result<(), BridgeError> + Send + 'static,
+    ) -> Result<(), BridgeError> {
+        let c = ctx.for_thread();
+        let h = std::thread::Builder::new().name(format!("bridge-{name}")).spawn(move || f(&c));
+        self.0.push((name.to_string(), h.map_err(|e| BridgeError::Thread(name.to_string(), e.to_string()))?));
+        Ok(())
+    }
+
+    /// Whether one of them ended (an error, or the run's end).
+    fn any_finished(&self) -> bool {
+        self.0.iter().any(|(_, h)| h.is_finished())
+    }
+
+    /// Tells them to stop and joins them; the first error (or panic) is the result.
+    fn stop(self, quit: &AtomicBool) -> Result<(), BridgeError> {
+        quit.store(true, Ordering::Relaxed);
+        let mut result = Ok(());
+        for (name, h) in self.0 {
+            let r = h.join().unwrap_or_else(|p| {
+                let msg =
+                    p.downcast_ref::<String>().cloned().or_else(|| p.downcast_ref::<&str>().map(|s| s.to_string())).unwrap_or_default();
+                Err(BridgeError::Thread(name.clone(), msg))
+            });
+            if result.is_ok() {
+                result = r;
+            }
+        }
+        result
     }
 }

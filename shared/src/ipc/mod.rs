@@ -35,8 +35,8 @@ mod services;
 
 pub use inbox::{Doorbell, Inbox, InboxEvents};
 pub use services::{
-    fnv1a, ipc_config, stream_publisher, stream_subscriber, ActionsPort, Backpressure, IpcError, MetricsPort, NodeLiveness, RunId,
-    RunServices, StatusPort, StepsPort, TransportLimits, WeightsPort, IPC_DOMAIN_ENV,
+    fnv1a, ipc_config, status_publisher, stream_publisher, stream_subscriber, ActionsPort, Backpressure, IpcError, MetricsPort,
+    NodeLiveness, RunId, RunServices, StatusPort, StepsPort, TransportLimits, WeightsPort, IPC_DOMAIN_ENV,
 };
 
 /// The iceoryx2 service type every liftrl process uses (inter-process, single-threaded ports).

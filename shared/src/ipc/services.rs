@@ -433,6 +433,12 @@ pub fn stream_publisher<H: core::fmt::Debug + Default + ZeroCopySend>(
         .map_err(|e| IpcError::new("create publisher", &format!("{:?}", port.name()), e))
 }
 
+/// Creates a publisher of the actor's status (a header, no payload; history 1): the actor's
+/// own, and bridge B's stand-in on another host.
+pub fn status_publisher(port: &StatusPort) -> Result<Publisher<Ipc, [u8], ActorStatus>, IpcError> {
+    port.publisher_builder().initial_max_slice_len(1).create().map_err(|e| IpcError::new("create publisher", "actor_status", e))
+}
+
 /// Creates a subscriber with the deepest queue the service allows and connects it at once (a
 /// subscriber that has not connected yet loses samples once its queue is full).
 pub fn stream_subscriber<T: core::fmt::Debug + ZeroCopySend, H: core::fmt::Debug + ZeroCopySend>(
