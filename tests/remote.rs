@@ -52,6 +52,11 @@ fn segments_from_another_host_arrive_once_in_order_and_a_silent_network_stalls_i
     let procs_b = processes(&run_b);
     assert!(procs_b.contains_key("bridge") && procs_b.contains_key("worker-1") && !procs_b.contains_key("worker-0"), "{procs_b:?}");
     assert!(!processes(&run_a).contains_key("worker-1"), "host A started the remote slot's worker");
+    // A second host asking for the same slots is refused.
+    let connect = format!("tcp/127.0.0.1:{port}");
+    let c = dir.path().join("c");
+    let err = fails(&["workers", "--connect", &connect, "--run-dir", s(&c), "--ipc-domain", "e2e_c", "--connect-timeout", "30"]);
+    assert!(err.contains("already served by a connected host"), "{err}");
 
     // The network stops answering (A's bridge is frozen): B's worker waits, without growing.
     let bridge_a = processes(&run_a)["bridge"].0;

@@ -44,13 +44,19 @@ pub fn run(opts: BridgeOptions, stop: &AtomicBool) -> Result<(), BridgeError> {
     let config_toml = std::fs::read_to_string(opts.run.config()).unwrap_or_default();
     let queryable =
         session.declare_queryable(wire::HELLO_KEY).wait().map_err(|e| BridgeError::zenoh(format!("declare {}", wire::HELLO_KEY), e))?;
+    let peer_up = ctx.peer_up.clone();
     let _watch_b = session
         .liveliness()
         .declare_subscriber(ctx.keys.token_b())
-        .callback(|s| match s.kind() {
-            zenoh::sample::SampleKind::Put => eprintln!("bridge A: the other host's bridge is connected"),
-            zenoh::sample::SampleKind::Delete => {
-                eprintln!("bridge A: the other host's bridge is gone (its workers' unfinished segments will be counted lost)")
+        .callback(move |s| {
+            let up = s.kind() == zenoh::sample::SampleKind::Put;
+            peer_up.store(up, Ordering::Relaxed);
+            if up {
+                eprintln!("bridge A: the other host's bridge is connected");
+            } else {
+                eprintln!(
+                    "bridge A: the other host's bridge is gone (a step it had in flight will be counted lost; an answer is sent again)"
+                );
             }
         })
         .wait()
@@ -63,8 +69,14 @@ pub fn run(opts: BridgeOptions, stop: &AtomicBool) -> Result<(), BridgeError> {
         match queryable.recv_timeout(Duration::from_millis(200)) {
             Ok(Some(q)) => {
                 let hello: Option<wire::Hello> = q.payload().and_then(|p| serde_json::from_slice(&p.to_bytes()).ok());
+                let served = ctx.peer_up.load(Ordering::Relaxed);
                 let welcome = match hello.map(|h| wire::refusal(&h, run.as_str())) {
                     None => wire::Welcome::Refused("the request is not a liftrl hello".into()),
+                    Some(None) if served => {
+                        let why = format!("worker slots {}..{} are already served by a connected host", slots.start, slots.end);
+                        eprintln!("bridge A: refused a host: {why}");
+                        wire::Welcome::Refused(why)
+                    }
                     Some(Some(why)) => {
                         eprintln!("bridge A: refused a host: {why}");
                         wire::Welcome::Refused(why)
