@@ -20,9 +20,15 @@ fn main() -> ExitCode {
     let cli = cmd::Cli::parse();
     match cmd::run(cli) {
         Ok(()) => ExitCode::SUCCESS,
-        Err(err) => {
-            eprintln!("liftrl: error: {err:#}");
-            ExitCode::from(1)
-        }
+        Err(err) => match err.downcast_ref::<cmd::Interrupted>() {
+            Some(i) => {
+                eprintln!("liftrl: interrupted: {i}");
+                ExitCode::from(130)
+            }
+            None => {
+                eprintln!("liftrl: error: {err:#}");
+                ExitCode::from(1)
+            }
+        },
     }
 }

@@ -314,4 +314,17 @@ fn the_augment_experiment_runs_end_to_end_and_resumes() {
     let again = run(&args, T);
     let err = String::from_utf8_lossy(&again.stderr);
     assert!(again.status.success() && !err.contains(": liftrl "), "the rerun reuses every step:\n{err}");
+
+    // A subset of the conditions: only their rows (the steps are reused), and a bad name is
+    // refused naming the flag.
+    let mut sub: Vec<&str> = args.to_vec();
+    sub.extend(["--aug-conditions", "nogen,diffusion_vg"]);
+    let o = run(&sub, T);
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let md = std::fs::read_to_string(out.join("augment.md")).unwrap();
+    let rows: Vec<&str> = md.lines().filter(|l| l.starts_with("| ") && l.contains(" % [")).map(|l| l.split(" | ").next().unwrap()).collect();
+    assert_eq!(rows, ["| No-Gen (real only)", "| Diffusion + VG"], "{md}");
+    sub.extend(["--aug-conditions", "nogen,vae"]);
+    let e = fails(&sub);
+    assert!(e.contains("--aug-conditions") && e.contains("\"vae\""), "{e}");
 }

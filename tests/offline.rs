@@ -5,6 +5,7 @@ mod util;
 
 use std::collections::BTreeMap;
 use std::path::Path;
+use std::time::Duration;
 
 use shared::dataset::{Demos, Ending, END_TOPIC, STEP_TOPIC};
 use shared::layout::{ACT_DIM, OBS_DIM};
@@ -270,4 +271,28 @@ fn an_archer_checkpoint_starts_ppo_and_evaluates() {
     assert_eq!((e["episodes"].as_u64(), e["std_scale"].as_f64()), (Some(2), Some(0.5)));
     let err = fails(&["eval", "--checkpoint", s(&fin), "--envs", "2", "--std-scale", "0", "--quiet"]);
     assert!(err.contains("--std-scale 0") && err.contains("log_std"), "{err}");
+}
+
+/// A pretraining stopped by SIGTERM before its steps are done saves what it has (a checkpoint
+/// that loads) but exits 130, not 0: a script or `liftrl experiment` must not take the short
+/// checkpoint for a finished one.
+#[test]
+fn a_pretraining_stopped_early_saves_its_checkpoint_and_exits_130() {
+    let dir = TempDir::new("offline-sigterm");
+    let demos = dir.path().join("d.mcap");
+    ok(&["demos", "--episodes", "8", "--envs", "2", "--out", s(&demos), "--quiet"]);
+    let ck = dir.path().join("short.safetensors");
+    let csv = dir.path().join("short.csv");
+    let mut p = Proc::start(
+        dir.path(),
+        "pretrain",
+        &["pretrain", "--algo", "bc", "--demos", s(&demos), "--steps", "10000000", "--log-every", "5", "--out", s(&ck), "--metrics", s(&csv)],
+    );
+    let rows = wait_for(Duration::from_secs(120), || (read_csv(&csv).len() >= 2).then_some(()));
+    assert!(rows.is_some(), "no metrics row in 120 s: {}", p.log());
+    signal(p.pid(), libc::SIGTERM);
+    let status = p.wait(Duration::from_secs(60)).expect("pretrain did not stop within 60 s of SIGTERM");
+    assert_eq!(status.code(), Some(130), "{}", p.log());
+    assert!(p.log().contains("interrupted: stopped after") && p.log().contains("of 10000000 steps"), "{}", p.log());
+    shared::nn::checkpoint::load(&ck, None).unwrap_or_else(|e| panic!("the stopped run's checkpoint does not load: {e}"));
 }

@@ -323,6 +323,15 @@ fn train(args: TrainArgs) -> anyhow::Result<()> {
         });
         println!("{}", serde_json::to_string_pretty(&s)?);
     }
+    if summary.stopped {
+        return Err(super::Interrupted(format!(
+            "stopped after {} of {} steps; {} holds that state",
+            summary.steps,
+            args.steps,
+            args.out.display()
+        ))
+        .into());
+    }
     Ok(())
 }
 

@@ -125,6 +125,11 @@ pub struct Args {
     /// augment: seeds (each a fresh real set, generators and pretrainings).
     #[arg(long, value_delimiter = ',', default_value = "1,2,3")]
     pub aug_seeds: Vec<u64>,
+    /// augment: the conditions to run, a subset of nogen, jitter, flow, diffusion,
+    /// diffusion_vg, ceiling, in table order (the ArCHer of the real set, the VG critic, is
+    /// trained in any case).
+    #[arg(long, value_delimiter = ',', default_value = "nogen,jitter,flow,diffusion,diffusion_vg,ceiling")]
+    pub aug_conditions: Vec<String>,
     /// augment: synthetic control steps per real one.
     #[arg(long, default_value_t = 9.0)]
     pub aug_ratio: f64,

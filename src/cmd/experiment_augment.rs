@@ -173,6 +173,9 @@ pub fn augment(r: &mut Runner, a: &Args) -> anyhow::Result<String> {
         let real = real_demos(r, a, &format!("s{seed}_real"), a.aug_demos, seed)?;
         let critic = pretrain(r, a, "archer", &real, &format!("s{seed}_nogen"), seed)?;
         for (ci, (_, cond)) in CONDITIONS.iter().enumerate() {
+            if !a.aug_conditions.iter().any(|c| c == cond) {
+                continue;
+            }
             let (data, recs) = dataset(r, a, cond, &real, &critic, seed)?;
             for rec in &recs {
                 if rec.name.starts_with("gen_") {
@@ -219,6 +222,9 @@ pub fn augment(r: &mut Runner, a: &Args) -> anyhow::Result<String> {
         "| condition | BC-NLL sampled | BC-NLL mean | ArCHer sampled | ArCHer mean | kept / candidates |\n|---|---|---|---|---|---|\n",
     );
     for (ci, (label, cond)) in CONDITIONS.iter().enumerate() {
+        if !a.aug_conditions.iter().any(|c| c == cond) {
+            continue;
+        }
         let cell = |algo: &str, mean: bool| cells.get(&(ci, algo, mean)).map_or("—".into(), |v| pooled(v));
         let k = kept.get(cond).map_or("—".into(), |v| v.join(", "));
         let _ = writeln!(
@@ -287,6 +293,14 @@ pub fn augment(r: &mut Runner, a: &Args) -> anyhow::Result<String> {
 /// `--aug-seeds` etc. are checked here.
 pub fn check(a: &Args) -> anyhow::Result<()> {
     anyhow::ensure!(!a.aug_seeds.is_empty(), "--aug-seeds must list at least one seed");
+    for c in &a.aug_conditions {
+        anyhow::ensure!(
+            CONDITIONS.iter().any(|(_, t)| t == c),
+            "--aug-conditions: unknown condition {c:?} (expected a comma-separated subset of {})",
+            CONDITIONS.map(|(_, t)| t).join(", ")
+        );
+    }
+    anyhow::ensure!(!a.aug_conditions.is_empty(), "--aug-conditions must list at least one condition");
     anyhow::ensure!(a.aug_demos > 0, "--aug-demos must be at least 1");
     anyhow::ensure!(a.aug_ratio > 0.0, "--aug-ratio must be > 0");
     anyhow::ensure!(a.aug_vg_keep > 0.0 && a.aug_vg_keep <= 1.0, "--aug-vg-keep must be in (0, 1]");

@@ -22,6 +22,20 @@ mod workers;
 
 use clap::{Parser, Subcommand};
 
+/// A command that a signal (Ctrl-C, SIGTERM) stopped before it finished its work, after it
+/// saved what it had: the process exits with status 130, not 0, so a script or
+/// `liftrl experiment` does not take a short checkpoint for a finished one.
+#[derive(Debug)]
+pub struct Interrupted(pub String);
+
+impl std::fmt::Display for Interrupted {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.write_str(&self.0)
+    }
+}
+
+impl std::error::Error for Interrupted {}
+
 /// Transformer RL for a simulated Franka Panda lifting a cube, on one machine.
 ///
 /// `liftrl train` starts the whole pipeline (simworkers, actor, learner) with one command;
