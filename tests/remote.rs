@@ -115,23 +115,39 @@ fn killed_bridges_on_either_host_are_restarted_and_what_was_in_flight_is_counted
     assert!(cpu2 - cpu1 < 60, "B's worker kept running while A's learner was stopped: {cpu1} → {cpu2} ticks");
     // A step on its way to A's bridge when it dies is lost: freeze B's worker until the answer
     // to its last step has reached it, freeze A's bridge, let the worker send its next step
-    // (which the frozen bridge never passes on), kill the bridge.
-    let (bridge_a, inc) = processes(&run_a)["bridge"];
-    assert_eq!(inc, 0);
-    signal(worker_b, SIGSTOP);
-    std::thread::sleep(Duration::from_secs(1));
-    signal(bridge_a, SIGSTOP);
-    signal(worker_b, SIGCONT);
-    std::thread::sleep(Duration::from_secs(1));
-    signal(bridge_a, SIGKILL);
-    wait_for(Duration::from_secs(60), || (processes(&run_a).get("bridge")?.1 == 1).then_some(())).expect("host A's bridge restarted");
-    let resumed = iterations(&run_a);
-    wait_for(LONG, || (iterations(&run_a) >= resumed + 3).then_some(()))
-        .unwrap_or_else(|| panic!("the run goes on\n{}\n{}", a.log(), b.log()));
+    // (which the frozen bridge never passes on), kill the bridge. On a loaded machine the
+    // answer can take longer than the freeze (the actor waits for the learner), and then the
+    // bridge dies holding an answer, which is sent again, not lost: the cycle is repeated, on a
+    // flowing pipeline each time, until the learner has counted a lost step (at most 4 times).
+    let lost_so_far = || column::<u64>(&read_csv(&run_a.join("metrics.csv")), "data/lost_segments").last().copied().unwrap_or(0);
+    let mut kills = 0;
+    let mut resumed = iterations(&run_a);
+    loop {
+        wait_for(LONG, || (iterations(&run_a) >= resumed + 2).then_some(()))
+            .unwrap_or_else(|| panic!("the run flows before a kill\n{}\n{}", a.log(), b.log()));
+        let (bridge_a, inc) = processes(&run_a)["bridge"];
+        assert_eq!(inc, kills);
+        signal(worker_b, SIGSTOP);
+        std::thread::sleep(Duration::from_secs(2));
+        signal(bridge_a, SIGSTOP);
+        signal(worker_b, SIGCONT);
+        std::thread::sleep(Duration::from_secs(1));
+        signal(bridge_a, SIGKILL);
+        kills += 1;
+        wait_for(Duration::from_secs(60), || (processes(&run_a).get("bridge")?.1 == kills).then_some(()))
+            .unwrap_or_else(|| panic!("host A's bridge restarted ({kills})"));
+        resumed = iterations(&run_a);
+        wait_for(LONG, || (iterations(&run_a) >= resumed + 3).then_some(()))
+            .unwrap_or_else(|| panic!("the run goes on\n{}\n{}", a.log(), b.log()));
+        if lost_so_far() >= 1 || kills == 4 {
+            break;
+        }
+    }
 
     // Killed again, unfrozen: the supervisor restarts it again.
     signal(processes(&run_a)["bridge"].0, SIGKILL);
-    wait_for(Duration::from_secs(60), || (processes(&run_a).get("bridge")?.1 == 2).then_some(())).expect("host A's bridge restarted twice");
+    wait_for(Duration::from_secs(60), || (processes(&run_a).get("bridge")?.1 == kills + 1).then_some(()))
+        .expect("host A's bridge restarted again");
     // B's bridge killed: B's supervisor restarts it and the run goes on.
     let (bridge_b, _) = processes(&run_b)["bridge"];
     signal(bridge_b, SIGKILL);
@@ -153,7 +169,7 @@ fn killed_bridges_on_either_host_are_restarted_and_what_was_in_flight_is_counted
     let (lo, hi) = (*remote.first().unwrap(), *remote.last().unwrap());
     let holes = (lo..=hi).filter(|i| !remote.contains(i)).count() as u64;
     assert!(holes <= lost, "{holes} segments of the remote worker are missing, {lost} counted lost");
-    assert!(lost >= 1, "the step lost with the first killed bridge is not counted");
+    assert!(lost >= 1, "no step lost with {kills} killed bridges was counted");
     // The learner does not wait for the lost segment until the worker timeout: the stream shows
     // the worker has moved on.
     let learner_log = std::fs::read_to_string(run_a.join("logs/learner.log")).unwrap();

@@ -294,7 +294,11 @@ impl Ddpm {
 
     /// Loads a [`KIND`] checkpoint; returns the model and the file's other metadata.
     pub fn load(path: &Path) -> Result<(Self, BTreeMap<String, String>), CheckpointError> {
-        let mut f = ModelFile::load(path, KIND)?;
+        Self::from_file(ModelFile::load(path, KIND)?, path)
+    }
+
+    /// Reads the model out of a loaded [`KIND`] file (`path` names it in errors).
+    pub fn from_file(mut f: ModelFile, path: &Path) -> Result<(Self, BTreeMap<String, String>), CheckpointError> {
         let at = |e: CheckpointError| CheckpointError { path: Some(path.to_path_buf()), ..e };
         let bad = |reason: String| at(CheckpointErrorKind::Metadata { key: KEY_CONFIG, reason }.into());
         let cfg: DdpmConfig = serde_json::from_str(f.meta(KEY_CONFIG).map_err(at)?).map_err(|e| bad(e.to_string()))?;

@@ -71,10 +71,10 @@ impl Generator {
     /// Loads a `ddpm` or `realnvp` checkpoint and the segment layout it models; any other kind
     /// is refused, naming it.
     pub fn load(path: &Path) -> Result<(Self, SegmentSpec), CheckpointError> {
-        let kind = ModelFile::kind_of(path)?;
+        let (kind, f) = ModelFile::load_any(path)?;
         let (g, meta) = match kind.as_str() {
-            ddpm::KIND => Ddpm::load(path).map(|(m, meta)| (Self::Diffusion(m), meta))?,
-            realnvp::KIND => RealNvp::load(path).map(|(m, meta)| (Self::Flow(m), meta))?,
+            ddpm::KIND => Ddpm::from_file(f, path).map(|(m, meta)| (Self::Diffusion(m), meta))?,
+            realnvp::KIND => RealNvp::from_file(f, path).map(|(m, meta)| (Self::Flow(m), meta))?,
             other => {
                 return Err(CheckpointError {
                     path: Some(path.to_path_buf()),

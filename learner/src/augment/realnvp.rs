@@ -273,7 +273,11 @@ impl RealNvp {
 
     /// Loads a [`KIND`] checkpoint; returns the flow and the file's other metadata.
     pub fn load(path: &Path) -> Result<(Self, BTreeMap<String, String>), CheckpointError> {
-        let mut f = ModelFile::load(path, KIND)?;
+        Self::from_file(ModelFile::load(path, KIND)?, path)
+    }
+
+    /// Reads the model out of a loaded [`KIND`] file (`path` names it in errors).
+    pub fn from_file(mut f: ModelFile, path: &Path) -> Result<(Self, BTreeMap<String, String>), CheckpointError> {
         let at = |e: CheckpointError| CheckpointError { path: Some(path.to_path_buf()), ..e };
         let bad = |key: &'static str, reason: String| at(CheckpointErrorKind::Metadata { key, reason }.into());
         let cfg: FlowConfig = serde_json::from_str(f.meta(KEY_CONFIG).map_err(at)?).map_err(|e| bad(KEY_CONFIG, e.to_string()))?;

@@ -518,19 +518,17 @@ impl ModelFile {
         Ok(safetensors::serialize(views, Some(meta)).map_err(|e| CheckpointErrorKind::Serialize(e.to_string()))?)
     }
 
-    /// The `liftrl.kind` of the checkpoint at `path` (to pick the loader), after checking the
-    /// format version.
-    pub fn kind_of(path: &Path) -> Result<String> {
-        let at = |e: CheckpointError| e.at(path);
-        let bytes = std::fs::read(path).map_err(|e| at(CheckpointErrorKind::Io(e).into()))?;
-        let corrupt =
-            |e: safetensors::SafeTensorError| at(CheckpointErrorKind::Corrupt { bytes: bytes.len(), reason: e.to_string() }.into());
+    /// Loads `path` whatever its `liftrl.kind` (after checking the format version) and returns
+    /// the kind with it, to pick the model that reads it: the file is read once.
+    pub fn load_any(path: &Path) -> Result<(String, Self)> {
+        let bytes = std::fs::read(path).map_err(|e| CheckpointError::from(CheckpointErrorKind::Io(e)).at(path))?;
+        let corrupt = |e: safetensors::SafeTensorError| {
+            CheckpointError::from(CheckpointErrorKind::Corrupt { bytes: bytes.len(), reason: e.to_string() }).at(path)
+        };
         let (_, header) = SafeTensors::read_metadata(&bytes).map_err(corrupt)?;
-        let empty = HashMap::new();
-        let meta = header.metadata().as_ref().unwrap_or(&empty);
-        let kind = meta.get(KEY_KIND).cloned().unwrap_or_default();
-        check_kind(meta, &kind).map_err(at)?;
-        Ok(kind)
+        let kind = header.metadata().as_ref().and_then(|m| m.get(KEY_KIND)).cloned().unwrap_or_default();
+        let f = Self::decode(&bytes, &kind).map_err(|e| e.at(path))?;
+        Ok((kind, f))
     }
 
     /// Loads `path`, which must be a `kind` checkpoint.
