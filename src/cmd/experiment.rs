@@ -130,8 +130,10 @@ pub struct Args {
     /// trained in any case).
     #[arg(long, value_delimiter = ',', default_value = "nogen,jitter,flow,diffusion,diffusion_vg,ceiling")]
     pub aug_conditions: Vec<String>,
-    /// augment: synthetic control steps per real one.
-    #[arg(long, default_value_t = 9.0)]
+    /// augment: synthetic control steps per real one (ratio 1 with 12,000 pretraining steps is
+    /// the run where Diffusion + VG beat No-Gen, docs/results/augment-long.md; ratio 9 hurt at
+    /// 3,000 steps, docs/results/augment.md, and has not been run at 12,000).
+    #[arg(long, default_value_t = 1.0)]
     pub aug_ratio: f64,
     /// augment: the jitter control's noise (per-dimension standard deviations).
     #[arg(long, default_value_t = 0.05)]
@@ -139,8 +141,8 @@ pub struct Args {
     /// augment: the fraction value guidance keeps.
     #[arg(long, default_value_t = 0.5)]
     pub aug_vg_keep: f64,
-    /// augment: generator training steps.
-    #[arg(long, default_value_t = 10_000)]
+    /// augment: generator training steps (those of docs/results/augment-long.md).
+    #[arg(long, default_value_t = 20_000)]
     pub gen_steps: u64,
     /// augment: RealNVP's training steps (default: `--gen-steps`). The flow trains ~5× slower
     /// per step than the diffusion model here (docs/results/augment.md).
