@@ -324,13 +324,7 @@ fn train(args: TrainArgs) -> anyhow::Result<()> {
         println!("{}", serde_json::to_string_pretty(&s)?);
     }
     if summary.stopped {
-        return Err(super::Interrupted(format!(
-            "stopped after {} of {} steps; {} holds that state",
-            summary.steps,
-            args.steps,
-            args.out.display()
-        ))
-        .into());
+        return Err(super::Interrupted::offline(summary.steps, args.steps, &args.out));
     }
     Ok(())
 }

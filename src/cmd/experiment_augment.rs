@@ -146,6 +146,11 @@ fn dataset(
     Ok((path, recs))
 }
 
+/// The conditions `--aug-conditions` names, with their index in [`CONDITIONS`], in table order.
+fn selected(a: &Args) -> impl Iterator<Item = (usize, &'static (&'static str, &'static str))> + '_ {
+    CONDITIONS.iter().enumerate().filter(|(_, (_, tag))| a.aug_conditions.iter().any(|c| c == tag))
+}
+
 /// Pooled successes of several evaluations: rate, Wilson interval, per-seed rates.
 fn pooled(evals: &[Eval]) -> String {
     let (succ, n): (u64, u64) =
@@ -172,10 +177,7 @@ pub fn augment(r: &mut Runner, a: &Args) -> anyhow::Result<String> {
     for &seed in &a.aug_seeds {
         let real = real_demos(r, a, &format!("s{seed}_real"), a.aug_demos, seed)?;
         let critic = pretrain(r, a, "archer", &real, &format!("s{seed}_nogen"), seed)?;
-        for (ci, (_, cond)) in CONDITIONS.iter().enumerate() {
-            if !a.aug_conditions.iter().any(|c| c == cond) {
-                continue;
-            }
+        for (ci, (_, cond)) in selected(a) {
             let (data, recs) = dataset(r, a, cond, &real, &critic, seed)?;
             for rec in &recs {
                 if rec.name.starts_with("gen_") {
@@ -221,10 +223,7 @@ pub fn augment(r: &mut Runner, a: &Args) -> anyhow::Result<String> {
     md.push_str(
         "| condition | BC-NLL sampled | BC-NLL mean | ArCHer sampled | ArCHer mean | kept / candidates |\n|---|---|---|---|---|---|\n",
     );
-    for (ci, (label, cond)) in CONDITIONS.iter().enumerate() {
-        if !a.aug_conditions.iter().any(|c| c == cond) {
-            continue;
-        }
+    for (ci, (label, cond)) in selected(a) {
         let cell = |algo: &str, mean: bool| cells.get(&(ci, algo, mean)).map_or("—".into(), |v| pooled(v));
         let k = kept.get(cond).map_or("—".into(), |v| v.join(", "));
         let _ = writeln!(

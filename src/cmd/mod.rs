@@ -36,6 +36,14 @@ impl std::fmt::Display for Interrupted {
 
 impl std::error::Error for Interrupted {}
 
+impl Interrupted {
+    /// An offline loop (`pretrain`, `augment train`) stopped after `done` of `wanted` steps,
+    /// its state saved in `out`.
+    pub fn offline(done: u64, wanted: u64, out: &std::path::Path) -> anyhow::Error {
+        Self(format!("stopped after {done} of {wanted} steps; {} holds that state", out.display())).into()
+    }
+}
+
 /// Transformer RL for a simulated Franka Panda lifting a cube, on one machine.
 ///
 /// `liftrl train` starts the whole pipeline (simworkers, actor, learner) with one command;

@@ -300,12 +300,7 @@ pub fn run(args: Args) -> anyhow::Result<()> {
         println!("{}", serde_json::to_string_pretty(&s)?);
     }
     if summary.stopped {
-        return Err(super::Interrupted(format!(
-            "stopped after {step} of {} steps; {} holds that state",
-            args.steps,
-            args.out.display()
-        ))
-        .into());
+        return Err(super::Interrupted::offline(step, args.steps, &args.out));
     }
     Ok(())
 }
