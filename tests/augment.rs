@@ -322,7 +322,8 @@ fn the_augment_experiment_runs_end_to_end_and_resumes() {
     let o = run(&sub, T);
     assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
     let md = std::fs::read_to_string(out.join("augment.md")).unwrap();
-    let rows: Vec<&str> = md.lines().filter(|l| l.starts_with("| ") && l.contains(" % [")).map(|l| l.split(" | ").next().unwrap()).collect();
+    let rows: Vec<&str> =
+        md.lines().filter(|l| l.starts_with("| ") && l.contains(" % [")).map(|l| l.split(" | ").next().unwrap()).collect();
     assert_eq!(rows, ["| No-Gen (real only)", "| Diffusion + VG"], "{md}");
     sub.extend(["--aug-conditions", "nogen,vae"]);
     let e = fails(&sub);

@@ -286,7 +286,21 @@ fn a_pretraining_stopped_early_saves_its_checkpoint_and_exits_130() {
     let mut p = Proc::start(
         dir.path(),
         "pretrain",
-        &["pretrain", "--algo", "bc", "--demos", s(&demos), "--steps", "10000000", "--log-every", "5", "--out", s(&ck), "--metrics", s(&csv)],
+        &[
+            "pretrain",
+            "--algo",
+            "bc",
+            "--demos",
+            s(&demos),
+            "--steps",
+            "10000000",
+            "--log-every",
+            "5",
+            "--out",
+            s(&ck),
+            "--metrics",
+            s(&csv),
+        ],
     );
     let rows = wait_for(Duration::from_secs(120), || (read_csv(&csv).len() >= 2).then_some(()));
     assert!(rows.is_some(), "no metrics row in 120 s: {}", p.log());
