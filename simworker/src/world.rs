@@ -367,3 +367,59 @@ fn configure(p: &mut IntegrationParameters, cfg: &EnvConfig) {
     p.max_ccd_substeps = 0;
     p.contact_recycling = cfg.solver.contact_recycling;
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use rapier3d::na::{DMatrix, DVector};
+
+    /// The joint-space mass matrix rapier factors for the robot (rapier's own code, patched in
+    /// `vendor/rapier3d`) is `M = Σᵢ Jᵢᵀ · diag(mᵢ, mᵢ, mᵢ, Iᵢ) · Jᵢ + diag(armature)`, summed here
+    /// link by link from the public body jacobians, masses and world inertias: solving rapier's
+    /// factors against `M · q̇` gives back `q̇`, in a bent pose with every joint moving.
+    #[test]
+    fn the_robots_mass_matrix_is_the_sum_of_its_links_inertias() {
+        let cfg = EnvConfig::default();
+        let model = RobotModel::embedded().unwrap();
+        let mut world = World::new(&cfg, &model).unwrap();
+        let q: Vec<f32> = (0..model.joints.len()).map(|j| if j < 7 { 0.6 * ((j as f32) * 1.7).sin() } else { 0.02 }).collect();
+        world.set_robot_state(&q);
+        // rapier computes the bodies' mass properties from their colliders in its first step.
+        world.step();
+        let PhysicsWorld { bodies, multibody_joints, .. } = &mut world.physics;
+        let mb = multibody_joints.get_multibody_mut(world.robot).unwrap();
+        // Forward kinematics, then the mass matrix with dt = 0 (no damping or spring terms).
+        let inv_diag = mb.dof_inverse_inertia(bodies);
+        let n = mb.ndofs();
+        assert_eq!(n, 9);
+
+        let mut m = DMatrix::<f32>::from_diagonal(mb.armature());
+        for (i, link) in mb.links().enumerate() {
+            let rb = &bodies[link.rigid_body_handle()];
+            let w = rb.mass_properties().effective_angular_inertia();
+            let inertia = [[w.m11, w.m12, w.m13], [w.m12, w.m22, w.m23], [w.m13, w.m23, w.m33]];
+            let mut d = DMatrix::<f32>::zeros(6, 6);
+            for k in 0..3 {
+                d[(k, k)] = rb.mass();
+                for l in 0..3 {
+                    d[(3 + k, 3 + l)] = inertia[k][l];
+                }
+            }
+            let j = DMatrix::<f32>::from_column_slice(6, n, mb.body_jacobian(i).as_slice());
+            m += j.transpose() * d * &j;
+        }
+        let total: f32 = mb.links().map(|l| bodies[l.rigid_body_handle()].mass()).sum();
+        assert!(total > 10.0, "the links weigh {total} kg");
+        let qd = DVector::<f32>::from_fn(n, |i, _| 0.5 + 0.3 * (i as f32 * 2.3).cos());
+        let mut x = &m * &qd;
+        assert!(mb.inv_augmented_mass().solve_mut(&mut x), "rapier's mass matrix is singular");
+        let err = (&x - &qd).norm() / qd.norm();
+        assert!(err < 1e-4, "M⁻¹ (M q̇) = {x} for q̇ = {qd} (relative error {err})");
+        // And its inverse's diagonal is what the reference gives.
+        let m_inv = m.try_inverse().unwrap();
+        for k in 0..n {
+            let rel = (inv_diag[k] - m_inv[(k, k)]).abs() / m_inv[(k, k)];
+            assert!(rel < 1e-3, "diag(M⁻¹)[{k}] = {} against {}", inv_diag[k], m_inv[(k, k)]);
+        }
+    }
+}
