@@ -394,8 +394,10 @@ mod tests {
         assert_eq!(n, 9);
 
         let mut m = DMatrix::<f32>::from_diagonal(mb.armature());
+        let mut total = 0.0;
         for (i, link) in mb.links().enumerate() {
             let rb = &bodies[link.rigid_body_handle()];
+            total += rb.mass();
             let w = rb.mass_properties().effective_angular_inertia();
             let inertia = [[w.m11, w.m12, w.m13], [w.m12, w.m22, w.m23], [w.m13, w.m23, w.m33]];
             let mut d = DMatrix::<f32>::zeros(6, 6);
@@ -408,7 +410,6 @@ mod tests {
             let j = DMatrix::<f32>::from_column_slice(6, n, mb.body_jacobian(i).as_slice());
             m += j.transpose() * d * &j;
         }
-        let total: f32 = mb.links().map(|l| bodies[l.rigid_body_handle()].mass()).sum();
         assert!(total > 10.0, "the links weigh {total} kg");
         let qd = DVector::<f32>::from_fn(n, |i, _| 0.5 + 0.3 * (i as f32 * 2.3).cos());
         let mut x = &m * &qd;
