@@ -307,6 +307,16 @@ fn the_augment_experiment_runs_end_to_end_and_resumes() {
     }
     let ft: Vec<&str> = md.lines().filter(|l| l.starts_with("| nogen |") || l.starts_with("| diffusion_vg |")).collect();
     assert_eq!(ft.len(), 6, "{md}");
+    for l in &ft {
+        assert_eq!(l.matches(" | ").count(), 7, "eight cells: {l}");
+    }
+    // The fine-tuning curves are drawn: one chart with a curve in each variant's colour.
+    let (w, h, png) = read_png(&out.join("augment_online.png"));
+    assert_eq!((w, h), (960, 560));
+    for rgb in [[90u8, 90, 90], [200, 60, 40], [40, 90, 200]] {
+        assert!(png.chunks_exact(3).any(|p| p == rgb), "no curve in colour {rgb:?}");
+    }
+    assert!(md.contains("](augment_online.png)"), "{md}");
     for name in ["s1_real", "s1_jitter", "s1_flow", "s1_diffusion", "s1_diffusion_vg", "s1_ceiling"] {
         assert!(Demos::read(&out.join(format!("data/{name}.mcap"))).is_ok(), "{name}");
     }

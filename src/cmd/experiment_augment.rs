@@ -18,10 +18,12 @@
 use std::fmt::Write as _;
 use std::path::PathBuf;
 
+use plotters::style::RGBColor;
 use serde_json::Value;
 
 use super::eval::wilson;
 use super::experiment::{commands, first_reaching, pct, sets, train, train_args, Args, Eval, Runner, StepRecord};
+use crate::viz::chart::line_chart;
 
 /// The augmentation conditions, in table order: (row label, tag).
 const CONDITIONS: [(&str, &str); 6] = [
@@ -255,15 +257,17 @@ pub fn augment(r: &mut Runner, a: &Args) -> anyhow::Result<String> {
             100.0 * a.threshold
         );
         md.push_str(
-            "| start | variant | seed | first ≥ threshold | env steps then | final success | s / update |\n|---|---|---|---|---|---|---|\n",
+            "| start | variant | seed | first ≥ threshold | env steps then | training success, last 20 iterations | final success | s / update |\n|---|---|---|---|---|---|---|---|\n",
         );
-        let variants: [(&str, &str, Vec<String>); 3] = [
-            ("plain", "plain", vec![]),
-            ("PET (last block)", "pet", vec!["--set".into(), "ppo.trainable=last_block".into()]),
-            ("KL-to-prior", "kl", vec!["--set".into(), format!("ppo.kl_prior_coef={}", a.kl_prior_coef)]),
+        // Colour by variant; the Diffusion + VG start dashed.
+        let variants: [(&str, &str, Vec<String>, RGBColor); 3] = [
+            ("plain", "plain", vec![], RGBColor(90, 90, 90)),
+            ("PET (last block)", "pet", vec!["--set".into(), "ppo.trainable=last_block".into()], RGBColor(200, 60, 40)),
+            ("KL-to-prior", "kl", vec!["--set".into(), format!("ppo.kl_prior_coef={}", a.kl_prior_coef)], RGBColor(40, 90, 200)),
         ];
+        let mut curves = Vec::new();
         for (seed, cond, ck) in &starts {
-            for (label, tag, extra) in &variants {
+            for (label, tag, extra, color) in &variants {
                 let name = format!("ft_s{seed}_{cond}_{tag}");
                 let ramp = ["--freeze-actor-iters".to_string(), a.freeze.to_string(), "--lr-ramp-iters".into(), a.ramp.to_string()];
                 let extra = [vec!["--init".into(), s(ck)], ramp.to_vec(), extra.clone()].concat();
@@ -271,18 +275,33 @@ pub fn augment(r: &mut Runner, a: &Args) -> anyhow::Result<String> {
                 let (csv, _) = train(r, &name, &args)?;
                 let hit = first_reaching(&csv, a.threshold);
                 let steps_at = hit.and_then(|it| csv.series("iteration", "env_steps").into_iter().find(|&(i, _)| i == it).map(|(_, v)| v));
-                let final_success = csv.series("iteration", "train/success_rate").last().map_or(f64::NAN, |&(_, v)| v);
+                let success = csv.series("iteration", "train/success_rate");
+                let final_success = success.last().map_or(f64::NAN, |&(_, v)| v);
+                let tail = &success[success.len().saturating_sub(20)..];
+                let tail_mean = tail.iter().map(|(_, v)| v).sum::<f64>() / tail.len().max(1) as f64;
                 let upd = csv.series("iteration", "perf/update_s");
                 let upd_mean = upd.iter().map(|(_, v)| v).sum::<f64>() / upd.len().max(1) as f64;
                 let _ = writeln!(
                     md,
-                    "| {cond} | {label} | {seed} | {} | {} | {} | {upd_mean:.3} |",
+                    "| {cond} | {label} | {seed} | {} | {} | {} | {} | {upd_mean:.3} |",
                     hit.map_or("not reached".into(), |i| format!("{i:.0}")),
                     steps_at.map_or("—".into(), |v| format!("{:.2} M", v / 1e6)),
+                    pct(tail_mean),
                     pct(final_success)
                 );
+                curves.push((format!("s{seed} {cond}, {label}"), success, *color, *cond != "nogen"));
             }
         }
+        line_chart(
+            &r.path("augment_online.png"),
+            "ArCHer → PPO: training success, rolling 100 episodes (No-Gen start solid, Diffusion + VG dashed)",
+            "PPO iteration",
+            "success",
+            &curves,
+            Some(a.threshold),
+            Some((0.0, 1.0)),
+        )?;
+        md.push_str("\n![ArCHer → PPO from No-Gen and from Diffusion + VG](augment_online.png)\n");
     }
     md.push('\n');
     md.push_str(&commands(&r.done[first..]));
