@@ -338,4 +338,12 @@ fn the_augment_experiment_runs_end_to_end_and_resumes() {
     sub.extend(["--aug-conditions", "nogen,vae"]);
     let e = fails(&sub);
     assert!(e.contains("--aug-conditions") && e.contains("\"vae\""), "{e}");
+
+    // Another budget in the same folder is refused at the first step it changes, not answered
+    // with the old budget's outputs.
+    let mut longer: Vec<&str> = args.to_vec();
+    let at = longer.iter().position(|&a| a == "--pretrain-steps").unwrap() + 1;
+    longer[at] = "21";
+    let e = fails(&longer);
+    assert!(e.contains("step pretrain_s1_nogen_archer") && e.contains("--steps 20 ") && e.contains("--force"), "{e}");
 }

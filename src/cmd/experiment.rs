@@ -161,8 +161,10 @@ pub struct Args {
 
 const AFTER_HELP: &str = "\
 Every step is an ordinary liftrl command (printed, and listed with its wall-clock in the tables);
-steps whose outputs exist are reused, so an interrupted experiment continues. Budgets are flags:
-the defaults take a few hours on a 2-core machine (docs/offline.md has measured times).
+steps whose outputs exist are reused, so an interrupted experiment continues; a step recorded
+with other arguments (another budget or seed) is refused, not reused: use another --out or --force.
+Budgets are flags: the defaults take a few hours on a 2-core machine (docs/offline.md has
+measured times).
 
 Examples:
   liftrl experiment table2 --out experiments
@@ -199,6 +201,10 @@ pub(super) struct StepRecord {
     pub(super) load_start: Option<f64>,
     pub(super) load_end: Option<f64>,
     pub(super) stdout: String,
+    /// The arguments with the output folder written `<out>` (what a rerun compares; absent in
+    /// records made before it was kept).
+    #[serde(default)]
+    pub(super) args: Option<Vec<String>>,
 }
 
 /// Runs the steps and remembers them.
@@ -239,13 +245,31 @@ impl Runner {
         self.dir.join(rel)
     }
 
+    /// `args` with the output folder written `<out>`: the same step run from another working
+    /// directory, or with `--out` spelt another way, compares equal.
+    fn relative_args(&self, args: &[String]) -> Vec<String> {
+        let dir = self.dir.display().to_string();
+        args.iter().map(|a| a.strip_prefix(&dir).map_or_else(|| a.clone(), |rest| format!("<out>{rest}"))).collect()
+    }
+
     /// Runs `liftrl args…` unless `output` exists (and a record of the step does), returning
-    /// the record.
+    /// the record. A recorded step whose arguments differ from these (another budget, seed or
+    /// flag) is refused rather than reused: its output, and every later step built on it, would
+    /// describe the other settings.
     pub(super) fn step(&mut self, name: &str, args: &[String], output: &Path) -> anyhow::Result<StepRecord> {
         let record_path = self.path(&format!("steps/{name}.json"));
         let command = std::iter::once("liftrl".to_string()).chain(args.iter().map(|a| quote(a))).collect::<Vec<_>>().join(" ");
+        let rel = self.relative_args(args);
         if !self.force && output.exists() {
             if let Some(r) = std::fs::read_to_string(&record_path).ok().and_then(|t| serde_json::from_str::<StepRecord>(&t).ok()) {
+                if r.args.as_ref().is_some_and(|old| *old != rel) {
+                    bail!(
+                        "step {name}: {} holds the output of `{}`, not of `{command}` (the experiment's settings changed since). \
+                         Use another --out, or --force to rerun every step",
+                        output.display(),
+                        r.command
+                    );
+                }
                 eprintln!("liftrl experiment: {name}: reusing {} ({:.0} s when it ran)", output.display(), r.wall_s);
                 self.done.push(r.clone());
                 return Ok(r);
@@ -276,6 +300,7 @@ impl Runner {
             load_start,
             load_end: loadavg(),
             stdout: String::from_utf8_lossy(&out.stdout).into_owned(),
+            args: Some(rel),
         };
         shared::fsutil::write_atomic(&record_path, serde_json::to_string_pretty(&r)?.as_bytes())
             .with_context(|| format!("cannot write {}", record_path.display()))?;
