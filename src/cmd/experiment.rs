@@ -249,7 +249,11 @@ impl Runner {
     /// directory, or with `--out` spelt another way, compares equal.
     fn relative_args(&self, args: &[String]) -> Vec<String> {
         let dir = self.dir.display().to_string();
-        args.iter().map(|a| a.strip_prefix(&dir).map_or_else(|| a.clone(), |rest| format!("<out>{rest}"))).collect()
+        // Only whole path components: with `--out aug`, the argument `augment` stays as it is.
+        let inside = |a: &String| {
+            a.strip_prefix(&dir).filter(|rest| rest.is_empty() || rest.starts_with(std::path::MAIN_SEPARATOR)).map(str::to_string)
+        };
+        args.iter().map(|a| inside(a).map_or_else(|| a.clone(), |rest| format!("<out>{rest}"))).collect()
     }
 
     /// Runs `liftrl args…` unless `output` exists (and a record of the step does), returning
@@ -581,6 +585,13 @@ fn table2(r: &mut Runner, a: &Args) -> anyhow::Result<String> {
 }
 
 /// First iteration whose rolling success reaches `thr`.
+/// The mean of the finite values among a column's last `n` rows (0 if there are none).
+pub(super) fn mean_of_last(csv: &Csv, col: &str, n: usize) -> f64 {
+    let v = csv.col(col);
+    let (sum, count) = v[v.len().saturating_sub(n)..].iter().filter(|x| x.is_finite()).fold((0.0, 0usize), |(s, c), x| (s + x, c + 1));
+    sum / count.max(1) as f64
+}
+
 pub(super) fn first_reaching(csv: &Csv, thr: f64) -> Option<f64> {
     csv.series("iteration", "train/success_rate").into_iter().find(|&(_, s)| s >= thr).map(|(i, _)| i)
 }
@@ -655,9 +666,7 @@ fn table1(r: &mut Runner, a: &Args) -> anyhow::Result<String> {
                 _ => format!("> {iterations} / > {:.2} M", csv.col("env_steps").last().copied().unwrap_or(0.0) / 1e6),
             }
         };
-        let succ = csv.col("train/success_rate");
-        let tail = &succ[succ.len().saturating_sub(20)..];
-        let last = tail.iter().filter(|v| v.is_finite()).sum::<f64>() / tail.iter().filter(|v| v.is_finite()).count().max(1) as f64;
+        let last = mean_of_last(&csv, "train/success_rate", 20);
         let steps = csv.col("env_steps").last().copied().unwrap_or(0.0);
         let fin = r.path(&format!("runs/{name}/checkpoints/final.safetensors"));
         let (e, _) = r.eval(
@@ -760,11 +769,7 @@ fn chunks(r: &mut Runner, a: &Args) -> anyhow::Result<String> {
             "0".into(),
         ];
         let (csv, rec) = train(r, &name, &train_args(r, a, &name, a.chunk_iterations, &extra))?;
-        let tail = |col: &str| {
-            let v = csv.col(col);
-            let t: Vec<f64> = v[v.len().saturating_sub(20)..].iter().copied().filter(|x| x.is_finite()).collect();
-            t.iter().sum::<f64>() / t.len().max(1) as f64
-        };
+        let tail = |col: &str| mean_of_last(&csv, col, 20);
         rows.push(format!(
             "| {k} | {} | {} | {:.0} | {} | {} | {:.1} min |",
             with_ci(&s),
@@ -815,4 +820,27 @@ fn chunks(r: &mut Runner, a: &Args) -> anyhow::Result<String> {
     let _ = writeln!(md, "\n![chunk study](chunks.png) ![returns](chunks_return.png)\n");
     md.push_str(&commands(&r.done[first..]));
     Ok(md)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn a_steps_arguments_name_the_output_folder_by_whole_path_components() {
+        let tmp = tempfile::tempdir().unwrap();
+        let dir = tmp.path().join("aug");
+        let r = Runner::new(&dir, false, &[]).unwrap();
+        let d = dir.display().to_string();
+        let args: Vec<String> = [
+            "augment".into(),
+            format!("{d}{}data{}a.mcap", std::path::MAIN_SEPARATOR, std::path::MAIN_SEPARATOR),
+            d.clone(),
+            format!("{d}ment"),
+        ]
+        .to_vec();
+        let rel = r.relative_args(&args);
+        let sep = std::path::MAIN_SEPARATOR;
+        assert_eq!(rel, ["augment".to_string(), format!("<out>{sep}data{sep}a.mcap"), "<out>".into(), format!("{d}ment")]);
+    }
 }

@@ -22,7 +22,7 @@ use plotters::style::RGBColor;
 use serde_json::Value;
 
 use super::eval::wilson;
-use super::experiment::{commands, first_reaching, pct, sets, train, train_args, Args, Eval, Runner, StepRecord};
+use super::experiment::{commands, first_reaching, mean_of_last, pct, sets, train, train_args, Args, Eval, Runner, StepRecord};
 use crate::viz::chart::line_chart;
 
 /// The augmentation conditions, in table order: (row label, tag).
@@ -277,10 +277,8 @@ pub fn augment(r: &mut Runner, a: &Args) -> anyhow::Result<String> {
                 let steps_at = hit.and_then(|it| csv.series("iteration", "env_steps").into_iter().find(|&(i, _)| i == it).map(|(_, v)| v));
                 let success = csv.series("iteration", "train/success_rate");
                 let final_success = success.last().map_or(f64::NAN, |&(_, v)| v);
-                let tail = &success[success.len().saturating_sub(20)..];
-                let tail_mean = tail.iter().map(|(_, v)| v).sum::<f64>() / tail.len().max(1) as f64;
-                let upd = csv.series("iteration", "perf/update_s");
-                let upd_mean = upd.iter().map(|(_, v)| v).sum::<f64>() / upd.len().max(1) as f64;
+                let tail_mean = mean_of_last(&csv, "train/success_rate", 20);
+                let upd_mean = mean_of_last(&csv, "perf/update_s", usize::MAX);
                 let _ = writeln!(
                     md,
                     "| {cond} | {label} | {seed} | {} | {} | {} | {} | {upd_mean:.3} |",
