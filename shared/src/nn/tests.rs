@@ -363,6 +363,49 @@ fn micro_shards_and_threads_agree_with_small_batches() {
     close(&g1, &halves, "gradient = sum of the halves' gradients");
 }
 
+/// On several threads the backward's tasks go to whichever thread is free, yet the gradient is
+/// bit-identical from call to call — also while another thread competes for the cores and the
+/// tasks land elsewhere each time — because each group of micro-shards has its own slab and
+/// the slabs are summed in group order.
+#[test]
+fn a_threaded_backward_is_bit_identical_whichever_thread_runs_what() {
+    let (b, k) = (1000, 4);
+    let (model, obs) = model_with_norm(ModelConfig::preset("small", k).unwrap(), 51, b);
+    let actions = randn(b * k * 8, 1.0, 52);
+    let dmu = randn(b * k * 8, 1.0, 53);
+    let dv = randn(b, 1.0, 54);
+    let pool = rayon::ThreadPoolBuilder::new().num_threads(2).build().unwrap();
+    let mut ws = TrainWorkspace::with_threads(&model, b, 2);
+    let d = HeadGrads { mu: &dmu, value: &dv, ..Default::default() };
+    let mut grad = || {
+        let mut g = vec![0.0; model.num_params()];
+        pool.install(|| {
+            model.forward_train(&mut ws, &obs, &actions, false).unwrap();
+            model.backward(&mut ws, &d, &mut g).unwrap();
+        });
+        g
+    };
+    let first = grad();
+    assert!(first.iter().any(|&x| x != 0.0));
+    let stop = std::sync::atomic::AtomicBool::new(false);
+    let repeats: Vec<Vec<f32>> = std::thread::scope(|s| {
+        // A busy thread: one pool thread at a time loses its core, so the stealing differs.
+        s.spawn(|| {
+            let mut x = 0u64;
+            while !stop.load(std::sync::atomic::Ordering::Relaxed) {
+                x = std::hint::black_box(x.wrapping_mul(6364136223846793005).wrapping_add(1));
+            }
+        });
+        let repeats = (0..8).map(|_| grad()).collect();
+        stop.store(true, std::sync::atomic::Ordering::Relaxed);
+        repeats
+    });
+    for (r, g) in repeats.iter().enumerate() {
+        let same = g.iter().zip(&first).all(|(a, b)| a.to_bits() == b.to_bits());
+        assert!(same, "repeat {r}: the gradient changed with the thread schedule");
+    }
+}
+
 // ---------------------------------------------------------------------------------------------
 // Training
 // ---------------------------------------------------------------------------------------------

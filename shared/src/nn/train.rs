@@ -9,9 +9,11 @@
 //! `t·np + b`). T = k when Q is not wanted (the token of a_k only feeds Q), T = k + 1 with Q.
 //!
 //! Micro-shards and threads: the batch is cut into contiguous micro-shards of at most
-//! [`MICRO_BATCH`] samples, each running the whole pass on its own buffers; each thread runs a
-//! contiguous run of them (rayon over runs). Thread 0 accumulates into the caller's gradient
-//! slab, the others into private slabs summed at the end.
+//! [`MICRO_BATCH`] samples, each running the whole pass on its own buffers. On several threads
+//! every micro-shard's forward is a task of its own, and the backward's tasks are groups of
+//! consecutive micro-shards, each accumulating into its own gradient slab (group 0 into the
+//! caller's), summed in group order at the end: the result does not depend on which thread ran
+//! what (see `Plan`).
 
 use rayon::prelude::*;
 
@@ -526,7 +528,7 @@ fn ff_backward(
 /// allocation once warmed up at the largest batch).
 ///
 /// The batch is cut into micro-shards of at most [`MICRO_BATCH`] samples, each with its own
-/// buffers; a thread runs a contiguous run of micro-shards one after the other. Small
+/// buffers; on several threads they are tasks any thread may take (see `Plan`). Small
 /// micro-shards keep each layer's working set in L2 and its matmuls in the size range where
 /// faer runs fastest (a few hundred rows).
 pub struct TrainWorkspace {
@@ -534,11 +536,11 @@ pub struct TrainWorkspace {
     threads: usize,
     micro_cap: usize,
     shards: Vec<TrainShard>,
-    grads: Vec<Vec<f32>>, // private gradient slabs of threads 1.., allocated on first use
+    grads: Vec<Vec<f32>>, // gradient slabs of groups 1.., allocated on first use
     cap: usize,
     // last forward
     batch: usize,
-    micro: usize,
+    plan: Plan,
     with_q: bool,
     ready: bool,
     // gathered outputs
@@ -551,11 +553,48 @@ pub struct TrainWorkspace {
 /// Largest micro-shard (samples) of the training pass; see [`TrainWorkspace`].
 pub const MICRO_BATCH: usize = 128;
 
-/// How a batch of `b` is cut: micro-shard size, count, and micro-shards per thread.
-fn plan(b: usize, threads: usize, micro_cap: usize) -> (usize, usize, usize) {
-    let micro = shard_size(b, threads).min(micro_cap);
-    let count = b.div_ceil(micro);
-    (micro, count, count.div_ceil(threads).max(1))
+/// Parameters per task of the slabs' sum.
+const SUM_CHUNK: usize = 16 * 1024;
+
+/// Gradient groups per thread in a multi-threaded backward (see [`Plan`]).
+const GROUPS_PER_THREAD: usize = 3;
+
+/// How a batch is cut: micro-shards of `micro` samples (`count` of them), and, for the
+/// backward on several threads, gradient groups of `group` consecutive micro-shards.
+///
+/// Micro-shards and groups are tasks any thread may take (rayon's work stealing), so a thread
+/// that loses its core to another process (a simulation worker, on a 2-core machine) leaves its
+/// remaining tasks to the others instead of holding the whole step back. Each group
+/// accumulates into its own gradient slab (group 0 into the caller's), and the slabs are summed
+/// in group order: which thread ran which group never changes a bit of the result, so a run is
+/// deterministic for a given thread count. Groups of several micro-shards keep the slabs few
+/// (each is the size of the model).
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+struct Plan {
+    micro: usize,
+    count: usize,
+    group: usize,
+}
+
+impl Plan {
+    fn new(b: usize, threads: usize, micro_cap: usize) -> Self {
+        let micro = shard_size(b, Self::shards(b, threads, micro_cap)).min(micro_cap);
+        let count = b.div_ceil(micro);
+        let group = if threads <= 1 { count.max(1) } else { count.div_ceil(GROUPS_PER_THREAD * threads).max(1) };
+        Self { micro, count, group }
+    }
+
+    /// Micro-shards for `b` samples: the fewest of at most `micro_cap` samples, rounded up to
+    /// a multiple of the threads so that every thread gets as many (a minibatch of 384 on 2
+    /// threads is 4 shards of 96, not 128 + 128 + 128 with one thread idle for a third).
+    fn shards(b: usize, threads: usize, micro_cap: usize) -> usize {
+        b.div_ceil(micro_cap.max(1)).next_multiple_of(threads.max(1)).max(1)
+    }
+
+    /// Gradient groups (at most `GROUPS_PER_THREAD · threads`).
+    fn groups(&self) -> usize {
+        self.count.div_ceil(self.group)
+    }
 }
 
 impl TrainWorkspace {
@@ -573,10 +612,10 @@ impl TrainWorkspace {
             threads,
             micro_cap: 0,
             shards: Vec::new(),
-            grads: vec![Vec::new(); threads - 1],
+            grads: vec![Vec::new(); GROUPS_PER_THREAD * threads - 1],
             cap: 0,
             batch: 0,
-            micro: 0,
+            plan: Plan { micro: 0, count: 0, group: 1 },
             with_q: false,
             ready: false,
             mu: Vec::new(),
@@ -604,7 +643,7 @@ impl TrainWorkspace {
         }
         let d = model.dims();
         self.micro_cap = shard_size(batch, self.threads).min(MICRO_BATCH);
-        let count = batch.div_ceil(self.micro_cap).max(self.threads);
+        let count = Plan::shards(batch, self.threads, self.micro_cap);
         self.shards = (0..count).map(|_| TrainShard::new(&d, self.micro_cap)).collect();
         self.cap = batch;
         let kab = batch * d.k * d.a;
@@ -679,19 +718,18 @@ impl ActorCritic {
         NnError::check_len("actions", b * d.k * d.a, actions.len())?;
         ws.reserve(self, b);
         ws.ready = false;
-        let (micro, count, per_thread) = plan(b, ws.threads, ws.micro_cap);
+        let plan = Plan::new(b, ws.threads, ws.micro_cap);
+        let (micro, count) = (plan.micro, plan.count);
         let (ka, o) = (d.k * d.a, OBS_DIM);
         let run = |j: usize, s: &mut TrainShard| {
             let (lo, hi) = (j * micro, ((j + 1) * micro).min(b));
             s.forward(self, &obs[lo * o..hi * o], &actions[lo * ka..hi * ka], with_q);
         };
-        if count <= per_thread {
+        if ws.threads <= 1 || count <= 1 {
             ws.shards[..count].iter_mut().enumerate().for_each(|(j, s)| run(j, s));
         } else {
-            ws.shards[..count]
-                .par_chunks_mut(per_thread)
-                .enumerate()
-                .for_each(|(ti, chunk)| chunk.iter_mut().enumerate().for_each(|(jj, s)| run(ti * per_thread + jj, s)));
+            // One task per micro-shard (no reduction here: each writes its own buffers).
+            ws.shards[..count].par_iter_mut().with_max_len(1).enumerate().for_each(|(j, s)| run(j, s));
         }
         for (j, s) in ws.shards[..count].iter().enumerate() {
             let (lo, n) = (j * micro, s.n);
@@ -702,7 +740,7 @@ impl ActorCritic {
                 ws.q[lo..lo + n].copy_from_slice(&s.q[..n]);
             }
         }
-        (ws.batch, ws.micro, ws.with_q, ws.ready) = (b, micro, with_q, true);
+        (ws.batch, ws.plan, ws.with_q, ws.ready) = (b, plan, with_q, true);
         Ok(Heads { mu: &ws.mu[..b * ka], log_std: &ws.log_std[..b * ka], value: &ws.value[..b], q: if with_q { &ws.q[..b] } else { &[] } })
     }
 
@@ -729,7 +767,8 @@ impl ActorCritic {
             return Err(NnError::NoForward);
         }
         let dims = self.dims();
-        let (b, micro, ka) = (ws.batch, ws.micro, dims.k * dims.a);
+        let (b, plan, ka) = (ws.batch, ws.plan, dims.k * dims.a);
+        let micro = plan.micro;
         NnError::check_len("grads", self.num_params(), grads.len())?;
         for (what, s, len) in [("d_mu", d.mu, b * ka), ("d_log_std", d.log_std, b * ka), ("d_value", d.value, b), ("d_q", d.q, b)] {
             if !s.is_empty() {
@@ -739,8 +778,6 @@ impl ActorCritic {
         if !d.q.is_empty() && !ws.with_q {
             return Err(NnError::NoQ);
         }
-        let count = b.div_ceil(micro.max(1));
-        let per_thread = count.div_ceil(ws.threads).max(1);
         let part = |s: &[f32], j: usize, unit: usize| -> std::ops::Range<usize> {
             if s.is_empty() {
                 0..0
@@ -754,32 +791,67 @@ impl ActorCritic {
             value: &d.value[part(d.value, j, 1)],
             q: &d.q[part(d.q, j, 1)],
         };
-        if count <= per_thread {
+        let (count, group, groups) = (plan.count, plan.group, plan.groups());
+        if groups <= 1 {
             for (j, s) in ws.shards[..count].iter_mut().enumerate() {
                 s.backward(self, &shard_grads(j), grads, scope);
             }
             return Ok(());
         }
-        // Thread 0 accumulates into `grads`, threads 1.. into their private slabs.
+        // Group 0 accumulates into `grads`, groups 1.. into their own slabs; any thread runs
+        // any group (see `Plan`).
         let np = self.num_params();
-        let (first, rest) = ws.shards[..count].split_at_mut(per_thread);
-        let used = rest.len().div_ceil(per_thread);
-        let private = &mut ws.grads[..used];
+        let (first, rest) = ws.shards[..count].split_at_mut(group);
+        let slabs = &mut ws.grads[..groups - 1];
         rayon::join(
             || first.iter_mut().enumerate().for_each(|(j, s)| s.backward(self, &shard_grads(j), grads, scope)),
             || {
-                rest.par_chunks_mut(per_thread).zip(private.par_iter_mut()).enumerate().for_each(|(ti, (chunk, g))| {
+                rest.par_chunks_mut(group).zip(slabs.par_iter_mut()).with_max_len(1).enumerate().for_each(|(gi, (chunk, g))| {
                     g.resize(np, 0.0);
                     g.fill(0.0);
                     for (jj, s) in chunk.iter_mut().enumerate() {
-                        s.backward(self, &shard_grads((ti + 1) * per_thread + jj), g, scope);
+                        s.backward(self, &shard_grads((gi + 1) * group + jj), g, scope);
                     }
                 })
             },
         );
-        for g in ws.grads[..used].iter() {
-            add_assign(grads, g);
-        }
+        // The sum in group order, split over the parameters.
+        let slabs = &ws.grads[..groups - 1];
+        grads.par_chunks_mut(SUM_CHUNK).enumerate().for_each(|(ci, g)| {
+            for s in slabs {
+                add_assign(g, &s[ci * SUM_CHUNK..ci * SUM_CHUNK + g.len()]);
+            }
+        });
         Ok(())
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// Every sample is in exactly one micro-shard of at most the cap; on several threads the
+    /// busiest thread has its share of the batch to within a lane block per shard whenever the
+    /// batch allows it (a multiple of threads × lanes), so none waits a whole shard's time for
+    /// the others; the gradient groups stay
+    /// within the slabs the workspace keeps.
+    #[test]
+    fn the_plan_covers_the_batch_and_balances_the_threads() {
+        for threads in 1..=4 {
+            for b in 1..=2000 {
+                let p = Plan::new(b, threads, MICRO_BATCH);
+                assert!(p.micro <= MICRO_BATCH && p.micro.is_multiple_of(LANES), "b {b}, {threads} threads: micro {}", p.micro);
+                assert!((p.count - 1) * p.micro < b && b <= p.count * p.micro, "b {b}, {threads} threads: {p:?}");
+                assert!(p.count <= Plan::shards(b, threads, MICRO_BATCH), "b {b}: more shards than the workspace has");
+                assert!(p.groups() <= GROUPS_PER_THREAD * threads, "b {b}, {threads} threads: {} groups", p.groups());
+                if b.is_multiple_of(threads * LANES) {
+                    // The busiest thread's samples: within a lane block per shard of its share.
+                    let per_thread = p.count.div_ceil(threads);
+                    assert!(per_thread * p.micro <= b / threads + LANES * per_thread, "b {b}, {threads} threads: {p:?}");
+                }
+            }
+        }
+        // The default config's minibatch: 4 shards of 96 on 2 threads, not 3 of 128.
+        assert_eq!(Plan::new(384, 2, MICRO_BATCH), Plan { micro: 96, count: 4, group: 1 });
     }
 }
