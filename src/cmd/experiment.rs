@@ -256,6 +256,14 @@ impl Runner {
         args.iter().map(|a| inside(a).map_or_else(|| a.clone(), |rest| format!("<out>{rest}"))).collect()
     }
 
+    /// Recorded arguments with `<out>` written back as this run's output folder: what a rerun
+    /// compares with its own arguments. (Comparing the expanded form also accepts records
+    /// made when a bare `augment` was written `<out>ment` with `--out aug`.)
+    fn expand_args(&self, rel: &[String]) -> Vec<String> {
+        let dir = self.dir.display().to_string();
+        rel.iter().map(|a| a.strip_prefix("<out>").map_or_else(|| a.clone(), |rest| format!("{dir}{rest}"))).collect()
+    }
+
     /// Runs `liftrl args…` unless `output` exists (and a record of the step does), returning
     /// the record. A recorded step whose arguments differ from these (another budget, seed or
     /// flag) is refused rather than reused: its output, and every later step built on it, would
@@ -266,7 +274,7 @@ impl Runner {
         let rel = self.relative_args(args);
         if !self.force && output.exists() {
             if let Some(r) = std::fs::read_to_string(&record_path).ok().and_then(|t| serde_json::from_str::<StepRecord>(&t).ok()) {
-                if r.args.as_ref().is_some_and(|old| *old != rel) {
+                if r.args.as_ref().is_some_and(|old| self.expand_args(old) != args) {
                     bail!(
                         "step {name}: {} holds the output of `{}`, not of `{command}` (the experiment's settings changed since). \
                          Use another --out, or --force to rerun every step",
@@ -842,5 +850,15 @@ mod tests {
         let rel = r.relative_args(&args);
         let sep = std::path::MAIN_SEPARATOR;
         assert_eq!(rel, ["augment".to_string(), format!("<out>{sep}data{sep}a.mcap"), "<out>".into(), format!("{d}ment")]);
+        // What a rerun compares: the recorded form expanded back is the arguments themselves,
+        // also for a record that wrote `{d}ment` as `<out>ment`.
+        assert_eq!(r.expand_args(&rel), args);
+        let legacy = ["<out>ment".to_string()];
+        assert_eq!(r.expand_args(&legacy), [format!("{d}ment")]);
+        // Rerun with the folder spelt another way, the record expands to that run's arguments.
+        let other = Runner::new(&tmp.path().join(".").join("aug"), false, &[]).unwrap();
+        let od = other.dir.display().to_string();
+        let other_args = ["augment".to_string(), format!("{od}{sep}data{sep}a.mcap"), od.clone(), format!("{d}ment")];
+        assert_eq!(other.expand_args(&rel), other_args);
     }
 }
