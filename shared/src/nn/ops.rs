@@ -20,7 +20,7 @@ use std::ops::Range;
 use faer::linalg::matmul::matmul;
 use faer::{Accum, MatMut, MatRef, Par};
 
-use super::simd::{add_assign, simd_fn};
+use super::simd::simd_fn;
 
 /// Feature-major view: `rows × cols` (rows contiguous), feature stride `ld`.
 pub fn fm(s: &[f32], rows: usize, cols: usize, ld: usize) -> MatRef<'_, f32> {
@@ -122,10 +122,26 @@ pub fn linear_backward(
 // layernorm over the features of each row: y = (x − mean)·rstd·w + b
 // ---------------------------------------------------------------------------------------------
 
+/// Rows per block of the LayerNorm kernels (one AVX-512 vector of f32).
+const LN_BLOCK: usize = 16;
+
+#[inline(always)]
+fn block(s: &[f32], at: usize) -> &[f32; LN_BLOCK] {
+    s[at..at + LN_BLOCK].try_into().expect("LN_BLOCK floats")
+}
+
+#[inline(always)]
+fn block_mut(s: &mut [f32], at: usize) -> &mut [f32; LN_BLOCK] {
+    (&mut s[at..at + LN_BLOCK]).try_into().expect("LN_BLOCK floats")
+}
+
 simd_fn! {
     /// LayerNorm of each of the `n` rows of the feature-major `x [C, n]`, across its C features.
     /// Caches `mean [n]` and `rstd [n]` (1/sqrt(var + eps), biased variance, as PyTorch) for the
-    /// backward. Two passes for the variance; every loop runs over rows, i.e. across SIMD lanes.
+    /// backward. Two passes for the variance. Rows go in blocks of 16 (the SIMD lanes), all
+    /// three passes over one block before the next: a block's C features are C cache lines,
+    /// in L1, and its mean and rstd stay in registers (each row's sums run over the features in
+    /// order, so the numbers are those of the pass-by-pass loops).
     pub fn layernorm_forward(
         y: &mut [f32],    // [C, n]
         x: &[f32],        // [C, n]
@@ -138,30 +154,56 @@ simd_fn! {
         eps: f32,
     ) {
         let inv_c = 1.0 / c as f32;
-        let (mean, rstd) = (&mut mean[..n], &mut rstd[..n]);
-        mean.fill(0.0);
-        for f in 0..c {
-            add_assign(mean, &x[f * n..(f + 1) * n]);
-        }
-        for m in mean.iter_mut() {
-            *m *= inv_c;
-        }
-        rstd.fill(0.0);
-        for f in 0..c {
-            for ((s, &v), &m) in rstd.iter_mut().zip(&x[f * n..(f + 1) * n]).zip(mean.iter()) {
-                let d = v - m;
-                *s += d * d;
+        let full = n - n % LN_BLOCK;
+        for r0 in (0..full).step_by(LN_BLOCK) {
+            let mut m = [0.0f32; LN_BLOCK];
+            for f in 0..c {
+                let xs = block(x, f * n + r0);
+                for l in 0..LN_BLOCK {
+                    m[l] += xs[l];
+                }
             }
-        }
-        for s in rstd.iter_mut() {
-            *s = 1.0 / (*s * inv_c + eps).sqrt();
-        }
-        for f in 0..c {
-            let (wf, bf) = (w[f], b[f]);
-            let (yf, xf) = (&mut y[f * n..(f + 1) * n], &x[f * n..(f + 1) * n]);
-            for (((y, &v), &m), &s) in yf.iter_mut().zip(xf).zip(mean.iter()).zip(rstd.iter()) {
-                *y = (v - m) * s * wf + bf;
+            for v in m.iter_mut() {
+                *v *= inv_c;
             }
+            let mut s = [0.0f32; LN_BLOCK];
+            for f in 0..c {
+                let xs = block(x, f * n + r0);
+                for l in 0..LN_BLOCK {
+                    let d = xs[l] - m[l];
+                    s[l] += d * d;
+                }
+            }
+            for v in s.iter_mut() {
+                *v = 1.0 / (*v * inv_c + eps).sqrt();
+            }
+            for f in 0..c {
+                let (wf, bf) = (w[f], b[f]);
+                let xs = *block(x, f * n + r0);
+                let ys = block_mut(y, f * n + r0);
+                for l in 0..LN_BLOCK {
+                    ys[l] = (xs[l] - m[l]) * s[l] * wf + bf;
+                }
+            }
+            *block_mut(mean, r0) = m;
+            *block_mut(rstd, r0) = s;
+        }
+        for r in full..n {
+            let mut m = 0.0f32;
+            for f in 0..c {
+                m += x[f * n + r];
+            }
+            m *= inv_c;
+            let mut s = 0.0f32;
+            for f in 0..c {
+                let d = x[f * n + r] - m;
+                s += d * d;
+            }
+            s = 1.0 / (s * inv_c + eps).sqrt();
+            for f in 0..c {
+                y[f * n + r] = (x[f * n + r] - m) * s * w[f] + b[f];
+            }
+            (mean[r], rstd[r]) = (m, s);
         }
     }
 }
@@ -170,6 +212,10 @@ simd_fn! {
     /// Backward of [`layernorm_forward`] from its input `x` and cached `mean`, `rstd`: with
     /// `x̂ = (x − mean)·rstd` and `dx̂ = dy·w`, `dx += rstd·(dx̂ − mean_c(dx̂) − x̂·mean_c(dx̂·x̂))`,
     /// `dw += Σ_rows dy·x̂`, `db += Σ_rows dy`. `scratch` holds `2n` floats.
+    ///
+    /// Two passes: the per-row sums over the features, block by block of 16 rows in registers;
+    /// then, feature by feature, `dx` and the weight/bias sums (16 lanes of partial sums, then a
+    /// tail).
     pub fn layernorm_backward(
         dx: &mut [f32], // [C, n], accumulated
         dw: &mut [f32], // [C]
@@ -186,46 +232,57 @@ simd_fn! {
         let inv_c = 1.0 / c as f32;
         let (mean, rstd) = (&mean[..n], &rstd[..n]);
         let (sum_d, sum_dx) = scratch[..2 * n].split_at_mut(n);
-        sum_d.fill(0.0);
-        sum_dx.fill(0.0);
-        // Rows in blocks of 16 lanes (then a tail) so the weight/bias sums vectorise too.
-        let full = n - n % 16;
-        for f in 0..c {
-            let wf = w[f];
-            let (xf, dyf) = (&x[f * n..(f + 1) * n], &dy[f * n..(f + 1) * n]);
-            let mut gw = [0.0f32; 16];
-            let mut gb = [0.0f32; 16];
-            for r0 in (0..full).step_by(16) {
-                let blk = r0..r0 + 16;
-                let (xs, ds, ms, rs) = (&xf[blk.clone()], &dyf[blk.clone()], &mean[blk.clone()], &rstd[blk.clone()]);
-                let (sd, sx) = (&mut sum_d[blk.clone()], &mut sum_dx[blk]);
-                for l in 0..16 {
+        let full = n - n % LN_BLOCK;
+        for r0 in (0..full).step_by(LN_BLOCK) {
+            let (ms, rs) = (*block(mean, r0), *block(rstd, r0));
+            let (mut sd, mut sx) = ([0.0f32; LN_BLOCK], [0.0f32; LN_BLOCK]);
+            for f in 0..c {
+                let wf = w[f];
+                let (xs, ds) = (block(x, f * n + r0), block(dy, f * n + r0));
+                for l in 0..LN_BLOCK {
                     let xh = (xs[l] - ms[l]) * rs[l];
                     let d = ds[l] * wf;
                     sd[l] += d;
                     sx[l] += d * xh;
-                    gw[l] += ds[l] * xh;
-                    gb[l] += ds[l];
                 }
             }
-            for r in full..n {
-                let xh = (xf[r] - mean[r]) * rstd[r];
-                let d = dyf[r] * wf;
-                sum_d[r] += d;
-                sum_dx[r] += d * xh;
-                gw[0] += dyf[r] * xh;
-                gb[0] += dyf[r];
+            *block_mut(sum_d, r0) = sd;
+            *block_mut(sum_dx, r0) = sx;
+        }
+        for r in full..n {
+            let (mut sd, mut sx) = (0.0f32, 0.0f32);
+            for f in 0..c {
+                let xh = (x[f * n + r] - mean[r]) * rstd[r];
+                let d = dy[f * n + r] * w[f];
+                sd += d;
+                sx += d * xh;
             }
-            dw[f] += super::simd::sum(&gw);
-            db[f] += super::simd::sum(&gb);
+            (sum_d[r], sum_dx[r]) = (sd, sx);
         }
         for f in 0..c {
             let wf = w[f];
             let (xf, dyf, dxf) = (&x[f * n..(f + 1) * n], &dy[f * n..(f + 1) * n], &mut dx[f * n..(f + 1) * n]);
-            for r in 0..n {
+            let mut gw = [0.0f32; LN_BLOCK];
+            let mut gb = [0.0f32; LN_BLOCK];
+            for r0 in (0..full).step_by(LN_BLOCK) {
+                let (xs, ds, ms, rs) = (block(xf, r0), block(dyf, r0), block(mean, r0), block(rstd, r0));
+                let (sd, sx) = (block(sum_d, r0), block(sum_dx, r0));
+                let dxs = block_mut(dxf, r0);
+                for l in 0..LN_BLOCK {
+                    let xh = (xs[l] - ms[l]) * rs[l];
+                    gw[l] += ds[l] * xh;
+                    gb[l] += ds[l];
+                    dxs[l] += (ds[l] * wf - sd[l] * inv_c - xh * sx[l] * inv_c) * rs[l];
+                }
+            }
+            for r in full..n {
                 let xh = (xf[r] - mean[r]) * rstd[r];
+                gw[0] += dyf[r] * xh;
+                gb[0] += dyf[r];
                 dxf[r] += (dyf[r] * wf - sum_d[r] * inv_c - xh * sum_dx[r] * inv_c) * rstd[r];
             }
+            dw[f] += super::simd::sum(&gw);
+            db[f] += super::simd::sum(&gb);
         }
     }
 }
