@@ -236,8 +236,7 @@ simd_fn! {
         for r0 in (0..full).step_by(LN_BLOCK) {
             let (ms, rs) = (*block(mean, r0), *block(rstd, r0));
             let (mut sd, mut sx) = ([0.0f32; LN_BLOCK], [0.0f32; LN_BLOCK]);
-            for f in 0..c {
-                let wf = w[f];
+            for (f, &wf) in w[..c].iter().enumerate() {
                 let (xs, ds) = (block(x, f * n + r0), block(dy, f * n + r0));
                 for l in 0..LN_BLOCK {
                     let xh = (xs[l] - ms[l]) * rs[l];
