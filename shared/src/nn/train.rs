@@ -578,7 +578,10 @@ struct Plan {
 
 impl Plan {
     fn new(b: usize, threads: usize, micro_cap: usize) -> Self {
-        let micro = shard_size(b, Self::shards(b, threads, micro_cap)).min(micro_cap);
+        // One thread keeps the plain cut (whole micro-shards of the cap, then the rest), so its
+        // summation order, and every 1-thread run, is what it was before threads were balanced.
+        let shards = if threads <= 1 { 1 } else { Self::shards(b, threads, micro_cap) };
+        let micro = shard_size(b, shards).min(micro_cap);
         let count = b.div_ceil(micro);
         let group = if threads <= 1 { count.max(1) } else { count.div_ceil(GROUPS_PER_THREAD * threads).max(1) };
         Self { micro, count, group }
@@ -844,7 +847,7 @@ mod tests {
                 assert!((p.count - 1) * p.micro < b && b <= p.count * p.micro, "b {b}, {threads} threads: {p:?}");
                 assert!(p.count <= Plan::shards(b, threads, MICRO_BATCH), "b {b}: more shards than the workspace has");
                 assert!(p.groups() <= GROUPS_PER_THREAD * threads, "b {b}, {threads} threads: {} groups", p.groups());
-                if b.is_multiple_of(threads * LANES) {
+                if threads > 1 && b.is_multiple_of(threads * LANES) {
                     // The busiest thread's samples: within a lane block per shard of its share.
                     let per_thread = p.count.div_ceil(threads);
                     assert!(per_thread * p.micro <= b / threads + LANES * per_thread, "b {b}, {threads} threads: {p:?}");
@@ -853,5 +856,7 @@ mod tests {
         }
         // The default config's minibatch: 4 shards of 96 on 2 threads, not 3 of 128.
         assert_eq!(Plan::new(384, 2, MICRO_BATCH), Plan { micro: 96, count: 4, group: 1 });
+        // One thread cuts as before: 128 + 128 + 44, one group.
+        assert_eq!(Plan::new(300, 1, MICRO_BATCH), Plan { micro: 128, count: 3, group: 3 });
     }
 }
