@@ -21,11 +21,11 @@
 // The lane loops index several fixed-size arrays in lockstep; iterator zips would hide that.
 #![allow(clippy::needless_range_loop)]
 
-use super::simd::{exp_fast, simd_fn};
+use super::simd::{exp_fast, load, load_mut, simd_fn};
 
 /// Samples per SIMD block; the sample count of every call must be a multiple of it (the model
 /// pads batches).
-pub const LANES: usize = 16;
+pub const LANES: usize = super::simd::LANES;
 
 /// Most keys one query can see (`max(ENC_TOKENS, MAX_CHUNK_LEN + 1)`, rounded up).
 pub const MAX_KEYS: usize = 32;
@@ -60,18 +60,6 @@ impl AttnDims {
         let pairs: usize = (0..self.tq).map(|i| self.visible(i)).sum();
         2 * self.heads * pairs * self.dh
     }
-}
-
-type Lanes = [f32; LANES];
-
-#[inline(always)]
-fn load(s: &[f32], at: usize) -> &Lanes {
-    s[at..at + LANES].try_into().expect("LANES floats")
-}
-
-#[inline(always)]
-fn load_mut(s: &mut [f32], at: usize) -> &mut Lanes {
-    (&mut s[at..at + LANES]).try_into().expect("LANES floats")
 }
 
 simd_fn! {

@@ -20,7 +20,7 @@ use std::ops::Range;
 use faer::linalg::matmul::matmul;
 use faer::{Accum, MatMut, MatRef, Par};
 
-use super::simd::simd_fn;
+use super::simd::{load, load_mut, simd_fn, LANES};
 
 /// Feature-major view: `rows × cols` (rows contiguous), feature stride `ld`.
 pub fn fm(s: &[f32], rows: usize, cols: usize, ld: usize) -> MatRef<'_, f32> {
@@ -122,19 +122,6 @@ pub fn linear_backward(
 // layernorm over the features of each row: y = (x − mean)·rstd·w + b
 // ---------------------------------------------------------------------------------------------
 
-/// Rows per block of the LayerNorm kernels (one AVX-512 vector of f32).
-const LN_BLOCK: usize = 16;
-
-#[inline(always)]
-fn block(s: &[f32], at: usize) -> &[f32; LN_BLOCK] {
-    s[at..at + LN_BLOCK].try_into().expect("LN_BLOCK floats")
-}
-
-#[inline(always)]
-fn block_mut(s: &mut [f32], at: usize) -> &mut [f32; LN_BLOCK] {
-    (&mut s[at..at + LN_BLOCK]).try_into().expect("LN_BLOCK floats")
-}
-
 simd_fn! {
     /// LayerNorm of each of the `n` rows of the feature-major `x [C, n]`, across its C features.
     /// Caches `mean [n]` and `rstd [n]` (1/sqrt(var + eps), biased variance, as PyTorch) for the
@@ -154,22 +141,22 @@ simd_fn! {
         eps: f32,
     ) {
         let inv_c = 1.0 / c as f32;
-        let full = n - n % LN_BLOCK;
-        for r0 in (0..full).step_by(LN_BLOCK) {
-            let mut m = [0.0f32; LN_BLOCK];
+        let full = n - n % LANES;
+        for r0 in (0..full).step_by(LANES) {
+            let mut m = [0.0f32; LANES];
             for f in 0..c {
-                let xs = block(x, f * n + r0);
-                for l in 0..LN_BLOCK {
+                let xs = load(x, f * n + r0);
+                for l in 0..LANES {
                     m[l] += xs[l];
                 }
             }
             for v in m.iter_mut() {
                 *v *= inv_c;
             }
-            let mut s = [0.0f32; LN_BLOCK];
+            let mut s = [0.0f32; LANES];
             for f in 0..c {
-                let xs = block(x, f * n + r0);
-                for l in 0..LN_BLOCK {
+                let xs = load(x, f * n + r0);
+                for l in 0..LANES {
                     let d = xs[l] - m[l];
                     s[l] += d * d;
                 }
@@ -179,14 +166,14 @@ simd_fn! {
             }
             for f in 0..c {
                 let (wf, bf) = (w[f], b[f]);
-                let xs = *block(x, f * n + r0);
-                let ys = block_mut(y, f * n + r0);
-                for l in 0..LN_BLOCK {
+                let xs = *load(x, f * n + r0);
+                let ys = load_mut(y, f * n + r0);
+                for l in 0..LANES {
                     ys[l] = (xs[l] - m[l]) * s[l] * wf + bf;
                 }
             }
-            *block_mut(mean, r0) = m;
-            *block_mut(rstd, r0) = s;
+            *load_mut(mean, r0) = m;
+            *load_mut(rstd, r0) = s;
         }
         for r in full..n {
             let mut m = 0.0f32;
@@ -232,21 +219,21 @@ simd_fn! {
         let inv_c = 1.0 / c as f32;
         let (mean, rstd) = (&mean[..n], &rstd[..n]);
         let (sum_d, sum_dx) = scratch[..2 * n].split_at_mut(n);
-        let full = n - n % LN_BLOCK;
-        for r0 in (0..full).step_by(LN_BLOCK) {
-            let (ms, rs) = (*block(mean, r0), *block(rstd, r0));
-            let (mut sd, mut sx) = ([0.0f32; LN_BLOCK], [0.0f32; LN_BLOCK]);
+        let full = n - n % LANES;
+        for r0 in (0..full).step_by(LANES) {
+            let (ms, rs) = (*load(mean, r0), *load(rstd, r0));
+            let (mut sd, mut sx) = ([0.0f32; LANES], [0.0f32; LANES]);
             for (f, &wf) in w[..c].iter().enumerate() {
-                let (xs, ds) = (block(x, f * n + r0), block(dy, f * n + r0));
-                for l in 0..LN_BLOCK {
+                let (xs, ds) = (load(x, f * n + r0), load(dy, f * n + r0));
+                for l in 0..LANES {
                     let xh = (xs[l] - ms[l]) * rs[l];
                     let d = ds[l] * wf;
                     sd[l] += d;
                     sx[l] += d * xh;
                 }
             }
-            *block_mut(sum_d, r0) = sd;
-            *block_mut(sum_dx, r0) = sx;
+            *load_mut(sum_d, r0) = sd;
+            *load_mut(sum_dx, r0) = sx;
         }
         for r in full..n {
             let (mut sd, mut sx) = (0.0f32, 0.0f32);
@@ -261,13 +248,13 @@ simd_fn! {
         for f in 0..c {
             let wf = w[f];
             let (xf, dyf, dxf) = (&x[f * n..(f + 1) * n], &dy[f * n..(f + 1) * n], &mut dx[f * n..(f + 1) * n]);
-            let mut gw = [0.0f32; LN_BLOCK];
-            let mut gb = [0.0f32; LN_BLOCK];
-            for r0 in (0..full).step_by(LN_BLOCK) {
-                let (xs, ds, ms, rs) = (block(xf, r0), block(dyf, r0), block(mean, r0), block(rstd, r0));
-                let (sd, sx) = (block(sum_d, r0), block(sum_dx, r0));
-                let dxs = block_mut(dxf, r0);
-                for l in 0..LN_BLOCK {
+            let mut gw = [0.0f32; LANES];
+            let mut gb = [0.0f32; LANES];
+            for r0 in (0..full).step_by(LANES) {
+                let (xs, ds, ms, rs) = (load(xf, r0), load(dyf, r0), load(mean, r0), load(rstd, r0));
+                let (sd, sx) = (load(sum_d, r0), load(sum_dx, r0));
+                let dxs = load_mut(dxf, r0);
+                for l in 0..LANES {
                     let xh = (xs[l] - ms[l]) * rs[l];
                     gw[l] += ds[l] * xh;
                     gb[l] += ds[l];

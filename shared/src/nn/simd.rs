@@ -81,8 +81,21 @@ macro_rules! simd_fn {
 }
 pub(crate) use simd_fn;
 
-/// Lanes of the fixed-order reductions.
-const LANES: usize = 16;
+/// Floats per SIMD block: the lanes of the fixed-order reductions, and the blocks of the
+/// hand-written kernels (samples in attention, rows in LayerNorm).
+pub(crate) const LANES: usize = 16;
+
+/// The block of [`LANES`] floats of `s` at `at`.
+#[inline(always)]
+pub(crate) fn load(s: &[f32], at: usize) -> &[f32; LANES] {
+    s[at..at + LANES].try_into().expect("LANES floats")
+}
+
+/// The block of [`LANES`] floats of `s` at `at`, writable.
+#[inline(always)]
+pub(crate) fn load_mut(s: &mut [f32], at: usize) -> &mut [f32; LANES] {
+    (&mut s[at..at + LANES]).try_into().expect("LANES floats")
+}
 
 /// `Σ a[i]·b[i]` in a fixed order: 16 independent partial sums (one AVX-512 register, two AVX2
 /// registers), then a pairwise tree. Vectorises at every level and gives the same bits at every
