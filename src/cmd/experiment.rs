@@ -592,7 +592,6 @@ fn table2(r: &mut Runner, a: &Args) -> anyhow::Result<String> {
     Ok(md)
 }
 
-/// First iteration whose rolling success reaches `thr`.
 /// The mean of the finite values among a column's last `n` rows (0 if there are none).
 pub(super) fn mean_of_last(csv: &Csv, col: &str, n: usize) -> f64 {
     let v = csv.col(col);
@@ -600,6 +599,7 @@ pub(super) fn mean_of_last(csv: &Csv, col: &str, n: usize) -> f64 {
     sum / count.max(1) as f64
 }
 
+/// First iteration whose rolling success reaches `thr`.
 pub(super) fn first_reaching(csv: &Csv, thr: f64) -> Option<f64> {
     csv.series("iteration", "train/success_rate").into_iter().find(|&(_, s)| s >= thr).map(|(i, _)| i)
 }

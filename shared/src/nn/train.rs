@@ -836,8 +836,7 @@ mod tests {
     /// Every sample is in exactly one micro-shard of at most the cap; on several threads the
     /// busiest thread has its share of the batch to within a lane block per shard whenever the
     /// batch allows it (a multiple of threads × lanes), so none waits a whole shard's time for
-    /// the others; the gradient groups stay
-    /// within the slabs the workspace keeps.
+    /// the others; the gradient groups stay within the slabs the workspace keeps.
     #[test]
     fn the_plan_covers_the_batch_and_balances_the_threads() {
         for threads in 1..=4 {
