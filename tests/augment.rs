@@ -305,11 +305,24 @@ fn the_augment_experiment_runs_end_to_end_and_resumes() {
         let line = md.lines().find(|l| l.starts_with(&format!("| {row} |"))).unwrap_or_else(|| panic!("no row {row}:\n{md}"));
         assert_eq!(line.matches(" % [").count(), 4, "{line}");
     }
+    // Per run (ten cells, the final policy evaluated sampled and with the mean action), then
+    // pooled over the seeds per start and variant (five cells).
     let ft: Vec<&str> = md.lines().filter(|l| l.starts_with("| nogen |") || l.starts_with("| diffusion_vg |")).collect();
-    assert_eq!(ft.len(), 6, "{md}");
-    for l in &ft {
-        assert_eq!(l.matches(" | ").count(), 7, "eight cells: {l}");
+    assert_eq!(ft.len(), 12, "{md}");
+    let (per_run, pooled) = ft.split_at(6);
+    for l in per_run {
+        assert_eq!(l.matches(" | ").count(), 9, "ten cells: {l}");
+        assert_eq!(l.matches(" % [").count(), 2, "two final evaluations: {l}");
     }
+    for l in pooled {
+        assert_eq!(l.matches(" | ").count(), 4, "five cells: {l}");
+        assert_eq!(l.matches(" % [").count(), 2, "two pooled evaluations: {l}");
+    }
+    let record: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(out.join("steps/eval_ft_s1_nogen_pet_mean.json")).unwrap()).unwrap();
+    let eval: serde_json::Value = serde_json::from_str(record["stdout"].as_str().unwrap()).unwrap();
+    assert_eq!(eval["episodes"], 4 * 5, "small-eval envs × eval episodes: {eval}");
+    assert!(record["args"].to_string().contains("--mean-action"), "{record}");
     // The fine-tuning curves are drawn: one chart with a curve in each variant's colour.
     let (w, h, png) = read_png(&out.join("augment_online.png"));
     assert_eq!((w, h), (960, 560));
@@ -332,8 +345,9 @@ fn the_augment_experiment_runs_end_to_end_and_resumes() {
     let o = run(&sub, T);
     assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
     let md = std::fs::read_to_string(out.join("augment.md")).unwrap();
+    let offline = md.split("### ArCHer").next().unwrap();
     let rows: Vec<&str> =
-        md.lines().filter(|l| l.starts_with("| ") && l.contains(" % [")).map(|l| l.split(" | ").next().unwrap()).collect();
+        offline.lines().filter(|l| l.starts_with("| ") && l.contains(" % [")).map(|l| l.split(" | ").next().unwrap()).collect();
     assert_eq!(rows, ["| No-Gen (real only)", "| Diffusion + VG"], "{md}");
     sub.extend(["--aug-conditions", "nogen,vae"]);
     let e = fails(&sub);

@@ -485,7 +485,7 @@ pub(super) fn pct(x: f64) -> String {
     format!("{:.1} %", 100.0 * x)
 }
 
-fn with_ci(e: &Eval) -> String {
+pub(super) fn with_ci(e: &Eval) -> String {
     format!("{} [{:.1}, {:.1}]", pct(e.success_rate), 100.0 * e.ci95[0], 100.0 * e.ci95[1])
 }
 

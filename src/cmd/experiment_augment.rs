@@ -22,7 +22,7 @@ use plotters::style::RGBColor;
 use serde_json::Value;
 
 use super::eval::wilson;
-use super::experiment::{commands, first_reaching, mean_of_last, pct, sets, train, train_args, Args, Eval, Runner, StepRecord};
+use super::experiment::{commands, first_reaching, mean_of_last, pct, sets, train, train_args, with_ci, Args, Eval, Runner, StepRecord};
 use crate::viz::chart::line_chart;
 
 /// The augmentation conditions, in table order: (row label, tag).
@@ -167,6 +167,25 @@ fn json_f64(rec: &StepRecord, key: &str) -> Option<f64> {
     serde_json::from_str::<Value>(&rec.stdout).ok()?.get(key)?.as_f64()
 }
 
+/// The final evaluations' env seed: every fine-tuning run's policy meets the same starts.
+const FINAL_EVAL_SEED: u64 = 7001;
+
+/// One fine-tuning run of the online part, as the tables and the chart use it.
+struct OnlineRun {
+    success: Vec<(f64, f64)>,
+    sampled: Eval,
+    mean: Eval,
+    learner_cpu_s: f64,
+}
+
+/// The pointwise mean of curves, point by point (runs of one budget log the same iterations),
+/// as long as the shortest (a shorter one cuts the mean short rather than biasing its tail).
+fn mean_curve<'a>(curves: impl Iterator<Item = &'a [(f64, f64)]>) -> Vec<(f64, f64)> {
+    let curves: Vec<&[(f64, f64)]> = curves.collect();
+    let len = curves.iter().map(|c| c.len()).min().unwrap_or(0);
+    (0..len).map(|i| (curves[0][i].0, curves.iter().map(|c| c[i].1).sum::<f64>() / curves.len() as f64)).collect()
+}
+
 /// The section's markdown.
 pub fn augment(r: &mut Runner, a: &Args) -> anyhow::Result<String> {
     let first = r.done.len();
@@ -256,8 +275,9 @@ pub fn augment(r: &mut Runner, a: &Args) -> anyhow::Result<String> {
             a.envs,
             100.0 * a.threshold
         );
+        let final_episodes = a.small_eval_envs * a.eval_episodes;
         md.push_str(
-            "| start | variant | seed | first ≥ threshold | env steps then | training success, last 20 iterations | final success | s / update |\n|---|---|---|---|---|---|---|---|\n",
+            "| start | variant | seed | first ≥ threshold | env steps then | training success, last 20 iterations | final success | s / update | final policy, sampled | final policy, mean action |\n|---|---|---|---|---|---|---|---|---|---|\n",
         );
         // Colour by variant; the Diffusion + VG start dashed.
         let variants: [(&str, &str, Vec<String>, RGBColor); 3] = [
@@ -265,9 +285,11 @@ pub fn augment(r: &mut Runner, a: &Args) -> anyhow::Result<String> {
             ("PET (last block)", "pet", vec!["--set".into(), "ppo.trainable=last_block".into()], RGBColor(200, 60, 40)),
             ("KL-to-prior", "kl", vec!["--set".into(), format!("ppo.kl_prior_coef={}", a.kl_prior_coef)], RGBColor(40, 90, 200)),
         ];
-        let mut curves = Vec::new();
+        // (start, variant) → per seed: the training-success curve, the two final evaluations,
+        // the learner's CPU seconds per update.
+        let mut runs: Vec<((&str, usize), Vec<OnlineRun>)> = Vec::new();
         for (seed, cond, ck) in &starts {
-            for (label, tag, extra, color) in &variants {
+            for (vi, (label, tag, extra, _)) in variants.iter().enumerate() {
                 let name = format!("ft_s{seed}_{cond}_{tag}");
                 let ramp = ["--freeze-actor-iters".to_string(), a.freeze.to_string(), "--lr-ramp-iters".into(), a.ramp.to_string()];
                 let extra = [vec!["--init".into(), s(ck)], ramp.to_vec(), extra.clone()].concat();
@@ -279,16 +301,51 @@ pub fn augment(r: &mut Runner, a: &Args) -> anyhow::Result<String> {
                 let final_success = success.last().map_or(f64::NAN, |&(_, v)| v);
                 let tail_mean = mean_of_last(&csv, "train/success_rate", 20);
                 let upd_mean = mean_of_last(&csv, "perf/update_s", usize::MAX);
+                // The final policy on the same starts for every run.
+                let policy = ["--checkpoint".to_string(), s(&r.path(&format!("runs/{name}/checkpoints/final.safetensors")))];
+                let mut finals = [None, None];
+                for (slot, mean) in finals.iter_mut().zip([false, true]) {
+                    let which = if mean { "mean" } else { "sampled" };
+                    let (e, _) =
+                        r.eval(&format!("eval_{name}_{which}"), &policy, a.small_eval_envs, a.eval_episodes, mean, FINAL_EVAL_SEED)?;
+                    *slot = Some(e);
+                }
+                let [Some(sampled), Some(mean)] = finals else { unreachable!("both evaluations ran") };
                 let _ = writeln!(
                     md,
-                    "| {cond} | {label} | {seed} | {} | {} | {} | {} | {upd_mean:.3} |",
+                    "| {cond} | {label} | {seed} | {} | {} | {} | {} | {upd_mean:.3} | {} | {} |",
                     hit.map_or("not reached".into(), |i| format!("{i:.0}")),
                     steps_at.map_or("—".into(), |v| format!("{:.2} M", v / 1e6)),
                     pct(tail_mean),
-                    pct(final_success)
+                    pct(final_success),
+                    with_ci(&sampled),
+                    with_ci(&mean),
                 );
-                curves.push((format!("s{seed} {cond}, {label}"), success, *color, *cond != "nogen"));
+                let learner_cpu_s = mean_of_last(&csv, "perf/learner_cpu_s", usize::MAX);
+                let run = OnlineRun { success, sampled, mean, learner_cpu_s };
+                match runs.iter_mut().find(|(k, _)| *k == (*cond, vi)) {
+                    Some((_, v)) => v.push(run),
+                    None => runs.push(((*cond, vi), vec![run])),
+                }
             }
+        }
+        let _ = writeln!(
+            md,
+            "\nPooled over the seeds: the final policies ({final_episodes} episodes per seed, the same starts for every run; 95 % Wilson interval, per-seed rates in parentheses) and the learner's CPU seconds per update (`perf/learner_cpu_s`, mean over runs and iterations).\n"
+        );
+        md.push_str(
+            "| start | variant | final policy, sampled | final policy, mean action | learner CPU s / update |\n|---|---|---|---|---|\n",
+        );
+        let mut curves = Vec::new();
+        for ((cond, vi), v) in &runs {
+            let (label, _, _, color) = &variants[*vi];
+            let sampled: Vec<Eval> = v.iter().map(|o| o.sampled.clone()).collect();
+            let mean: Vec<Eval> = v.iter().map(|o| o.mean.clone()).collect();
+            let cpu = v.iter().map(|o| o.learner_cpu_s).sum::<f64>() / v.len() as f64;
+            let _ = writeln!(md, "| {cond} | {label} | {} | {} | {cpu:.2} |", pooled(&sampled), pooled(&mean));
+            let n = v.len();
+            let label = if n > 1 { format!("{cond}, {label} (mean of {n} seeds)") } else { format!("{cond}, {label}") };
+            curves.push((label, mean_curve(v.iter().map(|o| o.success.as_slice())), *color, *cond != "nogen"));
         }
         line_chart(
             &r.path("augment_online.png"),
