@@ -3,7 +3,11 @@
 
 Two comparisons, each run in turn with its peer, A B A B …, at the same sizes and threads:
 - sim: `liftrl bench sim --policy random` against MuJoCo stepping the same scene
-  (bench/peers/mujoco_lift.py), env-steps/s at the same envs, threads and seconds;
+  (bench/peers/mujoco_lift.py), env-steps/s at the same envs, threads and seconds, in both
+  orders of stepping: "lockstep", every env one control step per call (a batched RL env's
+  order: ours `--chunk 1`, MuJoCo `--lockstep`), and "episode", each env's whole 250-step
+  episode in turn (`mujoco.rollout`'s order: ours `--chunk 250`). The order matters to both:
+  an env stepped many times in a row stays in the core's caches;
 - policy: `liftrl bench policy` against PyTorch running the same model from the same checkpoint
   (bench/peers/torch_policy.py), inference chunks/s at batch 64 and PPO training samples/s at
   minibatch 512.
@@ -39,22 +43,33 @@ def run_json(cmd):
     return json.loads(p.stdout)
 
 
-def sim_pairs(a, t):
+# Control steps per episode (liftrl's default, bench/peers/mujoco_lift.py's EPISODE_STEPS).
+EPISODE_STEPS = 250
+# The two orders of stepping: (name, liftrl bench sim's flags, mujoco_lift.py's flags).
+ORDERS = {
+    "lockstep": (["--chunk", "1"], ["--lockstep"]),
+    "episode": (["--chunk", str(EPISODE_STEPS)], []),
+}
+
+
+def sim_pairs(a, t, order):
     peer = os.path.join(ROOT, "bench", "peers", "mujoco_lift.py")
     common = ["--envs", str(a.envs), "--threads", str(t), "--seconds", str(a.seconds), "--json"]
+    ours_flags, peer_flags = ORDERS[order]
     pairs, version = [], None
     for i in range(a.pairs):
-        ours = run_json([a.liftrl, "bench", "sim", "--policy", "random"] + common)
-        theirs = run_json([a.python, peer] + common)
+        ours = run_json([a.liftrl, "bench", "sim", "--policy", "random"] + ours_flags + common)
+        theirs = run_json([a.python, peer] + peer_flags + common)
         version = theirs["mujoco_version"]
         ratio = ours["env_steps_per_s"] / theirs["env_steps_per_s"]
         pairs.append({"liftrl": ours["env_steps_per_s"], "mujoco": theirs["env_steps_per_s"], "ratio": ratio, "loadavg_1min": theirs["loadavg_1min"]})
         if not a.json:
-            print("sim, threads %d, pair %d: liftrl %.0f, mujoco %.0f env-steps/s, ratio %.2f (load %.2f)" % (t, i + 1, pairs[-1]["liftrl"], pairs[-1]["mujoco"], ratio, pairs[-1]["loadavg_1min"]), file=sys.stderr)
+            print("sim, %s, threads %d, pair %d: liftrl %.0f, mujoco %.0f env-steps/s, ratio %.2f (load %.2f)" % (order, t, i + 1, pairs[-1]["liftrl"], pairs[-1]["mujoco"], ratio, pairs[-1]["loadavg_1min"]), file=sys.stderr)
     ratios = [p["ratio"] for p in pairs]
     return {
         "peer": "mujoco",
         "mujoco_version": version,
+        "order": order,
         "envs": a.envs,
         "threads": t,
         "seconds": a.seconds,
@@ -105,6 +120,7 @@ def main():
     ap.add_argument("--threads", type=int, action="append", help="thread counts (repeatable; default 1 and 2)")
     ap.add_argument("--pairs", type=int, default=5, help="A B pairs per comparison and thread count (default 5)")
     ap.add_argument("--seconds", type=float, default=10.0, help="sim: measured seconds per run (default 10)")
+    ap.add_argument("--order", choices=["lockstep", "episode", "both"], default="both", help="sim: the order of stepping (default both; see above)")
     ap.add_argument("--policy-seconds", type=float, default=1.0, help="policy: seconds per timed run, 3 runs per figure (default 1)")
     ap.add_argument("--torch-compile", action="store_true", help="policy: run the PyTorch peer under torch.compile (~1 min of compiling per run)")
     ap.add_argument("--json", action="store_true", help="print one JSON object instead of the table")
@@ -117,7 +133,8 @@ def main():
         raise SystemExit("compare.py: --pairs must be at least 1")
     out = {}
     if a.only in (None, "sim"):
-        out["sim"] = [sim_pairs(a, t) for t in threads]
+        orders = ["lockstep", "episode"] if a.order == "both" else [a.order]
+        out["sim"] = [sim_pairs(a, t, order) for order in orders for t in threads]
     if a.only in (None, "policy"):
         with tempfile.TemporaryDirectory(prefix="liftrl-compare-") as d:
             checkpoint = os.path.join(d, "model.safetensors")
@@ -129,11 +146,11 @@ def main():
         return
     if "sim" in out:
         print("simulation, %d envs, random actions (liftrl bench sim vs bench/peers/mujoco_lift.py)" % a.envs)
-        print("%-8s %14s %14s %22s" % ("threads", "liftrl /s", "mujoco /s", "ratio median (min-max)"))
+        print("%-10s %-8s %14s %14s %22s" % ("order", "threads", "liftrl /s", "mujoco /s", "ratio median (min-max)"))
         for r in out["sim"]:
             ours = statistics.median(p["liftrl"] for p in r["pairs"])
             theirs = statistics.median(p["mujoco"] for p in r["pairs"])
-            print("%-8d %14.0f %14.0f %10.2f (%.2f-%.2f)" % (r["threads"], ours, theirs, r["ratio_median"], r["ratio_min"], r["ratio_max"]))
+            print("%-10s %-8d %14.0f %14.0f %10.2f (%.2f-%.2f)" % (r["order"], r["threads"], ours, theirs, r["ratio_median"], r["ratio_min"], r["ratio_max"]))
     if "policy" in out:
         mode = "torch.compile" if a.torch_compile else "eager"
         print("policy, small model, k = 4 (liftrl bench policy vs bench/peers/torch_policy.py, PyTorch %s)" % mode)

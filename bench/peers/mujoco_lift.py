@@ -16,11 +16,15 @@ the default pose with the cube at a random spawn, then the next episode starts.
 
 What is timed: `mujoco.rollout` (MuJoCo's C++ multi-episode stepper; no Python per step) over
 `--envs` episodes at once on `--threads` threads, writing the full physics state of every step
-into a preallocated array. What is not: building the model, drawing the random controls.
+into a preallocated array. By default each env runs its whole episode in one go (rollout's own
+order: an env stays in the core's caches for 500 physics steps); with `--lockstep` every env
+advances one control step per call, the order of a batched RL env (`liftrl bench sim --chunk 1`),
+with the states carried between calls — but not the solver's warm start, which rollout neither
+reads from the full-physics state nor returns, and one Python call per control step. What is not: building the model, drawing the random controls.
 MuJoCo does not compute our observations, rewards or resets inside the timed loop, so this
 favours the peer slightly.
 
-Usage: python bench/peers/mujoco_lift.py --envs 64 --threads 1 --seconds 10 [--json]
+Usage: python bench/peers/mujoco_lift.py --envs 64 --threads 1 --seconds 10 [--lockstep] [--json]
 Needs the `mujoco` package (bench/peers/setup.sh installs it into bench/peers/.venv).
 """
 
@@ -164,6 +168,11 @@ def main():
     ap.add_argument("--threads", type=int, default=1, help="threads of mujoco.rollout (default 1)")
     ap.add_argument("--seconds", type=float, default=10.0, help="wall-clock seconds to measure, at least (default 10)")
     ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument(
+        "--lockstep",
+        action="store_true",
+        help="advance every env one control step per call (a batched RL env's order) instead of each env's whole episode in turn",
+    )
     ap.add_argument("--print-mjcf", action="store_true", help="print the generated MJCF and exit")
     ap.add_argument("--json", action="store_true", help="print one JSON object instead of the table")
     a = ap.parse_args()
@@ -214,8 +223,26 @@ def main():
     state = np.empty((a.envs, nstep, nstate))
     sensordata = np.empty((a.envs, nstep, model.nsensordata))
 
-    def one_round():
-        rollout.rollout(model, data, init, ctrl, nstep=nstep, state=state, sensordata=sensordata, persistent_pool=a.threads > 1)
+    if a.lockstep:
+        # Every env one control step per call, as a batched RL env steps: the states carried
+        # from call to call (the solver's warm start is not: rollout neither takes it in the
+        # full-physics state nor returns it, so each call's first physics step starts cold).
+        cur = np.empty_like(init)
+        step_state = np.empty((a.envs, DECIMATION, nstate))
+        step_sensors = np.empty((a.envs, DECIMATION, model.nsensordata))
+
+        def one_round():
+            cur[:] = init
+            for t in range(EPISODE_STEPS):
+                c = ctrl[:, t * DECIMATION : (t + 1) * DECIMATION]
+                rollout.rollout(model, data, cur, c, nstep=DECIMATION, state=step_state, sensordata=step_sensors, persistent_pool=a.threads > 1)
+                cur[:] = step_state[:, -1]
+            state[:, -1] = cur
+
+    else:
+
+        def one_round():
+            rollout.rollout(model, data, init, ctrl, nstep=nstep, state=state, sensordata=sensordata, persistent_pool=a.threads > 1)
 
     one_round()  # warm-up, not counted
     rounds, t0 = 0, time.perf_counter()
@@ -234,6 +261,7 @@ def main():
         "mujoco_version": mujoco.__version__,
         "envs": a.envs,
         "threads": a.threads,
+        "lockstep": a.lockstep,
         "env_steps": env_steps,
         "wall_s": wall,
         "env_steps_per_s": rate,
