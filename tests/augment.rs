@@ -83,6 +83,7 @@ fn zero_jitter_copies_real_segments_with_their_real_rewards() {
         "--json",
     ]));
     assert_eq!(j["valid"], j["candidates"], "{j}");
+    assert!(j["after_value_guided"].is_null(), "no critic, no value-guided count: {j}");
     assert_eq!(j["rejected"].as_object().unwrap().values().map(|v| v.as_u64().unwrap()).sum::<u64>(), 0);
     let aug = check_synthetic(&out, &real);
     assert_eq!(aug.num_synthetic() as u64, j["kept"].as_u64().unwrap());
@@ -204,6 +205,7 @@ fn train_sample_value_guide_and_pretrain_on_the_augmented_file() {
     ]));
     let v = &j["value_guided"];
     assert_eq!(v["scored"], j["valid"]);
+    assert_eq!(j["after_value_guided"], v["kept"], "{j}");
     assert_eq!(v["kept"].as_u64().unwrap(), (j["valid"].as_f64().unwrap() * 0.5).round() as u64, "{j}");
     assert!(v["advantage_mean_kept"].as_f64().unwrap() >= v["advantage_mean_all"].as_f64().unwrap(), "{v}");
     check_synthetic(&vg, &real);

@@ -449,7 +449,8 @@ fn sample(args: SampleArgs) -> anyhow::Result<()> {
 
     // Value-guided filtering.
     let mut vg_report = serde_json::Value::Null;
-    let mut n_after_vg = valid.len();
+    // Segments value guidance kept (before the cut to `want`); `None` without a critic.
+    let mut n_after_vg = None;
     if let Some((critic, critic_scale)) = &critic {
         let units = critic_scale / env.reward.scale;
         let scaled: Vec<Vec<f32>> =
@@ -493,7 +494,7 @@ fn sample(args: SampleArgs) -> anyhow::Result<()> {
             "advantage_threshold": keep.last().map(|&k| adv[k]),
         });
         valid = vg::select(&adv, args.vg_keep, want).into_iter().map(|k| valid[k]).collect();
-        n_after_vg = keep.len();
+        n_after_vg = Some(keep.len());
     } else {
         valid.truncate(want);
     }
@@ -550,7 +551,7 @@ fn sample(args: SampleArgs) -> anyhow::Result<()> {
         "liftrl: {n_cand} candidates in {gen_s:.1} s ({:.0} segments/s); rejected: {}; {n_valid} valid{}; wrote {} real + {} synthetic demonstrations ({} + {synthetic_steps} steps) to {} in {wall:.1} s",
         n_cand as f64 / gen_s.max(1e-9),
         rej.join(", "),
-        if critic.is_some() { format!(", {n_after_vg} kept by value guidance") } else { String::new() },
+        n_after_vg.map_or(String::new(), |n| format!(", {n} kept by value guidance")),
         demos.num_demos(),
         valid.len(),
         demos.num_steps(),
