@@ -178,8 +178,8 @@ struct OnlineRun {
     learner_cpu_s: f64,
 }
 
-/// The pointwise mean of curves, point by point (runs of one budget log the same iterations),
-/// as long as the shortest (a shorter one cuts the mean short rather than biasing its tail).
+/// The mean of curves point by point (runs of one budget log the same iterations), as long as
+/// the shortest (a shorter one cuts the mean short rather than biasing its tail).
 fn mean_curve<'a>(curves: impl Iterator<Item = &'a [(f64, f64)]>) -> Vec<(f64, f64)> {
     let curves: Vec<&[(f64, f64)]> = curves.collect();
     let len = curves.iter().map(|c| c.len()).min().unwrap_or(0);
@@ -303,14 +303,11 @@ pub fn augment(r: &mut Runner, a: &Args) -> anyhow::Result<String> {
                 let upd_mean = mean_of_last(&csv, "perf/update_s", usize::MAX);
                 // The final policy on the same starts for every run.
                 let policy = ["--checkpoint".to_string(), s(&r.path(&format!("runs/{name}/checkpoints/final.safetensors")))];
-                let mut finals = [None, None];
-                for (slot, mean) in finals.iter_mut().zip([false, true]) {
-                    let which = if mean { "mean" } else { "sampled" };
-                    let (e, _) =
-                        r.eval(&format!("eval_{name}_{which}"), &policy, a.small_eval_envs, a.eval_episodes, mean, FINAL_EVAL_SEED)?;
-                    *slot = Some(e);
-                }
-                let [Some(sampled), Some(mean)] = finals else { unreachable!("both evaluations ran") };
+                let mut final_eval = |mean: bool, which: &str| {
+                    r.eval(&format!("eval_{name}_{which}"), &policy, a.small_eval_envs, a.eval_episodes, mean, FINAL_EVAL_SEED)
+                        .map(|(e, _)| e)
+                };
+                let (sampled, mean) = (final_eval(false, "sampled")?, final_eval(true, "mean")?);
                 let _ = writeln!(
                     md,
                     "| {cond} | {label} | {seed} | {} | {} | {} | {} | {upd_mean:.3} | {} | {} |",
