@@ -741,6 +741,10 @@ fn no_allocation_after_warm_up() {
         })
     });
     assert_eq!(n, 0, "2-thread inference allocated {n} times");
+    // Disarm the workers before the pool goes: they exit after `drop` returns, and what an
+    // exiting thread allocates (crossbeam's epoch bag, for one) would land in the next count
+    // when the machine is busy.
+    pool.broadcast(|_| ARMED.with(|a| a.set(false)));
     drop(pool);
 
     // A PPO step: forward, losses, backward, AdamW.
