@@ -20,7 +20,8 @@ into a preallocated array. By default each env runs its whole episode in one go 
 order: an env stays in the core's caches for 500 physics steps); with `--lockstep` every env
 advances one control step per call, the order of a batched RL env (`liftrl bench sim --chunk 1`),
 with the states carried between calls — but not the solver's warm start, which rollout neither
-reads from the full-physics state nor returns, and one Python call per control step. What is not: building the model, drawing the random controls.
+reads from the full-physics state nor returns — and one Python call per control step. What is
+not timed: building the model, drawing the random controls.
 MuJoCo does not compute our observations, rewards or resets inside the timed loop, so this
 favours the peer slightly.
 
@@ -219,7 +220,8 @@ def main():
     ctrl[:, :, :n_arm] = np.asarray(DEFAULT_Q) + ACTION_SCALE * actions[:, :, :7]
     ctrl[:, :, n_arm:] = np.where(actions[:, :, 7:8] >= 0.0, FINGER_OPEN, FINGER_CLOSED)
     ctrl = np.ascontiguousarray(np.repeat(ctrl, DECIMATION, axis=1))
-    nstep = EPISODE_STEPS * DECIMATION
+    # Physics steps per rollout call: a whole episode, or one control step in lockstep.
+    nstep = DECIMATION if a.lockstep else EPISODE_STEPS * DECIMATION
     state = np.empty((a.envs, nstep, nstate))
     sensordata = np.empty((a.envs, nstep, model.nsensordata))
 
@@ -228,16 +230,13 @@ def main():
         # from call to call (the solver's warm start is not: rollout neither takes it in the
         # full-physics state nor returns it, so each call's first physics step starts cold).
         cur = np.empty_like(init)
-        step_state = np.empty((a.envs, DECIMATION, nstate))
-        step_sensors = np.empty((a.envs, DECIMATION, model.nsensordata))
 
         def one_round():
             cur[:] = init
             for t in range(EPISODE_STEPS):
                 c = ctrl[:, t * DECIMATION : (t + 1) * DECIMATION]
-                rollout.rollout(model, data, cur, c, nstep=DECIMATION, state=step_state, sensordata=step_sensors, persistent_pool=a.threads > 1)
-                cur[:] = step_state[:, -1]
-            state[:, -1] = cur
+                rollout.rollout(model, data, cur, c, nstep=nstep, state=state, sensordata=sensordata, persistent_pool=a.threads > 1)
+                cur[:] = state[:, -1]
 
     else:
 
