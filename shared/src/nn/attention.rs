@@ -6,7 +6,8 @@
 //! are feature-major with token-major rows (see [`super::ops`]), so feature `c` of token `t`
 //! for samples `b .. b+16` is one contiguous run of 16 floats. For each (head, query token) and
 //! each block of 16 samples, the scores against the ≤ 32 keys, the softmax and the weighted sum
-//! are plain vertical vector arithmetic — no transposes, no horizontal reductions.
+//! are plain vertical vector arithmetic — no transposes, no horizontal reductions — with up to
+//! eight independent sums in registers at a time ([`in_groups`]).
 //!
 //! Addressing (feature stride `ld`, `n` samples per token, `n` a multiple of [`LANES`]):
 //! - queries `q[c·ldq + i·n + b]`, `i < tq`;
@@ -21,6 +22,7 @@
 // The lane loops index several fixed-size arrays in lockstep; iterator zips would hide that.
 #![allow(clippy::needless_range_loop)]
 
+use super::config::{ENC_TOKENS, MAX_CHUNK_LEN};
 use super::simd::{exp_fast, load, load_mut, simd_fn};
 
 /// Samples per SIMD block; the sample count of every call must be a multiple of it (the model
@@ -62,6 +64,168 @@ impl AttnDims {
     }
 }
 
+/// Widest group of independent sums the kernels keep in registers at once (see [`in_groups`]).
+const GROUP: usize = 8;
+
+/// Most (query, key) pairs of one call: decoder self-attention at the longest chunk.
+const MAX_PAIRS: usize = (MAX_CHUNK_LEN + 1) * (MAX_CHUNK_LEN + 1);
+const _: () = assert!(ENC_TOKENS <= MAX_CHUNK_LEN + 1 && MAX_CHUNK_LEN < MAX_KEYS);
+
+/// Runs `$body` for consecutive groups `[$j0, $j0 + $g)` covering `0..$len`, each at most
+/// [`GROUP`] wide, with `$g` a constant so the group's accumulators are registers.
+///
+/// Why groups: a sum `acc += a·b` over a head's 16 features is a chain of dependent adds (4
+/// cycles each); one chain at a time ran the kernels at a quarter of the adder's rate. A group
+/// runs G chains side by side — G keys' scores, or G features' outputs — each still summed in
+/// the same order, so the results are the same bits as one chain at a time.
+macro_rules! in_groups {
+    ($len:expr, |$j0:ident, $g:ident| $body:expr) => {{
+        let len: usize = $len;
+        let mut $j0 = 0usize;
+        while $j0 < len {
+            let w = (len - $j0).min(GROUP);
+            match w {
+                8 => {
+                    const $g: usize = 8;
+                    $body
+                }
+                7 => {
+                    const $g: usize = 7;
+                    $body
+                }
+                6 => {
+                    const $g: usize = 6;
+                    $body
+                }
+                5 => {
+                    const $g: usize = 5;
+                    $body
+                }
+                4 => {
+                    const $g: usize = 4;
+                    $body
+                }
+                3 => {
+                    const $g: usize = 3;
+                    $body
+                }
+                2 => {
+                    const $g: usize = 2;
+                    $body
+                }
+                _ => {
+                    const $g: usize = 1;
+                    $body
+                }
+            }
+            $j0 += w;
+        }
+    }};
+}
+
+/// One block of 16 samples of one head: where its rows sit. Feature `e` of token `t` of the
+/// block is at `e·ld + t·n + b` in every buffer.
+#[derive(Clone, Copy)]
+struct Block {
+    /// Samples per token.
+    n: usize,
+    /// The sample block.
+    b: usize,
+    /// The head's features `e0..e1`.
+    e0: usize,
+    e1: usize,
+}
+
+impl Block {
+    fn at(&self, t: usize) -> usize {
+        t * self.n + self.b
+    }
+}
+
+/// Panics unless the blocks at `e·ld + off` for `e < rows` (and every smaller offset) lie in a
+/// buffer of `len` floats: the one bounds check of a group kernel's loops, which then read
+/// unchecked.
+#[inline(always)]
+fn check_span(len: usize, ld: usize, rows: usize, off: usize) {
+    let end = (rows.max(1) - 1).checked_mul(ld).and_then(|x| x.checked_add(off + LANES));
+    assert!(end.is_some_and(|end| end <= len), "attention: block out of bounds");
+}
+
+/// The block at `at`, unchecked. SAFETY: `at + LANES <= s.len()` (see [`check_span`]).
+#[inline(always)]
+unsafe fn get(s: &[f32], at: usize) -> [f32; LANES] {
+    // SAFETY: in bounds by the caller's check; `[f32; LANES]` has `f32`'s alignment.
+    unsafe { s.as_ptr().add(at).cast::<[f32; LANES]>().read() }
+}
+
+/// The block at `at`, writable, unchecked. SAFETY: as [`get`].
+#[inline(always)]
+unsafe fn get_mut(s: &mut [f32], at: usize) -> &mut [f32; LANES] {
+    // SAFETY: as `get`; the borrow of `s` is exclusive.
+    unsafe { &mut *s.as_mut_ptr().add(at).cast::<[f32; LANES]>() }
+}
+
+// The two group kernels index `e·ld + t·n + b` in their inner loops. Checked loads there cost
+// more than the arithmetic (a compare per load, and the address registers they hold spilled),
+// so each kernel checks its whole span once and then reads unchecked.
+
+/// `s[j] = Σ_e a_e·m_je` for the keys `j` in `j0..j0+G` of the head (`a` = token `ta` of one
+/// buffer, `m_j` = token `j` of another).
+#[inline(always)]
+#[allow(clippy::too_many_arguments)]
+fn dots<const G: usize>(s: &mut [[f32; LANES]], j0: usize, a: &[f32], lda: usize, ta: usize, m: &[f32], ldm: usize, bl: Block) {
+    let (ao, mo) = (bl.at(ta), bl.at(j0));
+    check_span(a.len(), lda, bl.e1, ao);
+    check_span(m.len(), ldm, bl.e1, bl.at(j0 + G - 1));
+    let mut acc = [[0.0f32; LANES]; G];
+    for e in bl.e0..bl.e1 {
+        // SAFETY: e < e1 and j0 + u < j0 + G lie within the spans checked above.
+        let ae = unsafe { get(a, e * lda + ao) };
+        for u in 0..G {
+            let me = unsafe { get(m, e * ldm + mo + u * bl.n) };
+            for l in 0..LANES {
+                acc[u][l] += ae[l] * me[l];
+            }
+        }
+    }
+    s[j0..j0 + G].copy_from_slice(&acc);
+}
+
+/// `out_e = Σ_i w_i·m_e(t0 + i)` for the features `e` in `e0..e0+G` (`out` = token `to` of one
+/// buffer, `m_e(t)` = feature `e` of token `t` of another): one weighted sum of tokens, each
+/// feature's sum over the tokens in order.
+#[inline(always)]
+#[allow(clippy::too_many_arguments)]
+fn weighted<const G: usize>(
+    out: &mut [f32],
+    ldo: usize,
+    to: usize,
+    e0: usize,
+    w: &[[f32; LANES]],
+    m: &[f32],
+    ldm: usize,
+    t0: usize,
+    bl: Block,
+) {
+    let (oo, mo) = (bl.at(to), bl.at(t0));
+    check_span(out.len(), ldo, e0 + G, oo);
+    check_span(m.len(), ldm, e0 + G, bl.at(t0 + w.len().max(1) - 1));
+    let mut acc = [[0.0f32; LANES]; G];
+    for (i, wi) in w.iter().enumerate() {
+        for u in 0..G {
+            // SAFETY: e0 + u < e0 + G and t0 + i < t0 + w.len() lie within the span checked.
+            let me = unsafe { get(m, (e0 + u) * ldm + mo + i * bl.n) };
+            for l in 0..LANES {
+                acc[u][l] += wi[l] * me[l];
+            }
+        }
+    }
+    for u in 0..G {
+        // SAFETY: as above.
+        *unsafe { get_mut(out, (e0 + u) * ldo + oo) } = acc[u];
+    }
+}
+
 simd_fn! {
     /// `y = softmax(q·kᵀ/√dh [+ causal mask]) · v` for every sample, head and query. If `att`
     /// is not empty it receives the probabilities (zeros where masked) for the backward.
@@ -80,22 +244,15 @@ simd_fn! {
         debug_assert!(n % LANES == 0 && d.tk <= MAX_KEYS);
         let scale = 1.0 / (dh as f32).sqrt();
         let mut s = [[0.0f32; LANES]; MAX_KEYS];
+        // Head, then sample block, then query: one (head, block)'s q, k and v (16 features × a
+        // few tokens × 64 bytes) stay in L1 for all its queries.
         for h in 0..d.heads {
-            for i in 0..d.tq {
-                let jn = d.visible(i);
-                for b in (0..n).step_by(LANES) {
-                    // Scores: s[j] = Σ_e q_e·k_je (scaled in the softmax), lanes = samples;
-                    // j outer so the accumulator stays in a register.
-                    for (j, sj) in s[..jn].iter_mut().enumerate() {
-                        let mut acc = [0.0f32; LANES];
-                        for e in h * dh..(h + 1) * dh {
-                            let (qe, ke) = (load(q, e * ldq + i * n + b), load(k, e * ldkv + j * n + b));
-                            for l in 0..LANES {
-                                acc[l] += qe[l] * ke[l];
-                            }
-                        }
-                        *sj = acc;
-                    }
+            for b in (0..n).step_by(LANES) {
+                let bl = Block { n, b, e0: h * dh, e1: (h + 1) * dh };
+                for i in 0..d.tq {
+                    let jn = d.visible(i);
+                    // Scores: s[j] = Σ_e q_e·k_je (scaled in the softmax), lanes = samples.
+                    in_groups!(jn, |j0, G| dots::<G>(&mut s, j0, q, ldq, i, k, ldkv, bl));
                     // Softmax over j, per lane.
                     let mut mx = [f32::NEG_INFINITY; LANES];
                     for sj in &s[..jn] {
@@ -118,17 +275,8 @@ simd_fn! {
                             sj[l] *= z[l];
                         }
                     }
-                    // y_i = Σ_j p_j v_j.
-                    for e in h * dh..(h + 1) * dh {
-                        let mut acc = [0.0f32; LANES];
-                        for (j, pj) in s[..jn].iter().enumerate() {
-                            let ve = load(v, e * ldkv + j * n + b);
-                            for l in 0..LANES {
-                                acc[l] += pj[l] * ve[l];
-                            }
-                        }
-                        *load_mut(y, e * ldy + i * n + b) = acc;
-                    }
+                    // y_e = Σ_j p_j v_je.
+                    in_groups!(dh, |e0, G| weighted::<G>(y, ldy, i, h * dh + e0, &s[..jn], v, ldkv, 0, bl));
                     if !att.is_empty() {
                         for j in 0..d.tk {
                             let p = if j < jn { s[j] } else { [0.0; LANES] };
@@ -147,6 +295,9 @@ simd_fn! {
     /// `ds_ij = p_ij (dp_ij − Σ_j' p_ij' dp_ij') / √dh`, `dq_i = Σ_j ds_ij k_j`,
     /// `dk_j = Σ_i ds_ij q_i`. Replaces the first `tk` key tokens of `dk`, `dv` and all of `dq`
     /// (`dq` has `q`'s layout, `dk`/`dv` have `k`'s).
+    ///
+    /// Per (head, sample block) in two passes: by query (`ds` and `dq`), then by key (`dk` and
+    /// `dv` as sums over the queries in registers, each written once).
     pub fn attention_backward(
         dq: &mut [f32],
         dk: &mut [f32],
@@ -161,41 +312,24 @@ simd_fn! {
         att: &[f32], // [heads, tq, tk, n]
         d: AttnDims,
     ) {
-        let (n, dh) = (d.n, d.dh);
-        debug_assert!(n % LANES == 0 && d.tk <= MAX_KEYS);
+        let (n, dh, tq, tk) = (d.n, d.dh, d.tq, d.tk);
+        assert!(n % LANES == 0 && tk <= MAX_KEYS && tq * tk <= MAX_PAIRS);
         let scale = 1.0 / (dh as f32).sqrt();
-        let c = d.heads * dh;
-        for e in 0..c {
-            for j in 0..d.tk {
-                dk[e * ldkv + j * n..e * ldkv + (j + 1) * n].fill(0.0);
-                dv[e * ldkv + j * n..e * ldkv + (j + 1) * n].fill(0.0);
-            }
-        }
-        let mut p = [[0.0f32; LANES]; MAX_KEYS];
-        let mut ds = [[0.0f32; LANES]; MAX_KEYS];
+        // p and ds of one (head, block), key-major (`[j·tq + i]`): the by-key pass reads a
+        // key's column over the queries as one slice.
+        let mut pt = [[0.0f32; LANES]; MAX_PAIRS];
+        let mut dst = [[0.0f32; LANES]; MAX_PAIRS];
+        let (mut p, mut ds) = ([[0.0f32; LANES]; MAX_KEYS], [[0.0f32; LANES]; MAX_KEYS]);
         for h in 0..d.heads {
-            for i in 0..d.tq {
-                let jn = d.visible(i);
-                for b in (0..n).step_by(LANES) {
+            for b in (0..n).step_by(LANES) {
+                let bl = Block { n, b, e0: h * dh, e1: (h + 1) * dh };
+                for i in 0..tq {
+                    let jn = d.visible(i);
                     for (j, pj) in p[..jn].iter_mut().enumerate() {
-                        *pj = *load(att, ((h * d.tq + i) * d.tk + j) * n + b);
+                        *pj = *load(att, ((h * tq + i) * tk + j) * n + b);
                     }
-                    // dp_j = Σ_e dy_e·v_je (into ds), dv_je += p_j·dy_e; j outer so dp_j and
-                    // p_j stay in registers.
-                    for j in 0..jn {
-                        let (pj, mut acc) = (p[j], [0.0f32; LANES]);
-                        for e in h * dh..(h + 1) * dh {
-                            let (dye, ve) = (load(dy, e * ldy + i * n + b), load(v, e * ldkv + j * n + b));
-                            for l in 0..LANES {
-                                acc[l] += dye[l] * ve[l];
-                            }
-                            let dve = load_mut(dv, e * ldkv + j * n + b);
-                            for l in 0..LANES {
-                                dve[l] += pj[l] * dye[l];
-                            }
-                        }
-                        ds[j] = acc;
-                    }
+                    // dp_j = Σ_e dy_e·v_je (into ds).
+                    in_groups!(jn, |j0, G| dots::<G>(&mut ds, j0, dy, ldy, i, v, ldkv, bl));
                     // ds_j = p_j (dp_j − Σ p·dp) / √dh.
                     let mut sp = [0.0f32; LANES];
                     for j in 0..jn {
@@ -207,23 +341,19 @@ simd_fn! {
                         for l in 0..LANES {
                             ds[j][l] = p[j][l] * (ds[j][l] - sp[l]) * scale;
                         }
+                        pt[j * tq + i] = p[j];
+                        dst[j * tq + i] = ds[j];
                     }
-                    // dq_e = Σ_j ds_j k_je, dk_je += ds_j q_e.
-                    for e in h * dh..(h + 1) * dh {
-                        let qe = *load(q, e * ldq + i * n + b);
-                        let mut acc = [0.0f32; LANES];
-                        for j in 0..jn {
-                            let ke = load(k, e * ldkv + j * n + b);
-                            for l in 0..LANES {
-                                acc[l] += ds[j][l] * ke[l];
-                            }
-                            let dke = load_mut(dk, e * ldkv + j * n + b);
-                            for l in 0..LANES {
-                                dke[l] += ds[j][l] * qe[l];
-                            }
-                        }
-                        *load_mut(dq, e * ldq + i * n + b) = acc;
-                    }
+                    // dq_e = Σ_j ds_j k_je.
+                    in_groups!(dh, |e0, G| weighted::<G>(dq, ldq, i, h * dh + e0, &ds[..jn], k, ldkv, 0, bl));
+                }
+                // dv_je = Σ_i p_ij dy_ie, dk_je = Σ_i ds_ij q_ie over the queries that see key j
+                // (i ≥ j when causal), in query order.
+                for j in 0..tk {
+                    let i0 = if d.causal { j } else { 0 };
+                    let (pj, dsj) = (&pt[j * tq + i0..(j + 1) * tq], &dst[j * tq + i0..(j + 1) * tq]);
+                    in_groups!(dh, |e0, G| weighted::<G>(dv, ldkv, j, h * dh + e0, pj, dy, ldy, i0, bl));
+                    in_groups!(dh, |e0, G| weighted::<G>(dk, ldkv, j, h * dh + e0, dsj, q, ldq, i0, bl));
                 }
             }
         }
@@ -297,6 +427,66 @@ mod tests {
         // The key token beyond tk is never read: finite differences there are 0, and so is the
         // (untouched, zero-initialised) gradient, so the whole buffer can be checked.
         check_grad("cross-attention dkv", &mut kv, &dkv, 1e-2, |kv| f(&q0, kv));
+    }
+
+    /// Plain per-sample attention in f64, `[C, rows]` layout with `rows = t·n` (self-attention).
+    fn reference(qkv: &[f32], n: usize, t: usize, heads: usize, dh: usize, causal: bool) -> Vec<f64> {
+        let (c, rows) = (heads * dh, n * t);
+        let at = |part: usize, e: usize, tok: usize, b: usize| qkv[(part * c + e) * rows + tok * n + b] as f64;
+        let mut y = vec![0.0f64; c * rows];
+        for b in 0..n {
+            for h in 0..heads {
+                for i in 0..t {
+                    let keys = if causal { i + 1 } else { t };
+                    let s: Vec<f64> = (0..keys)
+                        .map(|j| (h * dh..(h + 1) * dh).map(|e| at(0, e, i, b) * at(1, e, j, b)).sum::<f64>() / (dh as f64).sqrt())
+                        .collect();
+                    let mx = s.iter().cloned().fold(f64::NEG_INFINITY, f64::max);
+                    let z: f64 = s.iter().map(|x| (x - mx).exp()).sum();
+                    for e in h * dh..(h + 1) * dh {
+                        y[e * rows + i * n + b] = (0..keys).map(|j| (s[j] - mx).exp() / z * at(2, e, j, b)).sum();
+                    }
+                }
+            }
+        }
+        y
+    }
+
+    /// The longest decoder sequence (17 tokens: key groups of 8 + 8 + 1) with heads 8 wide (one
+    /// feature group of 8), against the f64 reference and finite differences, full and causal.
+    #[test]
+    fn long_sequences_match_reference_and_gradients() {
+        for causal in [false, true] {
+            let (n, t, heads, dh) = (16, crate::nn::MAX_CHUNK_LEN + 1, 2, 8);
+            let (c, nn) = (heads * dh, n * t);
+            let d = AttnDims { n, tq: t, tk: t, heads, dh, causal };
+            let mut qkv = randn(3 * c * nn, 1.0, 26);
+            let mut y = vec![0.0; c * nn];
+            let mut att = vec![0.0; heads * t * t * n];
+            {
+                let (q, kv) = qkv.split_at(c * nn);
+                attention_forward(&mut y, nn, q, nn, kv, &kv[c * nn..], nn, &mut att, d);
+            }
+            let want = reference(&qkv, n, t, heads, dh, causal);
+            let worst = y.iter().zip(&want).map(|(&a, &b)| (a as f64 - b).abs()).fold(0.0, f64::max);
+            assert!(worst < 1e-5, "causal {causal}: forward differs from the reference by {worst:e}");
+            let wy = randn(c * nn, 1.0, 27);
+            let mut g = vec![f32::NAN; qkv.len()];
+            {
+                let (dq, dkv) = g.split_at_mut(c * nn);
+                let (dk, dv) = dkv.split_at_mut(c * nn);
+                let (q, kv) = qkv.split_at(c * nn);
+                attention_backward(dq, dk, dv, &wy, nn, q, nn, kv, &kv[c * nn..], nn, &att, d);
+            }
+            assert!(g.iter().all(|x| x.is_finite()), "causal {causal}: the backward left a gradient unwritten");
+            let f = |qkv: &[f32]| {
+                let mut y = vec![0.0; c * nn];
+                let (q, kv) = qkv.split_at(c * nn);
+                attention_forward(&mut y, nn, q, nn, kv, &kv[c * nn..], nn, &mut [], d);
+                project(&wy, &y)
+            };
+            check_grad(&format!("17-token attention, causal {causal}"), &mut qkv, &g, 1e-2, f);
+        }
     }
 
     /// Probabilities sum to one per lane and the causal ones vanish above the diagonal.

@@ -84,8 +84,17 @@ simd_fn! {
 simd_fn! {
     /// `db[o] += Σ_{r<n} dy[o, r]` over the feature-major `dy` (feature stride `ld`).
     pub fn bias_grad(db: &mut [f32], dy: &[f32], ld: usize, n: usize) {
-        for (o, d) in db.iter_mut().enumerate() {
-            *d += super::simd::sum(&dy[o * ld..o * ld + n]);
+        // Four features at a time: four independent sums (each in `simd::sum`'s order).
+        let mut o = 0;
+        while o + 4 <= db.len() {
+            let s = super::simd::sum4(std::array::from_fn(|u| &dy[(o + u) * ld..(o + u) * ld + n]));
+            for u in 0..4 {
+                db[o + u] += s[u];
+            }
+            o += 4;
+        }
+        for o in o..db.len() {
+            db[o] += super::simd::sum(&dy[o * ld..o * ld + n]);
         }
     }
 }
@@ -122,6 +131,64 @@ pub fn linear_backward(
 // layernorm over the features of each row: y = (x − mean)·rstd·w + b
 // ---------------------------------------------------------------------------------------------
 
+/// [`layernorm_forward`] of the `R` blocks of 16 rows from `r0`: their sums side by side (each
+/// row's still over the features in order), so the adds of `R` chains overlap.
+#[inline(always)]
+#[allow(clippy::too_many_arguments, clippy::needless_range_loop)] // blocks and lanes in lockstep
+fn ln_forward_blocks<const R: usize>(
+    y: &mut [f32],
+    x: &[f32],
+    w: &[f32],
+    b: &[f32],
+    mean: &mut [f32],
+    rstd: &mut [f32],
+    n: usize,
+    c: usize,
+    eps: f32,
+    r0: usize,
+) {
+    let inv_c = 1.0 / c as f32;
+    let mut m = [[0.0f32; LANES]; R];
+    for f in 0..c {
+        for u in 0..R {
+            let xs = load(x, f * n + r0 + u * LANES);
+            for l in 0..LANES {
+                m[u][l] += xs[l];
+            }
+        }
+    }
+    for v in m.iter_mut().flatten() {
+        *v *= inv_c;
+    }
+    let mut s = [[0.0f32; LANES]; R];
+    for f in 0..c {
+        for u in 0..R {
+            let xs = load(x, f * n + r0 + u * LANES);
+            for l in 0..LANES {
+                let d = xs[l] - m[u][l];
+                s[u][l] += d * d;
+            }
+        }
+    }
+    for v in s.iter_mut().flatten() {
+        *v = 1.0 / (*v * inv_c + eps).sqrt();
+    }
+    for f in 0..c {
+        let (wf, bf) = (w[f], b[f]);
+        for u in 0..R {
+            let xs = *load(x, f * n + r0 + u * LANES);
+            let ys = load_mut(y, f * n + r0 + u * LANES);
+            for l in 0..LANES {
+                ys[l] = (xs[l] - m[u][l]) * s[u][l] * wf + bf;
+            }
+        }
+    }
+    for (u, (m, s)) in m.iter().zip(&s).enumerate() {
+        *load_mut(mean, r0 + u * LANES) = *m;
+        *load_mut(rstd, r0 + u * LANES) = *s;
+    }
+}
+
 simd_fn! {
     /// LayerNorm of each of the `n` rows of the feature-major `x [C, n]`, across its C features.
     /// Caches `mean [n]` and `rstd [n]` (1/sqrt(var + eps), biased variance, as PyTorch) for the
@@ -142,38 +209,14 @@ simd_fn! {
     ) {
         let inv_c = 1.0 / c as f32;
         let full = n - n % LANES;
-        for r0 in (0..full).step_by(LANES) {
-            let mut m = [0.0f32; LANES];
-            for f in 0..c {
-                let xs = load(x, f * n + r0);
-                for l in 0..LANES {
-                    m[l] += xs[l];
-                }
-            }
-            for v in m.iter_mut() {
-                *v *= inv_c;
-            }
-            let mut s = [0.0f32; LANES];
-            for f in 0..c {
-                let xs = load(x, f * n + r0);
-                for l in 0..LANES {
-                    let d = xs[l] - m[l];
-                    s[l] += d * d;
-                }
-            }
-            for v in s.iter_mut() {
-                *v = 1.0 / (*v * inv_c + eps).sqrt();
-            }
-            for f in 0..c {
-                let (wf, bf) = (w[f], b[f]);
-                let xs = *load(x, f * n + r0);
-                let ys = load_mut(y, f * n + r0);
-                for l in 0..LANES {
-                    ys[l] = (xs[l] - m[l]) * s[l] * wf + bf;
-                }
-            }
-            *load_mut(mean, r0) = m;
-            *load_mut(rstd, r0) = s;
+        let mut r0 = 0;
+        while r0 + 4 * LANES <= full {
+            ln_forward_blocks::<4>(y, x, w, b, mean, rstd, n, c, eps, r0);
+            r0 += 4 * LANES;
+        }
+        while r0 < full {
+            ln_forward_blocks::<1>(y, x, w, b, mean, rstd, n, c, eps, r0);
+            r0 += LANES;
         }
         for r in full..n {
             let mut m = 0.0f32;
@@ -192,6 +235,42 @@ simd_fn! {
             }
             (mean[r], rstd[r]) = (m, s);
         }
+    }
+}
+
+/// The per-row sums of [`layernorm_backward`] (`Σ_f dx̂`, `Σ_f dx̂·x̂`) for the `R` blocks of 16
+/// rows from `r0`, side by side as in [`ln_forward_blocks`].
+#[inline(always)]
+#[allow(clippy::too_many_arguments, clippy::needless_range_loop)] // blocks and lanes in lockstep
+fn ln_backward_sums<const R: usize>(
+    sum_d: &mut [f32],
+    sum_dx: &mut [f32],
+    dy: &[f32],
+    x: &[f32],
+    w: &[f32],
+    mean: &[f32],
+    rstd: &[f32],
+    n: usize,
+    c: usize,
+    r0: usize,
+) {
+    let ms: [[f32; LANES]; R] = std::array::from_fn(|u| *load(mean, r0 + u * LANES));
+    let rs: [[f32; LANES]; R] = std::array::from_fn(|u| *load(rstd, r0 + u * LANES));
+    let (mut sd, mut sx) = ([[0.0f32; LANES]; R], [[0.0f32; LANES]; R]);
+    for (f, &wf) in w[..c].iter().enumerate() {
+        for u in 0..R {
+            let (xs, ds) = (load(x, f * n + r0 + u * LANES), load(dy, f * n + r0 + u * LANES));
+            for l in 0..LANES {
+                let xh = (xs[l] - ms[u][l]) * rs[u][l];
+                let d = ds[l] * wf;
+                sd[u][l] += d;
+                sx[u][l] += d * xh;
+            }
+        }
+    }
+    for u in 0..R {
+        *load_mut(sum_d, r0 + u * LANES) = sd[u];
+        *load_mut(sum_dx, r0 + u * LANES) = sx[u];
     }
 }
 
@@ -220,20 +299,14 @@ simd_fn! {
         let (mean, rstd) = (&mean[..n], &rstd[..n]);
         let (sum_d, sum_dx) = scratch[..2 * n].split_at_mut(n);
         let full = n - n % LANES;
-        for r0 in (0..full).step_by(LANES) {
-            let (ms, rs) = (*load(mean, r0), *load(rstd, r0));
-            let (mut sd, mut sx) = ([0.0f32; LANES], [0.0f32; LANES]);
-            for (f, &wf) in w[..c].iter().enumerate() {
-                let (xs, ds) = (load(x, f * n + r0), load(dy, f * n + r0));
-                for l in 0..LANES {
-                    let xh = (xs[l] - ms[l]) * rs[l];
-                    let d = ds[l] * wf;
-                    sd[l] += d;
-                    sx[l] += d * xh;
-                }
-            }
-            *load_mut(sum_d, r0) = sd;
-            *load_mut(sum_dx, r0) = sx;
+        let mut r0 = 0;
+        while r0 + 2 * LANES <= full {
+            ln_backward_sums::<2>(sum_d, sum_dx, dy, x, w, mean, rstd, n, c, r0);
+            r0 += 2 * LANES;
+        }
+        while r0 < full {
+            ln_backward_sums::<1>(sum_d, sum_dx, dy, x, w, mean, rstd, n, c, r0);
+            r0 += LANES;
         }
         for r in full..n {
             let (mut sd, mut sx) = (0.0f32, 0.0f32);
@@ -454,8 +527,9 @@ mod tests {
 
     #[test]
     fn linear_gradients() {
-        // Feature-major input with a padded feature stride, output with another.
-        let (n, inp, out, ldx, ldy) = (5, 4, 3, 7, 6);
+        // Feature-major input with a padded feature stride, output with another; 6 outputs:
+        // the bias gradient's group of 4 and 2 single ones.
+        let (n, inp, out, ldx, ldy) = (5, 4, 6, 7, 6);
         let mut x = randn(inp * ldx, 1.0, 1);
         let mut w = randn(out * inp, 0.5, 2);
         let mut b = randn(out, 0.5, 3);
@@ -498,8 +572,9 @@ mod tests {
 
     #[test]
     fn layernorm_gradients() {
-        // n = 21 rows: one 16-lane block and a tail.
-        let (n, c) = (21, 12);
+        // n = 117 rows: the forward's group of 4 blocks, 3 single blocks and a tail of 5; the
+        // backward's 3 pairs of blocks, a single one and the tail.
+        let (n, c) = (117, 12);
         let mut x = randn(c * n, 1.5, 7);
         for (i, v) in x.iter_mut().enumerate() {
             *v += (i % n) as f32 * 0.1; // a different mean per row
@@ -514,12 +589,14 @@ mod tests {
         };
         let (mut y, mut m, mut s) = (vec![0.0; c * n], vec![0.0; n], vec![0.0; n]);
         layernorm_forward(&mut y, &x, &w, &b, &mut m, &mut s, n, c, 1e-5);
-        // Row 3 against a direct computation.
-        let row: Vec<f64> = (0..c).map(|f| x[f * n + 3] as f64).collect();
-        let mu = row.iter().sum::<f64>() / c as f64;
-        let var = row.iter().map(|v| (v - mu) * (v - mu)).sum::<f64>() / c as f64;
-        let want = (row[5] - mu) / (var + 1e-5).sqrt() * w[5] as f64 + b[5] as f64;
-        assert!((y[5 * n + 3] as f64 - want).abs() < 1e-5);
+        // Rows of each path against a direct computation.
+        for r in [3, 50, 80, 114] {
+            let row: Vec<f64> = (0..c).map(|f| x[f * n + r] as f64).collect();
+            let mu = row.iter().sum::<f64>() / c as f64;
+            let var = row.iter().map(|v| (v - mu) * (v - mu)).sum::<f64>() / c as f64;
+            let want = (row[5] - mu) / (var + 1e-5).sqrt() * w[5] as f64 + b[5] as f64;
+            assert!((y[5 * n + r] as f64 - want).abs() < 1e-5, "row {r}");
+        }
         let (mut dx, mut dw, mut db) = (vec![0.0; c * n], vec![0.0; c], vec![0.0; c]);
         let mut scratch = vec![0.0; 2 * n];
         layernorm_backward(&mut dx, &mut dw, &mut db, &wy, &x, &w, &m, &s, &mut scratch, n, c);

@@ -134,6 +134,30 @@ pub(crate) fn sum(a: &[f32]) -> f32 {
     reduce(acc)
 }
 
+/// [`sum`] of four slices of one length at once: four independent chains of adds, each in
+/// [`sum`]'s order (same bits).
+#[inline(always)]
+pub(crate) fn sum4(a: [&[f32]; 4]) -> [f32; 4] {
+    let len = a[0].len();
+    debug_assert!(a.iter().all(|s| s.len() == len));
+    let mut acc = [[0.0f32; LANES]; 4];
+    let full = len - len % LANES;
+    for i in (0..full).step_by(LANES) {
+        for u in 0..4 {
+            let x = load(a[u], i);
+            for l in 0..LANES {
+                acc[u][l] += x[l];
+            }
+        }
+    }
+    for u in 0..4 {
+        for l in 0..len - full {
+            acc[u][l] += a[u][full + l];
+        }
+    }
+    acc.map(reduce)
+}
+
 #[inline(always)]
 fn reduce(mut acc: [f32; LANES]) -> f32 {
     let mut w = LANES / 2;
@@ -158,11 +182,16 @@ pub(crate) fn exp_fast(x: f32) -> f32 {
     const LN2_LO: f32 = -2.121_944_4e-4;
     const ROUND: f32 = 12_582_912.0; // 1.5 · 2²³: adding it rounds to an integer
     let x = x.clamp(-87.0, 88.0);
-    let n = (x * LOG2E + ROUND) - ROUND;
+    let t = x * LOG2E + ROUND;
+    let n = t - ROUND;
     let r = x - n * LN2_HI - n * LN2_LO;
     let p = ((((1.987_569_1e-4f32 * r + 1.398_199_9e-3) * r + 8.333_452e-3) * r + 4.166_579_6e-2) * r + 1.666_666_5e-1) * r + 0.5;
     let e = r * r * p + r + 1.0;
-    e * f32::from_bits(((n as i32 + 127) as u32) << 23)
+    // 2^n from the exponent bits. `t` lies in [2^23, 2^24), where the ulp is 1, so its low
+    // mantissa bits hold `n` exactly: integer arithmetic on the bits gives `n + 127` without a
+    // float-to-int conversion (Rust's saturating `as i32` does not vectorise).
+    let biased = t.to_bits().wrapping_sub(ROUND.to_bits()).wrapping_add(127);
+    e * f32::from_bits(biased << 23)
 }
 
 /// `y[i] += x[i]`.
@@ -206,6 +235,10 @@ mod tests {
             assert_eq!(dispatched_dot(&a, &b).to_bits(), d.to_bits(), "levels disagree at n={n}");
             let s: f64 = a.iter().map(|&x| x as f64).sum();
             assert!((sum(&a) as f64 - s).abs() <= 1e-5 * (1.0 + s.abs()));
+            let rev: Vec<f32> = a.iter().rev().copied().collect();
+            let four = sum4([&a, &b, &rev, &a]);
+            let one = [sum(&a), sum(&b), sum(&rev), sum(&a)];
+            assert_eq!(four.map(f32::to_bits), one.map(f32::to_bits), "sum4 is not sum at n={n}");
         }
     }
 }
