@@ -415,7 +415,8 @@ pub struct Ppo {
     prior: Option<Box<Prior>>,
 }
 
-const COUNTER_ITERATION: &str = "ppo.iteration";
+/// The iteration counter a resume picks its checkpoint by (`RunDir::latest_checkpoint`).
+const COUNTER_ITERATION: &str = shared::rundir::ITERATION_COUNTER;
 const COUNTER_ENV_STEPS: &str = "ppo.env_steps";
 const COUNTER_WALL_MS: &str = "ppo.wall_ms";
 

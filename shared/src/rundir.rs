@@ -126,38 +126,63 @@ impl RunDir {
         self.checkpoints().join("final.safetensors")
     }
 
-    /// The checkpoint a resume continues from: `final.safetensors` if it is the newest,
-    /// otherwise the periodic one with the highest iteration (by file modification time, so a
-    /// resumed run that wrote new periodic checkpoints after an old final one picks those).
+    /// The checkpoint a resume continues from: the one trained furthest — the highest
+    /// [`ITERATION_COUNTER`] in its training state — and `final.safetensors` when it ties with a
+    /// periodic one (they hold the same state). Not the newest file: copying a run (`cp -r`,
+    /// an archive, a sync) gives its files new modification times in any order, and a resume
+    /// from an older checkpoint would drop the log rows and overwrite the checkpoints after it.
+    /// Files whose header cannot be read are passed over (loading them would fail).
     pub fn latest_checkpoint(&self) -> Option<PathBuf> {
         let entries = std::fs::read_dir(self.checkpoints()).ok()?;
+        let fin = self.final_checkpoint();
         entries
             .filter_map(|e| e.ok())
             .map(|e| e.path())
             .filter(|p| p.extension().is_some_and(|x| x == "safetensors"))
-            .filter_map(|p| Some((std::fs::metadata(&p).ok()?.modified().ok()?, p)))
+            .filter_map(|p| {
+                let iteration = crate::nn::checkpoint::read_counters(&p).ok()?.get(ITERATION_COUNTER).copied().unwrap_or(0);
+                Some(((iteration, p == fin), p))
+            })
             .max()
             .map(|(_, p)| p)
     }
 }
 
+/// The training-state counter of a checkpoint that holds its PPO iteration (written by the
+/// learner).
+pub const ITERATION_COUNTER: &str = "ppo.iteration";
+
 #[cfg(test)]
 mod tests {
     use super::*;
 
+    /// A checkpoint of the tiny model with `iteration` in its training state.
+    fn write_checkpoint(path: &Path, iteration: u64) {
+        let cfg = crate::nn::ModelConfig { d_model: 8, n_heads: 2, d_ff: 16, head_hidden: 8, ..Default::default() };
+        let model = crate::nn::ActorCritic::new(cfg, 1).unwrap();
+        let mut train = crate::nn::TrainState::default();
+        train.counters.insert(ITERATION_COUNTER.into(), iteration);
+        crate::nn::checkpoint::save(path, &model, Some(&train)).unwrap();
+    }
+
     #[test]
-    fn latest_checkpoint_is_the_newest_file() {
+    fn latest_checkpoint_is_the_one_trained_furthest_whatever_the_file_times() {
         let dir = std::env::temp_dir().join(format!("liftrl-rundir-{}", std::process::id()));
         let rd = RunDir::new(&dir);
         rd.create().unwrap();
         assert_eq!(rd.latest_checkpoint(), None);
-        std::fs::write(rd.checkpoint(50), b"a").unwrap();
-        std::thread::sleep(std::time::Duration::from_millis(20));
-        std::fs::write(rd.final_checkpoint(), b"b").unwrap();
-        assert_eq!(rd.latest_checkpoint(), Some(rd.final_checkpoint()));
-        std::thread::sleep(std::time::Duration::from_millis(20));
-        std::fs::write(rd.checkpoint(100), b"c").unwrap();
-        assert_eq!(rd.latest_checkpoint(), Some(rd.checkpoint(100)));
+        // A copied run: the files' modification times in another order than their iterations.
+        write_checkpoint(&rd.checkpoint(450), 450);
+        write_checkpoint(&rd.final_checkpoint(), 450);
+        write_checkpoint(&rd.checkpoint(250), 250);
+        write_checkpoint(&rd.checkpoint(50), 50);
+        assert_eq!(rd.latest_checkpoint(), Some(rd.final_checkpoint()), "the final checkpoint ties with iter 450 and wins");
+        // A resumed run that wrote periodic checkpoints past its old final one.
+        write_checkpoint(&rd.final_checkpoint(), 200);
+        assert_eq!(rd.latest_checkpoint(), Some(rd.checkpoint(450)));
+        // An unreadable file is passed over.
+        std::fs::write(rd.checkpoint(900), b"not a checkpoint").unwrap();
+        assert_eq!(rd.latest_checkpoint(), Some(rd.checkpoint(450)));
         std::fs::remove_dir_all(&dir).unwrap();
     }
 }

@@ -296,6 +296,33 @@ pub fn load(path: &Path, expect: Option<&ModelConfig>) -> Result<Checkpoint> {
     decode(&bytes, expect).map_err(|e| e.at(path))
 }
 
+/// The training counters of the checkpoint at `path` (empty if it has no training state), from
+/// its header alone: the tensors are neither read nor checked. For choosing among checkpoints
+/// (a resume takes the one trained furthest); [`load`] still validates the one chosen.
+pub fn read_counters(path: &Path) -> Result<BTreeMap<String, u64>> {
+    use std::io::Read;
+    let corrupt = |reason: String, bytes: usize| CheckpointError::from(CheckpointErrorKind::Corrupt { bytes, reason }).at(path);
+    let io = |e: std::io::Error| CheckpointError::from(CheckpointErrorKind::Io(e)).at(path);
+    let mut file = std::fs::File::open(path).map_err(io)?;
+    let size = file.metadata().map_err(io)?.len();
+    let mut len = [0u8; 8];
+    file.read_exact(&mut len).map_err(|_| corrupt("shorter than a safetensors header".into(), size as usize))?;
+    let n = u64::from_le_bytes(len);
+    if n > size.saturating_sub(8) || n > 100_000_000 {
+        return Err(corrupt(format!("its header claims {n} bytes"), size as usize));
+    }
+    let mut header = vec![0u8; n as usize];
+    file.read_exact(&mut header).map_err(io)?;
+    let header: serde_json::Value =
+        serde_json::from_slice(&header).map_err(|e| corrupt(format!("header is not JSON: {e}"), size as usize))?;
+    let Some(train) = header.get("__metadata__").and_then(|m| m.get(KEY_TRAIN)).and_then(|t| t.as_str()) else {
+        return Ok(BTreeMap::new());
+    };
+    let tm: TrainMeta = serde_json::from_str(train)
+        .map_err(|e| CheckpointError::from(CheckpointErrorKind::Metadata { key: KEY_TRAIN, reason: e.to_string() }).at(path))?;
+    Ok(tm.counters)
+}
+
 /// [`load`] with every σ of the policy multiplied by `std_scale` ([`ActorCritic::scale_std`]);
 /// `expect` is compared with the scaled config. `train --init` with `ppo.init_std_scale`.
 pub fn load_std_scaled(path: &Path, expect: Option<&ModelConfig>, std_scale: f32) -> Result<Checkpoint> {
