@@ -131,6 +131,26 @@ pub fn linear_backward(
 // layernorm over the features of each row: y = (x − mean)·rstd·w + b
 // ---------------------------------------------------------------------------------------------
 
+/// Runs `$body` for `$r0` over the rows `0..$full` (a multiple of [`LANES`]) in steps of `$wide`
+/// blocks of 16 rows while they fit, then of one block, with `$g` the step's block count as a
+/// constant.
+macro_rules! row_blocks {
+    ($full:expr, $wide:literal, |$r0:ident, $g:ident| $body:expr) => {{
+        let full: usize = $full;
+        let mut $r0 = 0usize;
+        while $r0 + $wide * LANES <= full {
+            const $g: usize = $wide;
+            $body;
+            $r0 += $wide * LANES;
+        }
+        while $r0 < full {
+            const $g: usize = 1;
+            $body;
+            $r0 += LANES;
+        }
+    }};
+}
+
 /// [`layernorm_forward`] of the `R` blocks of 16 rows from `r0`: their sums side by side (each
 /// row's still over the features in order), so the adds of `R` chains overlap.
 #[inline(always)]
@@ -209,15 +229,7 @@ simd_fn! {
     ) {
         let inv_c = 1.0 / c as f32;
         let full = n - n % LANES;
-        let mut r0 = 0;
-        while r0 + 4 * LANES <= full {
-            ln_forward_blocks::<4>(y, x, w, b, mean, rstd, n, c, eps, r0);
-            r0 += 4 * LANES;
-        }
-        while r0 < full {
-            ln_forward_blocks::<1>(y, x, w, b, mean, rstd, n, c, eps, r0);
-            r0 += LANES;
-        }
+        row_blocks!(full, 4, |r0, R| ln_forward_blocks::<R>(y, x, w, b, mean, rstd, n, c, eps, r0));
         for r in full..n {
             let mut m = 0.0f32;
             for f in 0..c {
@@ -299,15 +311,7 @@ simd_fn! {
         let (mean, rstd) = (&mean[..n], &rstd[..n]);
         let (sum_d, sum_dx) = scratch[..2 * n].split_at_mut(n);
         let full = n - n % LANES;
-        let mut r0 = 0;
-        while r0 + 2 * LANES <= full {
-            ln_backward_sums::<2>(sum_d, sum_dx, dy, x, w, mean, rstd, n, c, r0);
-            r0 += 2 * LANES;
-        }
-        while r0 < full {
-            ln_backward_sums::<1>(sum_d, sum_dx, dy, x, w, mean, rstd, n, c, r0);
-            r0 += LANES;
-        }
+        row_blocks!(full, 2, |r0, R| ln_backward_sums::<R>(sum_d, sum_dx, dy, x, w, mean, rstd, n, c, r0));
         for r in full..n {
             let (mut sd, mut sx) = (0.0f32, 0.0f32);
             for f in 0..c {
