@@ -308,6 +308,7 @@ pub fn read_counters(path: &Path) -> Result<BTreeMap<String, u64>> {
     let mut len = [0u8; 8];
     file.read_exact(&mut len).map_err(|_| corrupt("shorter than a safetensors header".into(), size as usize))?;
     let n = u64::from_le_bytes(len);
+    // 100 MB: the safetensors crate's own header limit.
     if n > size.saturating_sub(8) || n > 100_000_000 {
         return Err(corrupt(format!("its header claims {n} bytes"), size as usize));
     }
@@ -318,9 +319,12 @@ pub fn read_counters(path: &Path) -> Result<BTreeMap<String, u64>> {
     let Some(train) = header.get("__metadata__").and_then(|m| m.get(KEY_TRAIN)).and_then(|t| t.as_str()) else {
         return Ok(BTreeMap::new());
     };
-    let tm: TrainMeta = serde_json::from_str(train)
-        .map_err(|e| CheckpointError::from(CheckpointErrorKind::Metadata { key: KEY_TRAIN, reason: e.to_string() }).at(path))?;
-    Ok(tm.counters)
+    Ok(train_meta(train).map_err(|e| CheckpointError::from(e).at(path))?.counters)
+}
+
+/// The training state's metadata string (`liftrl.train_state`), parsed.
+fn train_meta(s: &str) -> std::result::Result<TrainMeta, CheckpointErrorKind> {
+    serde_json::from_str(s).map_err(|e| CheckpointErrorKind::Metadata { key: KEY_TRAIN, reason: e.to_string() })
 }
 
 /// [`load`] with every σ of the policy multiplied by `std_scale` ([`ActorCritic::scale_std`]);
@@ -363,10 +367,7 @@ pub fn decode(bytes: &[u8], expect: Option<&ModelConfig>) -> Result<Checkpoint> 
     check_expected(expect, &cfg)?;
     let nm: ObsNormMeta =
         serde_json::from_str(get(KEY_OBS_NORM)?).map_err(|e| CheckpointErrorKind::Metadata { key: KEY_OBS_NORM, reason: e.to_string() })?;
-    let tm: Option<TrainMeta> = match meta.get(KEY_TRAIN) {
-        None => None,
-        Some(s) => Some(serde_json::from_str(s).map_err(|e| CheckpointErrorKind::Metadata { key: KEY_TRAIN, reason: e.to_string() })?),
-    };
+    let tm: Option<TrainMeta> = meta.get(KEY_TRAIN).map(|s| train_meta(s)).transpose()?;
 
     // The config comes from the file: the parameters it asks for must fit in the file before
     // anything is allocated for them.
