@@ -9,9 +9,10 @@
 //!   samples/s.
 //!
 //! GFLOP/s are the model's counted matmul + attention FLOPs ([`ActorCritic::flops`]) times the
-//! rate, next to the machine's peak: the f32 FLOPs per cycle of the instruction set the loops
-//! run with ([`shared::nn::simd_peak`]: AVX-512 64, AVX2 32, per core with 2 FMA units) at the
-//! clock `/proc/cpuinfo` reports. Progress goes to stderr, the result to stdout.
+//! rate, next to the machine's peak: the f32 GFLOP/s of fused multiply-adds at the vector width
+//! the loops run with, measured on this thread just before ([`shared::nn::simd_peak`]; the
+//! clock and the FMA units' width are not known in a VM, so the peak is not computed from them),
+//! times the threads. Progress goes to stderr, the result to stdout.
 
 use std::time::{Duration, Instant};
 
@@ -148,11 +149,6 @@ fn measure(what: &str, units: usize, seconds: f64, repeat: usize, mut step: impl
     Ok(Rate { median: median_w, min, max, cpu_median })
 }
 
-/// Core clock in GHz from `/proc/cpuinfo`, when available.
-fn clock_ghz() -> Option<f64> {
-    Some(super::machine::cpuinfo("cpu MHz")?.parse::<f64>().ok()? / 1000.0)
-}
-
 /// Runs the command.
 pub fn run(args: Args) -> anyhow::Result<()> {
     anyhow::ensure!(args.batch > 0 && args.minibatch > 0, "--batch and --minibatch must be positive");
@@ -251,8 +247,8 @@ pub fn run(args: Args) -> anyhow::Result<()> {
         Some(rate)
     };
 
-    let (simd, flops_per_cycle) = shared::nn::simd_peak();
-    let peak = clock_ghz().map(|ghz| ghz * flops_per_cycle);
+    let (simd, peak) = pool.install(shared::nn::simd_peak);
+    let peak = Some(peak);
     let gflops = |rate: &Rate, per: u64| rate.median * per as f64 / 1e9;
     if args.json {
         let mut o = serde_json::json!({
@@ -292,7 +288,7 @@ pub fn run(args: Args) -> anyhow::Result<()> {
         println!("{o}");
     } else {
         let peak_all = peak.map(|p| p * args.threads as f64);
-        let pct = |g: f64| peak_all.map_or(String::new(), |p| format!(" ({:.0}% of {p:.0} GFLOP/s {simd} peak)", 100.0 * g / p));
+        let pct = |g: f64| peak_all.map_or(String::new(), |p| format!(" ({:.0}% of {p:.0} GFLOP/s, the measured {simd} FMA peak)", 100.0 * g / p));
         println!("preset {} k={k} ({} params), {} thread(s)", args.preset, model.num_params(), args.threads);
         if let Some(r) = &infer {
             let g = gflops(r, flops.infer_per_chunk);

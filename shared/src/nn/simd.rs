@@ -37,15 +37,89 @@ pub(crate) fn level() -> Level {
     Level::Base
 }
 
-/// The instruction set the hand-written loops run with on this CPU, and the f32 FLOPs per cycle
-/// and core its vectors allow, assuming two FMA units (true of the Xeons and EPYCs we run on):
-/// AVX-512 2 × 16 lanes × 2, AVX2 2 × 8 × 2, baseline SSE2 a multiply and an add of 4 lanes.
+/// The instruction set the hand-written loops run with on this CPU, and the f32 GFLOP/s of
+/// fused multiply-adds at that vector width on the calling thread, **measured**: independent
+/// FMA chains (more than latency × units, so the units never wait) for ~40 ms, the best of 5
+/// runs after a warm-up. Measured rather than computed from the clock and the lanes, because
+/// neither is known here: a VM's `/proc/cpuinfo` gives the base clock, not the boost, and the
+/// width of the FMA units differs within one instruction set (Zen 1 runs a 256-bit FMA as two
+/// 128-bit halves, half the rate of Zen 3 or a Xeon at the same clock).
 pub fn simd_peak() -> (&'static str, f64) {
-    match level() {
-        Level::V4 => ("avx512", 64.0),
-        Level::V3 => ("avx2", 32.0),
-        Level::Base => ("baseline", 8.0),
+    let name = match level() {
+        Level::V4 => "avx512",
+        Level::V3 => "avx2",
+        Level::Base => "baseline",
+    };
+    let rate = || {
+        let t = std::time::Instant::now();
+        let flops = fma_chains(PEAK_ITERS);
+        flops as f64 / t.elapsed().as_secs_f64() / 1e9
+    };
+    rate(); // warm-up: clocks and (on Xeons) the wide-vector frequency licence settle
+    (name, (0..5).map(|_| rate()).fold(0.0, f64::max))
+}
+
+/// Iterations of [`fma_chains`] per timed run (~40 ms at 32 GFLOP/s with AVX2).
+const PEAK_ITERS: u64 = 6_000_000;
+
+/// Runs `iters` rounds of independent multiply-adds at the best level; returns the FLOPs done.
+fn fma_chains(iters: u64) -> u64 {
+    #[cfg(target_arch = "x86_64")]
+    {
+        use std::arch::x86_64::*;
+        /// 16 chains of 16 lanes (32 zmm registers hold them and the two constants).
+        #[target_feature(enable = "avx512f,avx512vl,avx2,fma")]
+        fn v4(iters: u64) -> u64 {
+            #[allow(unused_unsafe)]
+            // SAFETY: the intrinsics need the features this function is compiled with.
+            unsafe {
+                let (m, c) = (_mm512_set1_ps(0.999_999), _mm512_set1_ps(1e-7));
+                let mut a = [_mm512_set1_ps(1.0); 16];
+                for _ in 0..std::hint::black_box(iters) {
+                    for x in a.iter_mut() {
+                        *x = _mm512_fmadd_ps(*x, m, c);
+                    }
+                }
+                std::hint::black_box(a);
+            }
+            iters * 16 * 16 * 2
+        }
+        /// 12 chains of 8 lanes (14 of the 16 ymm registers).
+        #[target_feature(enable = "avx2,fma")]
+        fn v3(iters: u64) -> u64 {
+            #[allow(unused_unsafe)]
+            // SAFETY: as above.
+            unsafe {
+                let (m, c) = (_mm256_set1_ps(0.999_999), _mm256_set1_ps(1e-7));
+                let mut a = [_mm256_set1_ps(1.0); 12];
+                for _ in 0..std::hint::black_box(iters) {
+                    for x in a.iter_mut() {
+                        *x = _mm256_fmadd_ps(*x, m, c);
+                    }
+                }
+                std::hint::black_box(a);
+            }
+            iters * 12 * 8 * 2
+        }
+        match level() {
+            // SAFETY: `level()` checked that the CPU has these features.
+            Level::V4 => return unsafe { v4(iters) },
+            // SAFETY: as above.
+            Level::V3 => return unsafe { v3(iters) },
+            Level::Base => {}
+        }
     }
+    // Baseline: 8 chains of a separate multiply and add, 4 lanes (what SSE2 loops can do).
+    let mut a = [[1.0f32; 4]; 8];
+    for _ in 0..std::hint::black_box(iters) {
+        for x in a.iter_mut() {
+            for l in x.iter_mut() {
+                *l = *l * 0.999_999 + 1e-7;
+            }
+        }
+    }
+    std::hint::black_box(a);
+    iters * 8 * 4 * 2
 }
 
 /// Defines `fn name(args) -> ret { body }` compiled for each [`Level`] and dispatched at run
