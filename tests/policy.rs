@@ -27,7 +27,7 @@ fn json_report_has_the_documented_keys() {
         assert_eq!(r["preset"], preset);
         assert_eq!(r["params"], params);
         assert_eq!((r["batch"].as_u64(), r["minibatch"].as_u64(), r["threads"].as_u64()), (Some(20), Some(40), Some(2)));
-        for key in ["infer_chunks_per_s", "train_samples_per_s", "infer_gflops", "train_gflops"] {
+        for key in ["infer_chunks_per_s", "train_samples_per_s", "infer_gflops", "train_gflops", "peak_gflops_per_thread"] {
             let v = r[key].as_f64().unwrap_or_else(|| panic!("{key} missing in {r}"));
             assert!(v > 0.0, "{key} = {v}");
         }

@@ -248,7 +248,6 @@ pub fn run(args: Args) -> anyhow::Result<()> {
     };
 
     let (simd, peak) = pool.install(shared::nn::simd_peak);
-    let peak = Some(peak);
     let gflops = |rate: &Rate, per: u64| rate.median * per as f64 / 1e9;
     if args.json {
         let mut o = serde_json::json!({
@@ -287,8 +286,8 @@ pub fn run(args: Args) -> anyhow::Result<()> {
         }
         println!("{o}");
     } else {
-        let peak_all = peak.map(|p| p * args.threads as f64);
-        let pct = |g: f64| peak_all.map_or(String::new(), |p| format!(" ({:.0}% of {p:.0} GFLOP/s, the measured {simd} FMA peak)", 100.0 * g / p));
+        let peak_all = peak * args.threads as f64;
+        let pct = |g: f64| format!(" ({:.0}% of {peak_all:.0} GFLOP/s, the measured {simd} FMA peak)", 100.0 * g / peak_all);
         println!("preset {} k={k} ({} params), {} thread(s)", args.preset, model.num_params(), args.threads);
         if let Some(r) = &infer {
             let g = gflops(r, flops.infer_per_chunk);
