@@ -30,6 +30,7 @@ pub fn build() -> Value {
 pub fn this_launch() -> Value {
     let mut v = build();
     v["cpu_model"] = json!(crate::cmd::machine::cpuinfo("model name"));
+    v["cpu"] = crate::cmd::machine::cpu();
     v["cores"] = json!(std::thread::available_parallelism().map_or(0, |n| n.get()));
     v["command_line"] = json!(std::env::args().collect::<Vec<_>>());
     v["started_at"] = json!(now_rfc3339());

@@ -142,6 +142,7 @@ fn ctrl_c_writes_a_final_checkpoint_and_resume_continues_from_it() {
     assert!(commit == "unknown" || (commit.len() == 40 && commit.chars().all(|c| c.is_ascii_hexdigit())), "{commit}");
     assert_eq!(launches[0]["cargo_lock_sha256"].as_str().unwrap().len(), 64);
     assert!(launches[0]["cores"].as_u64().unwrap() > 0);
+    assert!(launches[0]["cpu"]["simd"].is_string(), "{prov}");
     let cmd: Vec<&str> = launches[1]["command_line"].as_array().unwrap().iter().map(|v| v.as_str().unwrap()).collect();
     assert!(cmd.contains(&"--resume") && cmd.contains(&"train"), "{cmd:?}");
     if launches[0]["git_dirty"] == true {

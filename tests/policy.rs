@@ -31,6 +31,8 @@ fn json_report_has_the_documented_keys() {
             let v = r[key].as_f64().unwrap_or_else(|| panic!("{key} missing in {r}"));
             assert!(v > 0.0, "{key} = {v}");
         }
+        // The peak is measured at the instruction set the report names, on the CPU it names.
+        assert_eq!(r["cpu"]["simd"], r["simd"], "{r}");
     }
 }
 

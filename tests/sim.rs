@@ -79,6 +79,8 @@ fn json_report_has_the_documented_fields() {
     assert_eq!(v["envs"], 4);
     assert_eq!(v["threads"], 1);
     assert_eq!(v["policy"], "random");
+    // The CPU the figure was taken on, with the instruction set the loops run with.
+    assert!(["avx512", "avx2", "baseline"].contains(&v["cpu"]["simd"].as_str().unwrap_or("")), "cpu: {}", v["cpu"]);
     let rate = v["env_steps_per_s"].as_f64().unwrap();
     assert!(rate > 0.0);
     assert!((v["physics_steps_per_s"].as_f64().unwrap() - 2.0 * rate).abs() < 1e-6 * rate);

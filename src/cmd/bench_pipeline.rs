@@ -162,6 +162,7 @@ fn measure(args: &Args, cfg: &RunConfig, run: &RunDir) -> anyhow::Result<serde_j
         "seconds": args.seconds,
         "cores": std::thread::available_parallelism().map_or(1, |n| n.get()),
         "load_average": super::machine::load_average(),
+        "cpu": super::machine::cpu(),
     }))
 }
 

@@ -162,13 +162,14 @@ pub fn run(args: Args) -> anyhow::Result<()> {
     let flops = model.flops();
     let load = super::machine::load_average();
     eprintln!(
-        "bench policy: preset {} (k = {k}, {} params), batch {}, minibatch {}, {} thread(s), load average {}",
+        "bench policy: preset {} (k = {k}, {} params), batch {}, minibatch {}, {} thread(s), load average {}, {}",
         args.preset,
         model.num_params(),
         args.batch,
         args.minibatch,
         args.threads,
-        load.map_or("unknown".into(), |l| format!("{l:.2}"))
+        load.map_or("unknown".into(), |l| format!("{l:.2}")),
+        super::machine::cpu_line()
     );
 
     let mut rng = rand::rngs::StdRng::seed_from_u64(1);
@@ -260,6 +261,7 @@ pub fn run(args: Args) -> anyhow::Result<()> {
             "repeat": args.repeat,
             "seconds": args.seconds,
             "load_avg_1m": load,
+            "cpu": super::machine::cpu(),
             "simd": simd,
             "peak_gflops_per_thread": peak,
             "flops_per_chunk": flops.infer_per_chunk,

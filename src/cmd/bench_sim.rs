@@ -322,6 +322,7 @@ impl Report<'_> {
                 "parallel_efficiency": self.parallel_efficiency(),
             },
             "loadavg_1min": { "start": self.load.0, "end": self.load.1 },
+            "cpu": super::machine::cpu(),
         })
     }
 
@@ -366,6 +367,7 @@ impl Report<'_> {
         println!("  env stages (CPU): {}", fractions.join(", "));
         let fmt = |l: Option<f64>| l.map_or("?".to_owned(), |v| format!("{v:.2}"));
         println!("  load average (1 min): {} at start, {} at end", fmt(self.load.0), fmt(self.load.1));
+        println!("  cpu: {}", super::machine::cpu_line());
     }
 }
 

@@ -12,3 +12,29 @@ pub fn cpuinfo(field: &str) -> Option<String> {
     let line = info.lines().find(|l| l.split(':').next().is_some_and(|k| k.trim() == field))?;
     Some(line.split_once(':')?.1.trim().to_string())
 }
+
+/// The CPU a figure was taken on, for the reports: `/proc/cpuinfo`'s model name, vendor, family,
+/// model and stepping (a VM's model name alone — "AMD EPYC" — does not tell a first-generation
+/// EPYC, whose 256-bit FMAs run at half rate, from a Zen 3), and the instruction set the
+/// hand-written loops run with.
+pub fn cpu() -> serde_json::Value {
+    let num = |field: &str| cpuinfo(field).and_then(|v| v.parse::<u64>().ok());
+    serde_json::json!({
+        "model_name": cpuinfo("model name"),
+        "vendor": cpuinfo("vendor_id"),
+        "family": num("cpu family"),
+        "model": num("model"),
+        "stepping": num("stepping"),
+        "simd": shared::nn::simd_level_name(),
+    })
+}
+
+/// [`cpu`] in one line for the progress output: `AMD EPYC (family 23, model 1), avx2`.
+pub fn cpu_line() -> String {
+    let c = cpu();
+    let name = c["model_name"].as_str().unwrap_or("unknown CPU").to_string();
+    match (c["family"].as_u64(), c["model"].as_u64()) {
+        (Some(f), Some(m)) => format!("{name} (family {f}, model {m}), {}", c["simd"].as_str().unwrap_or("?")),
+        _ => format!("{name}, {}", c["simd"].as_str().unwrap_or("?")),
+    }
+}

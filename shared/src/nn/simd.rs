@@ -37,6 +37,16 @@ pub(crate) fn level() -> Level {
     Level::Base
 }
 
+/// The instruction set the hand-written loops run with on this CPU: `avx512`, `avx2` or
+/// `baseline`.
+pub fn simd_level_name() -> &'static str {
+    match level() {
+        Level::V4 => "avx512",
+        Level::V3 => "avx2",
+        Level::Base => "baseline",
+    }
+}
+
 /// The instruction set the hand-written loops run with on this CPU, and the f32 GFLOP/s of
 /// fused multiply-adds at that vector width on the calling thread, **measured**: independent
 /// FMA chains (more than latency × units, so the units never wait) for ~40 ms, the best of 5
@@ -45,11 +55,7 @@ pub(crate) fn level() -> Level {
 /// width of the FMA units differs within one instruction set (Zen 1 runs a 256-bit FMA as two
 /// 128-bit halves, half the rate of Zen 3 or a Xeon at the same clock).
 pub fn simd_peak() -> (&'static str, f64) {
-    let name = match level() {
-        Level::V4 => "avx512",
-        Level::V3 => "avx2",
-        Level::Base => "baseline",
-    };
+    let name = simd_level_name();
     let rate = || {
         let t = std::time::Instant::now();
         let flops = fma_chains(PEAK_ITERS);
