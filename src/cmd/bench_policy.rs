@@ -248,7 +248,7 @@ pub fn run(args: Args) -> anyhow::Result<()> {
         Some(rate)
     };
 
-    let (simd, peak) = pool.install(shared::nn::simd_peak);
+    let (simd, peak) = (shared::nn::simd_level_name(), pool.install(shared::nn::simd_peak));
     let gflops = |rate: &Rate, per: u64| rate.median * per as f64 / 1e9;
     if args.json {
         let mut o = serde_json::json!({

@@ -8,7 +8,11 @@ pub fn load_average() -> Option<f64> {
 
 /// The value of the first `/proc/cpuinfo` line named `field` (`model name`, `cpu MHz`), if any.
 pub fn cpuinfo(field: &str) -> Option<String> {
-    let info = std::fs::read_to_string("/proc/cpuinfo").ok()?;
+    field_of(&std::fs::read_to_string("/proc/cpuinfo").ok()?, field)
+}
+
+/// The value of the first line named `field` in a `/proc/cpuinfo` text.
+fn field_of(info: &str, field: &str) -> Option<String> {
     let line = info.lines().find(|l| l.split(':').next().is_some_and(|k| k.trim() == field))?;
     Some(line.split_once(':')?.1.trim().to_string())
 }
@@ -18,10 +22,12 @@ pub fn cpuinfo(field: &str) -> Option<String> {
 /// EPYC, whose 256-bit FMAs run at half rate, from a Zen 3), and the instruction set the
 /// hand-written loops run with.
 pub fn cpu() -> serde_json::Value {
-    let num = |field: &str| cpuinfo(field).and_then(|v| v.parse::<u64>().ok());
+    let info = std::fs::read_to_string("/proc/cpuinfo").unwrap_or_default();
+    let text = |field: &str| field_of(&info, field);
+    let num = |field: &str| text(field).and_then(|v| v.parse::<u64>().ok());
     serde_json::json!({
-        "model_name": cpuinfo("model name"),
-        "vendor": cpuinfo("vendor_id"),
+        "model_name": text("model name"),
+        "vendor": text("vendor_id"),
         "family": num("cpu family"),
         "model": num("model"),
         "stepping": num("stepping"),

@@ -47,22 +47,21 @@ pub fn simd_level_name() -> &'static str {
     }
 }
 
-/// The instruction set the hand-written loops run with on this CPU, and the f32 GFLOP/s of
-/// fused multiply-adds at that vector width on the calling thread, **measured**: independent
+/// The f32 GFLOP/s of fused multiply-adds at the vector width of [`simd_level_name`] on the
+/// calling thread, **measured**: independent
 /// FMA chains (more than latency × units, so the units never wait) for ~40 ms, the best of 5
 /// runs after a warm-up. Measured rather than computed from the clock and the lanes, because
 /// neither is known here: a VM's `/proc/cpuinfo` gives the base clock, not the boost, and the
 /// width of the FMA units differs within one instruction set (Zen 1 runs a 256-bit FMA as two
 /// 128-bit halves, half the rate of Zen 3 or a Xeon at the same clock).
-pub fn simd_peak() -> (&'static str, f64) {
-    let name = simd_level_name();
+pub fn simd_peak() -> f64 {
     let rate = || {
         let t = std::time::Instant::now();
         let flops = fma_chains(PEAK_ITERS);
         flops as f64 / t.elapsed().as_secs_f64() / 1e9
     };
     rate(); // warm-up: clocks and (on Xeons) the wide-vector frequency licence settle
-    (name, (0..5).map(|_| rate()).fold(0.0, f64::max))
+    (0..5).map(|_| rate()).fold(0.0, f64::max)
 }
 
 /// Iterations of [`fma_chains`] per timed run (~40 ms at 32 GFLOP/s with AVX2).
