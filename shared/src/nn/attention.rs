@@ -67,23 +67,35 @@ impl AttnDims {
 /// Widest group of independent sums the kernels keep in registers at once (see [`in_groups`]).
 const GROUP: usize = 8;
 
+/// The group width for this CPU: [`GROUP`] with AVX-512 (a group's sums are 8 of the 32 zmm
+/// registers), half of it below (a block of 16 lanes is two ymm registers, and 8 blocks of
+/// sums took all 16 and spilled: the kernels ran 10–15 % faster at 4 on Zen 3). The width does
+/// not change a bit of the results (each sum keeps its order).
+#[inline]
+fn group_width() -> usize {
+    match super::simd::level() {
+        super::simd::Level::V4 => GROUP,
+        _ => GROUP / 2,
+    }
+}
+
 /// Most (query, key) pairs of one call: decoder self-attention at the longest chunk.
 const MAX_PAIRS: usize = (MAX_CHUNK_LEN + 1) * (MAX_CHUNK_LEN + 1);
 const _: () = assert!(ENC_TOKENS <= MAX_CHUNK_LEN + 1 && MAX_CHUNK_LEN < MAX_KEYS);
 
 /// Runs `$body` for consecutive groups `[$j0, $j0 + $g)` covering `0..$len`, each at most
-/// [`GROUP`] wide, with `$g` a constant so the group's accumulators are registers.
+/// `$width` (≤ [`GROUP`]) wide, with `$g` a constant so the group's accumulators are registers.
 ///
 /// Why groups: a sum `acc += a·b` over a head's 16 features is a chain of dependent adds (4
 /// cycles each); one chain at a time ran the kernels at a quarter of the adder's rate. A group
 /// runs G chains side by side — G keys' scores, or G features' outputs — each still summed in
 /// the same order, so the results are the same bits as one chain at a time.
 macro_rules! in_groups {
-    ($len:expr, |$j0:ident, $g:ident| $body:expr) => {{
-        let len: usize = $len;
+    ($width:expr, $len:expr, |$j0:ident, $g:ident| $body:expr) => {{
+        let (width, len): (usize, usize) = ($width, $len);
         let mut $j0 = 0usize;
         while $j0 < len {
-            let w = (len - $j0).min(GROUP);
+            let w = (len - $j0).min(width);
             match w {
                 8 => {
                     const $g: usize = 8;
@@ -243,6 +255,7 @@ simd_fn! {
         let (n, dh) = (d.n, d.dh);
         debug_assert!(n % LANES == 0 && d.tk <= MAX_KEYS);
         let scale = 1.0 / (dh as f32).sqrt();
+        let gw = group_width();
         let mut s = [[0.0f32; LANES]; MAX_KEYS];
         // Head, then sample block, then query: one (head, block)'s q, k and v (16 features × a
         // few tokens × 64 bytes) stay in L1 for all its queries.
@@ -252,7 +265,7 @@ simd_fn! {
                 for i in 0..d.tq {
                     let jn = d.visible(i);
                     // Scores: s[j] = Σ_e q_e·k_je (scaled in the softmax), lanes = samples.
-                    in_groups!(jn, |j0, G| dots::<G>(&mut s, j0, q, ldq, i, k, ldkv, bl));
+                    in_groups!(gw, jn, |j0, G| dots::<G>(&mut s, j0, q, ldq, i, k, ldkv, bl));
                     // Softmax over j, per lane.
                     let mut mx = [f32::NEG_INFINITY; LANES];
                     for sj in &s[..jn] {
@@ -276,7 +289,7 @@ simd_fn! {
                         }
                     }
                     // y_e = Σ_j p_j v_je.
-                    in_groups!(dh, |e0, G| weighted::<G>(y, ldy, i, h * dh + e0, &s[..jn], v, ldkv, 0, bl));
+                    in_groups!(gw, dh, |e0, G| weighted::<G>(y, ldy, i, h * dh + e0, &s[..jn], v, ldkv, 0, bl));
                     if !att.is_empty() {
                         for j in 0..d.tk {
                             let p = if j < jn { s[j] } else { [0.0; LANES] };
@@ -315,6 +328,7 @@ simd_fn! {
         let (n, dh, tq, tk) = (d.n, d.dh, d.tq, d.tk);
         assert!(n % LANES == 0 && tk <= MAX_KEYS && tq * tk <= MAX_PAIRS);
         let scale = 1.0 / (dh as f32).sqrt();
+        let gw = group_width();
         // p and ds of one (head, block), key-major (`[j·tq + i]`): the by-key pass reads a
         // key's column over the queries as one slice.
         let mut pt = [[0.0f32; LANES]; MAX_PAIRS];
@@ -329,7 +343,7 @@ simd_fn! {
                         *pj = *load(att, ((h * tq + i) * tk + j) * n + b);
                     }
                     // dp_j = Σ_e dy_e·v_je (into ds).
-                    in_groups!(jn, |j0, G| dots::<G>(&mut ds, j0, dy, ldy, i, v, ldkv, bl));
+                    in_groups!(gw, jn, |j0, G| dots::<G>(&mut ds, j0, dy, ldy, i, v, ldkv, bl));
                     // ds_j = p_j (dp_j − Σ p·dp) / √dh.
                     let mut sp = [0.0f32; LANES];
                     for j in 0..jn {
@@ -345,15 +359,15 @@ simd_fn! {
                         dst[j * tq + i] = ds[j];
                     }
                     // dq_e = Σ_j ds_j k_je.
-                    in_groups!(dh, |e0, G| weighted::<G>(dq, ldq, i, h * dh + e0, &ds[..jn], k, ldkv, 0, bl));
+                    in_groups!(gw, dh, |e0, G| weighted::<G>(dq, ldq, i, h * dh + e0, &ds[..jn], k, ldkv, 0, bl));
                 }
                 // dv_je = Σ_i p_ij dy_ie, dk_je = Σ_i ds_ij q_ie over the queries that see key j
                 // (i ≥ j when causal), in query order.
                 for j in 0..tk {
                     let i0 = if d.causal { j } else { 0 };
                     let (pj, dsj) = (&pt[j * tq + i0..(j + 1) * tq], &dst[j * tq + i0..(j + 1) * tq]);
-                    in_groups!(dh, |e0, G| weighted::<G>(dv, ldkv, j, h * dh + e0, pj, dy, ldy, i0, bl));
-                    in_groups!(dh, |e0, G| weighted::<G>(dk, ldkv, j, h * dh + e0, dsj, q, ldq, i0, bl));
+                    in_groups!(gw, dh, |e0, G| weighted::<G>(dv, ldkv, j, h * dh + e0, pj, dy, ldy, i0, bl));
+                    in_groups!(gw, dh, |e0, G| weighted::<G>(dk, ldkv, j, h * dh + e0, dsj, q, ldq, i0, bl));
                 }
             }
         }

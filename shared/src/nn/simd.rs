@@ -190,8 +190,11 @@ pub(crate) fn dot(a: &[f32], b: &[f32]) -> f32 {
             acc[l] += x[l] * y[l];
         }
     }
-    for l in 0..ra.len() {
-        acc[l] += ra[l] * rb[l];
+    if !ra.is_empty() {
+        let (x, y) = (padded(ra), padded(rb));
+        for l in 0..LANES {
+            acc[l] += x[l] * y[l];
+        }
     }
     reduce(acc)
 }
@@ -207,34 +210,56 @@ pub(crate) fn sum(a: &[f32]) -> f32 {
             acc[l] += x[l];
         }
     }
-    for l in 0..ra.len() {
-        acc[l] += ra[l];
+    if !ra.is_empty() {
+        let x = padded(ra);
+        for l in 0..LANES {
+            acc[l] += x[l];
+        }
     }
     reduce(acc)
 }
 
 /// [`sum`] of four slices of one length at once: four independent chains of adds, each in
-/// [`sum`]'s order (same bits).
+/// [`sum`]'s order (same bits). Four named accumulators, not a `[[f32; LANES]; 4]`: with the
+/// array and the reductions after it, LLVM split the sums into 2-lane pieces (`bias_grad` ran
+/// at a third of this version's rate).
 #[inline(always)]
 pub(crate) fn sum4(a: [&[f32]; 4]) -> [f32; 4] {
     let len = a[0].len();
     debug_assert!(a.iter().all(|s| s.len() == len));
-    let mut acc = [[0.0f32; LANES]; 4];
+    let [r0, r1, r2, r3] = a;
+    let (mut a0, mut a1, mut a2, mut a3) = ([0.0f32; LANES], [0.0f32; LANES], [0.0f32; LANES], [0.0f32; LANES]);
     let full = len - len % LANES;
     for i in (0..full).step_by(LANES) {
-        for u in 0..4 {
-            let x = load(a[u], i);
-            for l in 0..LANES {
-                acc[u][l] += x[l];
-            }
+        let (x0, x1, x2, x3) = (load(r0, i), load(r1, i), load(r2, i), load(r3, i));
+        for l in 0..LANES {
+            a0[l] += x0[l];
+            a1[l] += x1[l];
+            a2[l] += x2[l];
+            a3[l] += x3[l];
         }
     }
-    for u in 0..4 {
-        for l in 0..len - full {
-            acc[u][l] += a[u][full + l];
+    if full < len {
+        let (x0, x1, x2, x3) = (padded(&r0[full..]), padded(&r1[full..]), padded(&r2[full..]), padded(&r3[full..]));
+        for l in 0..LANES {
+            a0[l] += x0[l];
+            a1[l] += x1[l];
+            a2[l] += x2[l];
+            a3[l] += x3[l];
         }
     }
-    acc.map(reduce)
+    [reduce(a0), reduce(a1), reduce(a2), reduce(a3)]
+}
+
+/// The tail of a slice (fewer than [`LANES`] floats) as a zero-padded block, which the sums
+/// add whole: `+0.0` leaves every partial sum as it was (but a `-0.0` one, which becomes
+/// `+0.0`), and a tail added lane by lane with a run-time count could take the accumulators
+/// out of registers for the whole loop before it.
+#[inline(always)]
+fn padded(tail: &[f32]) -> [f32; LANES] {
+    let mut t = [0.0f32; LANES];
+    t[..tail.len()].copy_from_slice(tail);
+    t
 }
 
 #[inline(always)]

@@ -551,7 +551,15 @@ pub struct TrainWorkspace {
 }
 
 /// Largest micro-shard (samples) of the training pass; see [`TrainWorkspace`].
-pub const MICRO_BATCH: usize = 128;
+///
+/// An odd number of 16-sample blocks, on purpose. A buffer's feature stride is its row count
+/// (tokens × samples), and the per-block kernels (attention, LayerNorm) read one 64-byte line
+/// per feature and token of a block. At 128 samples the stride of an encoder buffer is 40 lines
+/// and of a decoder buffer 32, so those lines fall into 8 (encoder) or 2 (decoder) of the L1's
+/// 64 sets and evict each other; at 112 (35 and 28 lines) they spread over 64 and 16 sets.
+/// Attention alone ran 1.3–1.45× faster per sample at 112 than at 128 (the encoder's, 4 heads
+/// of 16), and the PPO step at the default minibatch of 1536 4–9 % faster (Zen 3).
+pub const MICRO_BATCH: usize = 112;
 
 /// Parameters per task of the slabs' sum.
 const SUM_CHUNK: usize = 16 * 1024;
@@ -589,7 +597,7 @@ impl Plan {
 
     /// Micro-shards for `b` samples: the fewest of at most `micro_cap` samples, rounded up to
     /// a multiple of the threads so that every thread gets as many (a minibatch of 384 on 2
-    /// threads is 4 shards of 96, not 128 + 128 + 128 with one thread idle for a third).
+    /// threads is 4 shards of 96, not 112 + 112 + 112 + 48 with one thread idle for a part).
     fn shards(b: usize, threads: usize, micro_cap: usize) -> usize {
         b.div_ceil(micro_cap.max(1)).next_multiple_of(threads.max(1)).max(1)
     }
@@ -855,7 +863,10 @@ mod tests {
         }
         // The default config's minibatch: 4 shards of 96 on 2 threads, not 3 of 128.
         assert_eq!(Plan::new(384, 2, MICRO_BATCH), Plan { micro: 96, count: 4, group: 1 });
-        // One thread cuts as before: 128 + 128 + 44, one group.
-        assert_eq!(Plan::new(300, 1, MICRO_BATCH), Plan { micro: 128, count: 3, group: 3 });
+        // One thread cuts whole micro-shards, then the rest: 112 + 112 + 76, one group.
+        assert_eq!(Plan::new(300, 1, MICRO_BATCH), Plan { micro: 112, count: 3, group: 3 });
+        // The default PPO minibatch (1536) on 2 threads: 14 shards of 112 (the last 80), each
+        // an odd number of lane blocks (see `MICRO_BATCH`), 7 per thread.
+        assert_eq!(Plan::new(1536, 2, MICRO_BATCH), Plan { micro: 112, count: 14, group: 3 });
     }
 }
