@@ -558,7 +558,7 @@ pub struct TrainWorkspace {
 /// and of a decoder buffer 32, so those lines fall into 8 (encoder) or 2 (decoder) of the L1's
 /// 64 sets and evict each other; at 112 (35 and 28 lines) they spread over 64 and 16 sets.
 /// Attention alone ran 1.3–1.45× faster per sample at 112 than at 128 (the encoder's, 4 heads
-/// of 16), and the PPO step at the default minibatch of 1536 4–9 % faster (Zen 3).
+/// of 16), and the PPO step at a minibatch of 1536 3–9 % faster (Zen 3).
 pub const MICRO_BATCH: usize = 112;
 
 /// Parameters per task of the slabs' sum.
