@@ -69,7 +69,7 @@ const GROUP: usize = 8;
 
 /// The group width for this CPU: [`GROUP`] with AVX-512 (a group's sums are 8 of the 32 zmm
 /// registers), half of it below (a block of 16 lanes is two ymm registers, and 8 blocks of
-/// sums took all 16 and spilled: the kernels ran 10–15 % faster at 4 on Zen 3). The width does
+/// sums took all 16 and spilled: each pass ran 3–12 % faster at 4 on Zen 3). The width does
 /// not change a bit of the results (each sum keeps its order).
 #[inline]
 fn group_width() -> usize {

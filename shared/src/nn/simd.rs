@@ -314,6 +314,30 @@ mod tests {
         fn dispatched_dot(a: &[f32], b: &[f32]) -> f32 { dot(a, b) }
     }
 
+    simd_fn! {
+        fn dispatched_sum4(a: [&[f32]; 4]) -> [f32; 4] { sum4(a) }
+    }
+
+    simd_fn! {
+        fn dispatched_sum(a: &[f32]) -> f32 { sum(a) }
+    }
+
+    /// `sum4` is four `sum`s to the bit, for lengths with and without a tail (the bias
+    /// gradient relies on it: its features go four at a time, the rest one at a time).
+    #[test]
+    fn sum4_gives_the_bits_of_four_sums() {
+        for len in 0..70 {
+            let rows: Vec<Vec<f32>> = (0..4).map(|u| (0..len).map(|i| ((i * 7 + u * 13) % 23) as f32 * 0.37 - 3.1).collect()).collect();
+            let got = dispatched_sum4(std::array::from_fn(|u| &rows[u][..]));
+            for u in 0..4 {
+                let want = dispatched_sum(&rows[u]);
+                assert_eq!(got[u].to_bits(), want.to_bits(), "len {len}, row {u}: {} vs {want}", got[u]);
+                let plain: f64 = rows[u].iter().map(|&x| x as f64).sum();
+                assert!((got[u] as f64 - plain).abs() < 1e-4 * plain.abs().max(1.0), "len {len}: {} vs {plain}", got[u]);
+            }
+        }
+    }
+
     #[test]
     fn exp_fast_matches_f64() {
         let mut worst = 0.0f64;

@@ -557,7 +557,7 @@ pub struct TrainWorkspace {
 /// per feature and token of a block. At 128 samples the stride of an encoder buffer is 40 lines
 /// and of a decoder buffer 32, so those lines fall into 8 (encoder) or 2 (decoder) of the L1's
 /// 64 sets and evict each other; at 112 (35 and 28 lines) they spread over 64 and 16 sets.
-/// Attention alone ran 1.3–1.45× faster per sample at 112 than at 128 (the encoder's, 4 heads
+/// Attention alone ran 1.3–1.4× faster per sample at 112 than at 128 (the encoder's, 4 heads
 /// of 16), and the PPO step at a minibatch of 1536 3–9 % faster (Zen 3).
 pub const MICRO_BATCH: usize = 112;
 
@@ -861,7 +861,7 @@ mod tests {
                 }
             }
         }
-        // The default config's minibatch: 4 shards of 96 on 2 threads, not 3 of 128.
+        // The default config's minibatch: 4 shards of 96 on 2 threads, not 112 + 112 + 112 + 48.
         assert_eq!(Plan::new(384, 2, MICRO_BATCH), Plan { micro: 96, count: 4, group: 1 });
         // One thread cuts whole micro-shards, then the rest: 112 + 112 + 76, one group.
         assert_eq!(Plan::new(300, 1, MICRO_BATCH), Plan { micro: 112, count: 3, group: 3 });
