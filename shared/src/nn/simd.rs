@@ -230,23 +230,19 @@ pub(crate) fn sum4(a: [&[f32]; 4]) -> [f32; 4] {
     let [r0, r1, r2, r3] = a;
     let (mut a0, mut a1, mut a2, mut a3) = ([0.0f32; LANES], [0.0f32; LANES], [0.0f32; LANES], [0.0f32; LANES]);
     let full = len - len % LANES;
-    for i in (0..full).step_by(LANES) {
-        let (x0, x1, x2, x3) = (load(r0, i), load(r1, i), load(r2, i), load(r3, i));
+    let mut add = |x0: &[f32; LANES], x1: &[f32; LANES], x2: &[f32; LANES], x3: &[f32; LANES]| {
         for l in 0..LANES {
             a0[l] += x0[l];
             a1[l] += x1[l];
             a2[l] += x2[l];
             a3[l] += x3[l];
         }
+    };
+    for i in (0..full).step_by(LANES) {
+        add(load(r0, i), load(r1, i), load(r2, i), load(r3, i));
     }
     if full < len {
-        let (x0, x1, x2, x3) = (padded(&r0[full..]), padded(&r1[full..]), padded(&r2[full..]), padded(&r3[full..]));
-        for l in 0..LANES {
-            a0[l] += x0[l];
-            a1[l] += x1[l];
-            a2[l] += x2[l];
-            a3[l] += x3[l];
-        }
+        add(&padded(&r0[full..]), &padded(&r1[full..]), &padded(&r2[full..]), &padded(&r3[full..]));
     }
     [reduce(a0), reduce(a1), reduce(a2), reduce(a3)]
 }

@@ -865,8 +865,8 @@ mod tests {
         assert_eq!(Plan::new(384, 2, MICRO_BATCH), Plan { micro: 96, count: 4, group: 1 });
         // One thread cuts whole micro-shards, then the rest: 112 + 112 + 76, one group.
         assert_eq!(Plan::new(300, 1, MICRO_BATCH), Plan { micro: 112, count: 3, group: 3 });
-        // The default PPO minibatch (1536) on 2 threads: 14 shards of 112 (the last 80), each
-        // an odd number of lane blocks (see `MICRO_BATCH`), 7 per thread.
+        // Seed 1's PPO minibatch (1536) on 2 threads: 14 shards of 112 (the last 80), each an
+        // odd number of lane blocks (see `MICRO_BATCH`), 7 per thread.
         assert_eq!(Plan::new(1536, 2, MICRO_BATCH), Plan { micro: 112, count: 14, group: 3 });
     }
 }
