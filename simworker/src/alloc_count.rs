@@ -1,9 +1,10 @@
 //! Test-only heap allocation counter (the unit tests' global allocator).
 //!
 //! Counts allocations made on *measured* threads (those that called [`measure_this_thread`],
-//! e.g. from a rayon pool's start handler), in two bins: inside rapier's physics step (wrapped by
+//! e.g. the threads of a [`measured_pool`]), in two bins: inside rapier's physics step (wrapped by
 //! [`world::World::step`](crate::world::World::step) in an [`in_rapier`] scope) and everywhere
-//! else. Other tests running concurrently on unmeasured threads do not disturb the counts.
+//! else. Other tests running concurrently on unmeasured threads do not disturb the counts, and
+//! one test measures at a time (the guard [`measured_pool`] returns).
 
 use std::alloc::{GlobalAlloc, Layout, System};
 use std::cell::Cell;
@@ -50,6 +51,15 @@ unsafe impl GlobalAlloc for Counting {
 
 #[global_allocator]
 static GLOBAL: Counting = Counting;
+
+/// A pool of `threads` measured threads, and a guard to hold while measuring with it: the
+/// counts are global, so two tests measuring at once would count each other's allocations.
+pub fn measured_pool(threads: usize) -> (std::sync::MutexGuard<'static, ()>, rayon::ThreadPool) {
+    static ONE_AT_A_TIME: std::sync::Mutex<()> = std::sync::Mutex::new(());
+    let guard = ONE_AT_A_TIME.lock().unwrap_or_else(std::sync::PoisonError::into_inner);
+    let pool = rayon::ThreadPoolBuilder::new().num_threads(threads).start_handler(|_| measure_this_thread()).build();
+    (guard, pool.expect("a rayon pool for the allocation tests"))
+}
 
 /// Counts this thread's allocations from now on.
 pub fn measure_this_thread() {

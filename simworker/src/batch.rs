@@ -448,11 +448,15 @@ mod tests {
     }
 
     /// Stepping allocates nothing outside rapier's own physics step, on a 2-thread pool,
-    /// through episode ends and resets. rapier's allocations are reported, not asserted.
+    /// through episode ends and resets; rapier itself allocates only when contacts begin (a new
+    /// contact manifold's point lists, in parry and rapier), under one allocation per physics
+    /// step where resets keep making new contacts. Anything rapier allocated every step (its
+    /// mass-matrix LU did 4 times per step, its solver sync and modified-body list once each,
+    /// before `vendor/rapier3d`'s patch) would break that bound.
     #[test]
-    fn stepping_allocates_nothing_outside_rapier() {
+    fn stepping_allocates_nothing_outside_rapier_and_rapier_only_for_new_contacts() {
         let cfg = EnvConfig { episode_length_s: 0.2, ..EnvConfig::default() }; // resets every 10 steps
-        let pool = rayon::ThreadPoolBuilder::new().num_threads(2).start_handler(|_| alloc_count::measure_this_thread()).build().unwrap();
+        let (_one_at_a_time, pool) = alloc_count::measured_pool(2);
         let mut batch = pool.install(|| BatchEnv::new(&cfg, 8, 3)).unwrap();
         let chunks: Vec<Vec<f32>> = (0..40).map(|s| random_actions(8, 2, s)).collect();
         // Warm up: rapier's internal buffers and rayon's queues reach their steady sizes.
@@ -474,6 +478,25 @@ mod tests {
         eprintln!("allocations in 20 chunks: ours {ours}, rapier {rapier} ({:.1} per physics step)", rapier as f64 / physics_steps as f64);
         assert!(batch.buffers().truncated.iter().any(|&t| t != 0), "the window must include resets");
         assert_eq!(ours, 0, "BatchEnv::step_chunk allocated outside rapier");
+        assert!(rapier < physics_steps, "rapier allocated {rapier} times in {physics_steps} physics steps");
+    }
+
+    /// While no contact begins (zero actions: the arm holds its pose, the cube rests on the
+    /// table; no episode ends), a physics step allocates nothing at all, rapier's included.
+    #[test]
+    fn steps_allocate_nothing_while_the_contacts_persist() {
+        let cfg = EnvConfig { episode_length_s: 100.0, ..EnvConfig::default() };
+        let (_one_at_a_time, pool) = alloc_count::measured_pool(2);
+        let mut batch = pool.install(|| BatchEnv::new(&cfg, 8, 3)).unwrap();
+        let hold = vec![0.0f32; 8 * 2 * ACT_DIM];
+        // Warm up: the cube settles on the table, the buffers reach their sizes.
+        pool.install(|| (0..100).for_each(|_| batch.step_chunk(&hold, 2, 0.99)));
+        let before = alloc_count::counts();
+        pool.install(|| (0..100).for_each(|_| batch.step_chunk(&hold, 2, 0.99)));
+        let after = alloc_count::counts();
+        assert!(batch.buffers().truncated.iter().all(|&t| t == 0) && batch.buffers().terminated.iter().all(|&t| t == 0));
+        let physics_steps = 100 * 8 * 2 * cfg.decimation as u64;
+        assert_eq!((after.0 - before.0, after.1 - before.1), (0, 0), "(ours, rapier's) allocations in {physics_steps} physics steps");
     }
 
     /// `step_chunk(k)` equals `k` single steps of the same env (same seed and index) with the

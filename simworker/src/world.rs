@@ -373,6 +373,47 @@ mod tests {
     use super::*;
     use rapier3d::na::{DMatrix, DVector};
 
+    /// The in-place LU rapier's multibodies factor their mass matrices with (patched in
+    /// `vendor/rapier3d`: nalgebra's `LU::new` allocated twice per factorization) gives the
+    /// bits of nalgebra's `LU::new(block).solve_mut` — pivoting, a zero column, a leading block
+    /// of a larger matrix, several right-hand sides — while one value is refactored at sizes
+    /// that change and come back.
+    #[test]
+    fn rapiers_in_place_lu_gives_nalgebras_bits() {
+        use rapier3d::dynamics::MassMatrixLu;
+        use rapier3d::na::LU;
+        let mut seed = 0x2545_f491_4f6c_dd1du64;
+        let mut rnd = move || {
+            seed = seed.wrapping_mul(6_364_136_223_846_793_005).wrapping_add(1_442_695_040_888_963_407);
+            ((seed >> 40) as f32 / (1u64 << 24) as f32) * 2.0 - 1.0
+        };
+        let mut lu = MassMatrixLu::default();
+        let mut pivoted = 0;
+        for (case, &(size, dim)) in [(1, 1), (3, 3), (9, 9), (12, 9), (9, 9), (5, 4), (2, 2), (9, 9), (16, 16)].iter().enumerate() {
+            let mut m = DMatrix::<f32>::from_fn(size, size, |_, _| rnd());
+            if case == 4 {
+                m.column_mut(3).fill(0.0); // singular: no pivot in column 3
+            }
+            if case == 7 {
+                // A mass matrix: symmetric, positive definite.
+                let a = m.clone();
+                m = &a * a.transpose() + DMatrix::<f32>::identity(size, size) * 0.1;
+            }
+            lu.factor(&m, dim);
+            let reference = LU::new(m.view((0, 0), (dim, dim)).into_owned());
+            let b = DMatrix::<f32>::from_fn(dim, 3, |_, _| rnd());
+            let (mut got, mut want) = (b.clone(), b.clone());
+            assert_eq!(lu.solve_mut(&mut got), reference.solve_mut(&mut want), "case {case}: the singular flag differs");
+            let (g, w): (Vec<u32>, Vec<u32>) = (got.iter().map(|x| x.to_bits()).collect(), want.iter().map(|x| x.to_bits()).collect());
+            assert_eq!(g, w, "case {case} ({size}x{size}, block {dim}): {got} against {want}");
+            let order = DVector::<f32>::from_fn(dim, |i, _| i as f32);
+            let mut permuted = order.clone();
+            reference.p().permute_rows(&mut permuted);
+            pivoted += (permuted != order) as usize;
+        }
+        assert!(pivoted >= 4, "only {pivoted} cases pivoted");
+    }
+
     /// The joint-space mass matrix rapier factors for the robot (rapier's own code, patched in
     /// `vendor/rapier3d`) is `M = Σᵢ Jᵢᵀ · diag(mᵢ, mᵢ, mᵢ, Iᵢ) · Jᵢ + diag(armature)`, summed here
     /// link by link from the public body jacobians, masses and world inertias: solving rapier's
