@@ -33,6 +33,15 @@ fn json_report_has_the_documented_keys() {
         }
         // The peak is measured at the instruction set the report names, on the CPU it names.
         assert_eq!(r["cpu"]["simd"], r["simd"], "{r}");
+        // Each pass's share of the peak is its GFLOP/s against the peak measured before its run
+        // (one run each here), on both threads; a share is a fraction, not a percentage.
+        for pass in ["infer", "train"] {
+            let f = |key: &str| r[format!("{pass}_{key}")].as_f64().unwrap_or_else(|| panic!("{pass}_{key} missing in {r}"));
+            let want = f("gflops") / (f("peak_gflops_per_thread") * 2.0);
+            assert!((f("of_peak") - want).abs() <= 1e-9 * want, "{pass}: {} against {want}", f("of_peak"));
+            assert!(f("of_peak_min") == f("of_peak") && f("of_peak_max") == f("of_peak"), "{r}");
+            assert!(f("of_peak") > 0.0 && f("of_peak") < 2.0, "{pass}: share of the peak {}", f("of_peak"));
+        }
     }
 }
 

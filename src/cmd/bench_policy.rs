@@ -10,9 +10,12 @@
 //!
 //! GFLOP/s are the model's counted matmul + attention FLOPs ([`ActorCritic::flops`]) times the
 //! rate, next to the machine's peak: the f32 GFLOP/s of fused multiply-adds at the vector width
-//! the loops run with, measured on this thread just before ([`shared::nn::simd_peak`]; the
-//! clock and the FMA units' width are not known in a VM, so the peak is not computed from them),
-//! times the threads. Progress goes to stderr, the result to stdout.
+//! the loops run with, measured on the pool just before each timed run ([`shared::nn::simd_peak`];
+//! the clock and the FMA units' width are not known in a VM, so the peak is not computed from
+//! them), times the threads. The share of the peak is taken run by run, each run against the
+//! peak measured right before it, so that a neighbour slowing the machine for a while slows both
+//! sides of the ratio; its median and spread are reported. Progress goes to stderr, the result
+//! to stdout.
 
 use std::time::{Duration, Instant};
 
@@ -102,6 +105,23 @@ struct Rate {
     max: f64,
     /// Median items per CPU-second of this process (all threads), if measurable.
     cpu_median: Option<f64>,
+    /// Each run's items per second, in run order.
+    runs: Vec<f64>,
+    /// The FMA peak (GFLOP/s per thread) measured just before each run, in run order.
+    peaks: Vec<f64>,
+}
+
+impl Rate {
+    /// The median peak measured before the runs (GFLOP/s per thread).
+    fn peak(&self) -> f64 {
+        median(self.peaks.clone()).0
+    }
+
+    /// Each run's share of the peak measured just before it (`flops` per item, on `threads`
+    /// threads): median, min, max.
+    fn of_peak(&self, flops: u64, threads: usize) -> (f64, f64, f64) {
+        median(self.runs.iter().zip(&self.peaks).map(|(r, p)| r * flops as f64 / 1e9 / (p * threads as f64)).collect())
+    }
 }
 
 fn median(mut v: Vec<f64>) -> (f64, f64, f64) {
@@ -121,14 +141,16 @@ fn cpu_seconds() -> Option<f64> {
 }
 
 /// Runs `step` (which handles `units` items) repeatedly for `seconds`, `repeat` times, after a
-/// warm-up; returns the rates of the runs.
+/// warm-up, each run after a measurement of the FMA peak on this thread; returns the rates of
+/// the runs and the peaks.
 fn measure(what: &str, units: usize, seconds: f64, repeat: usize, mut step: impl FnMut() -> anyhow::Result<()>) -> anyhow::Result<Rate> {
     let warm = Instant::now();
     while warm.elapsed() < Duration::from_secs_f64((seconds / 4.0).min(0.5)) {
         step()?;
     }
-    let (mut wall, mut cpu) = (Vec::with_capacity(repeat), Vec::with_capacity(repeat));
+    let (mut wall, mut cpu, mut peaks) = (Vec::with_capacity(repeat), Vec::with_capacity(repeat), Vec::with_capacity(repeat));
     for r in 0..repeat {
+        peaks.push(shared::nn::simd_peak());
         let (t0, c0, mut n) = (Instant::now(), cpu_seconds(), 0usize);
         while t0.elapsed().as_secs_f64() < seconds {
             step()?;
@@ -137,16 +159,17 @@ fn measure(what: &str, units: usize, seconds: f64, repeat: usize, mut step: impl
         let rate = (n * units) as f64 / t0.elapsed().as_secs_f64();
         let cpu_rate = c0.zip(cpu_seconds()).map(|(a, b)| (n * units) as f64 / (b - a).max(1e-9));
         eprintln!(
-            "  {what} run {}/{repeat}: {rate:.0}/s wall, {}/s CPU ({n} calls)",
+            "  {what} run {}/{repeat}: {rate:.0}/s wall, {}/s CPU ({n} calls; FMA peak just before: {:.1} GFLOP/s per thread)",
             r + 1,
-            cpu_rate.map_or("?".into(), |c| format!("{c:.0}"))
+            cpu_rate.map_or("?".into(), |c| format!("{c:.0}")),
+            peaks[r]
         );
         wall.push(rate);
         cpu.extend(cpu_rate);
     }
-    let (median_w, min, max) = median(wall);
+    let (median_w, min, max) = median(wall.clone());
     let cpu_median = (cpu.len() == repeat).then(|| median(cpu).0);
-    Ok(Rate { median: median_w, min, max, cpu_median })
+    Ok(Rate { median: median_w, min, max, cpu_median, runs: wall, peaks })
 }
 
 /// Runs the command.
@@ -248,7 +271,8 @@ pub fn run(args: Args) -> anyhow::Result<()> {
         Some(rate)
     };
 
-    let (simd, peak) = (shared::nn::simd_level_name(), pool.install(shared::nn::simd_peak));
+    let simd = shared::nn::simd_level_name();
+    let peak = median(infer.iter().chain(&train).flat_map(|r| r.peaks.iter().copied()).collect()).0;
     let gflops = |rate: &Rate, per: u64| rate.median * per as f64 / 1e9;
     if args.json {
         let mut o = serde_json::json!({
@@ -275,6 +299,9 @@ pub fn run(args: Args) -> anyhow::Result<()> {
             o["infer_chunks_per_s_min"] = r.min.into();
             o["infer_chunks_per_s_max"] = r.max.into();
             o["infer_gflops"] = gflops(r, flops.infer_per_chunk).into();
+            let (share, lo, hi) = r.of_peak(flops.infer_per_chunk, args.threads);
+            o["infer_peak_gflops_per_thread"] = r.peak().into();
+            (o["infer_of_peak"], o["infer_of_peak_min"], o["infer_of_peak_max"]) = (share.into(), lo.into(), hi.into());
         }
         if let Some(r) = &train {
             o["train_samples_per_s"] = r.median.into();
@@ -284,12 +311,23 @@ pub fn run(args: Args) -> anyhow::Result<()> {
             // The FLOP count is the full step's: a partial backward does less, so no GFLOP/s.
             if args.trainable == TrainablePart::All {
                 o["train_gflops"] = gflops(r, flops.train_step_per_sample).into();
+                let (share, lo, hi) = r.of_peak(flops.train_step_per_sample, args.threads);
+                o["train_peak_gflops_per_thread"] = r.peak().into();
+                (o["train_of_peak"], o["train_of_peak_min"], o["train_of_peak_max"]) = (share.into(), lo.into(), hi.into());
             }
         }
         println!("{o}");
     } else {
-        let peak_all = peak * args.threads as f64;
-        let pct = |g: f64| format!(" ({:.0}% of {peak_all:.0} GFLOP/s, the measured {simd} FMA peak)", 100.0 * g / peak_all);
+        let pct = |r: &Rate, per: u64| {
+            let (share, lo, hi) = r.of_peak(per, args.threads);
+            let peak_all = r.peak() * args.threads as f64;
+            format!(
+                " ({:.0}% [{:.0} – {:.0}] of {peak_all:.0} GFLOP/s, the {simd} FMA peak measured before each run)",
+                100.0 * share,
+                100.0 * lo,
+                100.0 * hi
+            )
+        };
         println!("preset {} k={k} ({} params), {} thread(s)", args.preset, model.num_params(), args.threads);
         if let Some(r) = &infer {
             let g = gflops(r, flops.infer_per_chunk);
@@ -299,14 +337,14 @@ pub fn run(args: Args) -> anyhow::Result<()> {
                 r.median,
                 r.min,
                 r.max,
-                pct(g),
+                pct(r, flops.infer_per_chunk),
                 r.cpu_median.map_or("?".into(), |c| format!("{c:.0}"))
             );
         }
         if let Some(r) = &train {
             let g = gflops(r, flops.train_step_per_sample);
             let gf = if args.trainable == TrainablePart::All {
-                format!("  {g:.1} GFLOP/s{}", pct(g))
+                format!("  {g:.1} GFLOP/s{}", pct(r, flops.train_step_per_sample))
             } else {
                 format!(" (trainable: {:?})", args.trainable)
             };
