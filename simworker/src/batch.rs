@@ -453,32 +453,80 @@ mod tests {
     /// step where resets keep making new contacts. Anything rapier allocated every step (its
     /// mass-matrix LU did 4 times per step, its solver sync and modified-body list once each,
     /// before `vendor/rapier3d`'s patch) would break that bound.
+    /// Steps `batch` for `warm_up` chunks, then counts the allocations of `measured` chunks:
+    /// `(ours, rapier's and parry's, physics steps)`. `act(chunk, obs, actions)` fills one
+    /// chunk of `k` actions per env.
+    fn count_allocations(
+        batch: &mut BatchEnv,
+        pool: &rayon::ThreadPool,
+        k: usize,
+        (warm_up, measured): (usize, usize),
+        mut act: impl FnMut(usize, &BatchBuffers, &mut [f32]),
+    ) -> (u64, u64, u64) {
+        let mut actions = vec![0.0f32; batch.num_envs() * k * ACT_DIM];
+        let mut run = |batch: &mut BatchEnv, chunks: std::ops::Range<usize>| {
+            for c in chunks {
+                act(c, batch.buffers(), &mut actions);
+                pool.install(|| batch.step_chunk(&actions, k, 0.99));
+            }
+        };
+        run(batch, 0..warm_up);
+        let before = alloc_count::counts();
+        run(batch, warm_up..warm_up + measured);
+        let after = alloc_count::counts();
+        let physics_steps = (measured * batch.num_envs() * k) as u64 * batch.config().decimation as u64;
+        (after.0 - before.0, after.1 - before.1, physics_steps)
+    }
+
+    /// Through episode resets and contacts that begin and end (random actions, 10-step
+    /// episodes): nothing of ours allocates, and rapier with parry allocates less than once per
+    /// 1,000 physics steps — only to grow a buffer past its largest size so far (its pool of
+    /// retired contact pairs, a collider's pair list, parry's tree-optimisation queue). Before
+    /// 2026-12-23 it allocated 0.4 times per physics step: parry's cuboid–cuboid manifold cloned
+    /// its points on every full update (`contacts`), rapier built its list of touch transitions
+    /// and of new broad-phase pairs afresh whenever it had one.
     #[test]
-    fn stepping_allocates_nothing_outside_rapier_and_rapier_only_for_new_contacts() {
+    fn stepping_allocates_only_to_grow_rapiers_buffers_through_resets() {
         let cfg = EnvConfig { episode_length_s: 0.2, ..EnvConfig::default() }; // resets every 10 steps
         let (_one_at_a_time, pool) = alloc_count::measured_pool(2);
         let mut batch = pool.install(|| BatchEnv::new(&cfg, 8, 3)).unwrap();
-        let chunks: Vec<Vec<f32>> = (0..40).map(|s| random_actions(8, 2, s)).collect();
-        // Warm up: rapier's internal buffers and rayon's queues reach their steady sizes.
-        pool.install(|| {
-            for a in &chunks[..20] {
-                batch.step_chunk(a, 2, 0.99);
-            }
-        });
-        let before = alloc_count::counts();
-        pool.install(|| {
-            for a in &chunks[20..] {
-                batch.step_chunk(a, 2, 0.99);
-            }
-        });
-        let after = alloc_count::counts();
-        let ours = after.0 - before.0;
-        let rapier = after.1 - before.1;
-        let physics_steps = 20 * 8 * 2 * cfg.decimation as u64;
-        eprintln!("allocations in 20 chunks: ours {ours}, rapier {rapier} ({:.1} per physics step)", rapier as f64 / physics_steps as f64);
+        // Warm-up: rapier's buffers and rayon's queues reach their usual sizes.
+        let (ours, rapier, physics_steps) =
+            count_allocations(&mut batch, &pool, 2, (100, 300), |c, _, a| a.copy_from_slice(&random_actions(8, 2, c as u64)));
+        eprintln!("allocations in 300 chunks: ours {ours}, rapier's {rapier} in {physics_steps} physics steps");
         assert!(batch.buffers().truncated.iter().any(|&t| t != 0), "the window must include resets");
         assert_eq!(ours, 0, "BatchEnv::step_chunk allocated outside rapier");
-        assert!(rapier < physics_steps, "rapier allocated {rapier} times in {physics_steps} physics steps");
+        assert!(rapier * 1000 < physics_steps, "rapier allocated {rapier} times in {physics_steps} physics steps");
+    }
+
+    /// Through the expert's grasps and lifts, where the pads' and the cube's boxes shift
+    /// against each other while they touch (full updates of cuboid–cuboid manifolds, 1.1
+    /// allocations per physics step before `contacts`), with the cube kept awake: less than once
+    /// per 100 physics steps (growing buffers, most of them the arm's contact jacobians as more
+    /// pad contacts appear). With the cube allowed to sleep (the default), rapier's island
+    /// manager allocates when it falls asleep and when the pads wake it: ~0.07 per physics step
+    /// here, not counted by this test.
+    #[test]
+    fn stepping_allocates_only_to_grow_rapiers_buffers_through_grasps() {
+        let mut cfg = EnvConfig { episode_length_s: 3.0, ..EnvConfig::default() };
+        cfg.scene.cube_can_sleep = false;
+        let (_one_at_a_time, pool) = alloc_count::measured_pool(2);
+        let mut batch = pool.install(|| BatchEnv::new(&cfg, 8, 4)).unwrap();
+        let mut expert = crate::expert::Expert::new(&cfg, batch.model(), 8, 4, 0.1);
+        let mut holding = 0u64;
+        // Warm-up: one episode; then three.
+        let (ours, rapier, physics_steps) = count_allocations(&mut batch, &pool, 1, (150, 450), |_, b, a| {
+            for i in (0..8).filter(|&i| b.done(i)) {
+                expert.episode_ended(i);
+            }
+            holding +=
+                (0..8).filter(|&i| matches!(expert.phase(i), crate::expert::Phase::Lift | crate::expert::Phase::Carry)).count() as u64;
+            expert.act(&b.obs, a);
+        });
+        eprintln!("allocations in 450 steps: ours {ours}, rapier's {rapier} in {physics_steps} physics steps; {holding} env-steps holding the cube");
+        assert!(holding > 450, "the window must include lifts ({holding} env-steps holding the cube)");
+        assert_eq!(ours, 0, "BatchEnv::step_chunk allocated outside rapier");
+        assert!(rapier * 100 < physics_steps, "rapier allocated {rapier} times in {physics_steps} physics steps");
     }
 
     /// While no contact begins (zero actions: the arm holds its pose, the cube rests on the

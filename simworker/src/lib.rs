@@ -44,11 +44,13 @@
 //!
 //! # Allocation
 //!
-//! Stepping allocates nothing of its own (buffers are sized at construction; a unit test counts
-//! heap allocations around `BatchEnv::step_chunk` with rapier's step excluded and asserts zero).
-//! rapier 0.36 itself still allocates small temporaries in every physics step (the multibody's
-//! LU factor copies and solver velocity vectors); those are counted and reported by the same
-//! test.
+//! Stepping allocates nothing of its own (buffers are sized at construction; unit tests in
+//! `batch` count heap allocations around `BatchEnv::step_chunk`, rapier's step in a bin of its
+//! own, and assert zero for ours). rapier (patched, `vendor/README.md`) with parry allocates
+//! nothing while the contacts persist, and through resets and grasps only to grow a buffer past
+//! its largest size so far; the cuboid–cuboid manifolds come from [`contacts`], parry's code
+//! without its per-update copy to the heap. What still allocates: rapier's island manager when
+//! the cube falls asleep or is woken.
 
 #![warn(missing_docs)]
 
@@ -56,6 +58,7 @@
 mod alloc_count;
 
 pub mod batch;
+pub mod contacts;
 pub mod env;
 pub mod error;
 pub mod expert;

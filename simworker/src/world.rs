@@ -83,6 +83,7 @@ impl World {
     /// [`World::set_robot_state`] and [`World::set_cube`] before stepping.
     pub fn new(cfg: &EnvConfig, model: &RobotModel) -> Result<Self, EnvError> {
         let mut physics = PhysicsWorld::new();
+        physics.narrow_phase = crate::contacts::narrow_phase();
         physics.gravity = Vector::new(0.0, 0.0, -cfg.scene.gravity);
         configure(&mut physics.integration_parameters, cfg);
 
