@@ -8,8 +8,8 @@
 //! surviving contact's warm-start impulses over to the new points. That clone was the largest
 //! share of the physics step's heap allocations through episode resets (3 of every 4).
 //! [`contact_manifold_cuboid_cuboid`] is parry 0.31's function with the old points copied into a
-//! stack buffer instead — the same operations in the same order, so the same manifold to the bit
-//! (tested against parry's below). Every other shape pair and every other query goes on to
+//! buffer that keeps its capacity (one per thread) instead — the same operations in the same
+//! order, so the same manifold to the bit (tested against parry's below). Every other shape pair and every other query goes on to
 //! parry's [`DefaultQueryDispatcher`] (a [`QueryDispatcher::chain`]: `Unsupported` here means "ask
 //! the next one").
 //!
@@ -34,17 +34,15 @@ pub fn narrow_phase() -> NarrowPhase {
 #[derive(Clone, Copy, Debug, Default)]
 pub struct LiftDispatcher;
 
-/// Old points kept on the stack during a full update. A cuboid–cuboid manifold holds at most
-/// 8 (two clipped quads); a longer list falls back to a heap copy.
-const STACK_POINTS: usize = 16;
-
-/// parry 0.31's `contact_manifold_cuboid_cuboid` (3D), with the old points on the stack.
+/// parry 0.31's `contact_manifold_cuboid_cuboid` (3D), with the old points copied into `old`,
+/// a buffer that keeps its capacity from call to call, instead of a fresh `Vec`.
 pub fn contact_manifold_cuboid_cuboid<M, C: Default + Copy>(
     pos12: &Pose,
     cuboid1: &Cuboid,
     cuboid2: &Cuboid,
     prediction: Real,
     manifold: &mut ContactManifold<M, C>,
+    old: &mut Vec<TrackedContact<C>>,
 ) {
     if manifold.try_update_contacts(pos12) {
         return;
@@ -76,11 +74,9 @@ pub fn contact_manifold_cuboid_cuboid<M, C: Default + Copy>(
         best_sep = sep3;
     }
 
-    // The old points, for the impulse transfer (parry clones them into a `Vec`).
-    let n_old = manifold.points.len();
-    let stack: Option<[TrackedContact<C>; STACK_POINTS]> =
-        (1..=STACK_POINTS).contains(&n_old).then(|| std::array::from_fn(|i| manifold.points[i.min(n_old - 1)]));
-    let heap = if n_old > STACK_POINTS { manifold.points.clone() } else { Vec::new() };
+    // The old points, for the impulse transfer (parry clones them into a new `Vec`).
+    old.clear();
+    old.extend_from_slice(&manifold.points);
     manifold.clear();
 
     let local_n2 = pos21.rotation * -best_sep.1;
@@ -92,10 +88,13 @@ pub fn contact_manifold_cuboid_cuboid<M, C: Default + Copy>(
     manifold.local_n2 = local_n2;
 
     // Transfer the impulses.
-    manifold.match_contacts(match &stack {
-        Some(stack) => &stack[..n_old],
-        None => &heap,
-    });
+    manifold.match_contacts(old);
+}
+
+thread_local! {
+    /// [`contact_manifold_cuboid_cuboid`]'s buffer of old points, one per thread (the narrow
+    /// phase of an env runs on the thread that steps it).
+    static OLD_POINTS: std::cell::RefCell<Vec<TrackedContact<ContactData>>> = const { std::cell::RefCell::new(Vec::new()) };
 }
 
 impl PersistentQueryDispatcher<ContactManifoldData, ContactData> for LiftDispatcher {
@@ -115,7 +114,7 @@ impl PersistentQueryDispatcher<ContactManifoldData, ContactData> for LiftDispatc
         if manifolds.is_empty() {
             manifolds.push(ContactManifold::new());
         }
-        contact_manifold_cuboid_cuboid(pos12, c1, c2, prediction, &mut manifolds[0]);
+        OLD_POINTS.with_borrow_mut(|old| contact_manifold_cuboid_cuboid(pos12, c1, c2, prediction, &mut manifolds[0], old));
         Ok(())
     }
 
@@ -132,7 +131,7 @@ impl PersistentQueryDispatcher<ContactManifoldData, ContactData> for LiftDispatc
         let (Some(c1), Some(c2)) = (g1.as_cuboid(), g2.as_cuboid()) else {
             return Err(Unsupported);
         };
-        contact_manifold_cuboid_cuboid(pos12, c1, c2, prediction, manifold);
+        OLD_POINTS.with_borrow_mut(|old| contact_manifold_cuboid_cuboid(pos12, c1, c2, prediction, manifold, old));
         Ok(())
     }
 }
@@ -196,6 +195,7 @@ mod tests {
             let mut t = Vector::new(rng.random_range(-1.0..1.0), rng.random_range(-1.0..1.0), rng.random_range(-1.0..1.0)) * reach * 0.6;
             let mut r = Vector::new(rng.random_range(-3.0..3.0), rng.random_range(-3.0..3.0), rng.random_range(-3.0..3.0));
             let (mut theirs, mut ours) = (ContactManifold::<(), ContactData>::new(), ContactManifold::<(), ContactData>::new());
+            let mut old = Vec::new();
             for step in 0..40 {
                 // Mostly small moves (kept contacts), sometimes a jump (a full update).
                 let scale = if rng.random_bool(0.2) { 0.2 } else { 2e-4 };
@@ -204,7 +204,7 @@ mod tests {
                 let pos12 = Pose::new(t, r);
                 let had = theirs.points.len();
                 parrys(&pos12, &c1, &c2, 0.01, &mut theirs);
-                contact_manifold_cuboid_cuboid(&pos12, &c1, &c2, 0.01, &mut ours);
+                contact_manifold_cuboid_cuboid(&pos12, &c1, &c2, 0.01, &mut ours, &mut old);
                 assert_eq!(format!("{theirs:?}"), format!("{ours:?}"), "step {step}");
                 full_updates += (had > 0 && scale > 1e-3) as usize;
                 carried += ours.points.iter().filter(|p| p.data.impulse != 0.0).count();
