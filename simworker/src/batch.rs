@@ -447,12 +447,6 @@ mod tests {
             .collect()
     }
 
-    /// Stepping allocates nothing outside rapier's own physics step, on a 2-thread pool,
-    /// through episode ends and resets; rapier itself allocates only when contacts begin (a new
-    /// contact manifold's point lists, in parry and rapier), under one allocation per physics
-    /// step where resets keep making new contacts. Anything rapier allocated every step (its
-    /// mass-matrix LU did 4 times per step, its solver sync and modified-body list once each,
-    /// before `vendor/rapier3d`'s patch) would break that bound.
     /// Steps `batch` for `warm_up` chunks, then counts the allocations of `measured` chunks:
     /// `(ours, rapier's and parry's, physics steps)`. `act(chunk, obs, actions)` fills one
     /// chunk of `k` actions per env.

@@ -9,7 +9,8 @@
 //! - [`robot`]: the URDF (`assets/franka_panda.urdf`, embedded; or an override file) parsed and
 //!   validated into a [`robot::RobotModel`]; errors name the file and the element.
 //! - [`world`]: one env's rapier world — the robot as one multibody with PD drives, gravity
-//!   compensation and coupled fingers, the table, the cube.
+//!   compensation and coupled fingers, the table, the cube; [`contacts`], its narrow phase's
+//!   cuboid–cuboid manifolds without parry's per-update allocation.
 //! - [`env`]: [`env::LiftEnv`], one env's control step as named, timed stages (apply action →
 //!   physics → observe → reward → done → reset), its observation, RNG and episode bookkeeping.
 //! - [`reward`]: the reward terms and the curriculum, as pure functions.
