@@ -9,9 +9,9 @@
 //! share of the physics step's heap allocations through episode resets (3 of every 4).
 //! [`contact_manifold_cuboid_cuboid`] is parry 0.31's function with the old points copied into a
 //! buffer that keeps its capacity (one per thread) instead — the same operations in the same
-//! order, so the same manifold to the bit (tested against parry's below). Every other shape pair and every other query goes on to
-//! parry's [`DefaultQueryDispatcher`] (a [`QueryDispatcher::chain`]: `Unsupported` here means "ask
-//! the next one").
+//! order, so the same manifold to the bit (tested against parry's below). Every other shape pair
+//! and every other query goes on to parry's [`DefaultQueryDispatcher`] (a
+//! [`QueryDispatcher::chain`]: `Unsupported` here means "ask the next one").
 //!
 //! Written here rather than patched into a vendored parry: the function is ~40 lines over parry's
 //! public API, and parry's dispatcher is made to be extended this way.
@@ -108,14 +108,13 @@ impl PersistentQueryDispatcher<ContactManifoldData, ContactData> for LiftDispatc
         _workspace: &mut Option<ContactManifoldsWorkspace>,
     ) -> Result<(), Unsupported> {
         // parry's path for two convex, non-composite shapes: one manifold, made on first use.
-        let (Some(c1), Some(c2)) = (g1.as_cuboid(), g2.as_cuboid()) else {
+        if g1.as_cuboid().is_none() || g2.as_cuboid().is_none() {
             return Err(Unsupported);
-        };
+        }
         if manifolds.is_empty() {
             manifolds.push(ContactManifold::new());
         }
-        OLD_POINTS.with_borrow_mut(|old| contact_manifold_cuboid_cuboid(pos12, c1, c2, prediction, &mut manifolds[0], old));
-        Ok(())
+        self.contact_manifold_convex_convex(pos12, g1, g2, None, None, prediction, &mut manifolds[0])
     }
 
     fn contact_manifold_convex_convex(
