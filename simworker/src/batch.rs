@@ -448,19 +448,19 @@ mod tests {
     }
 
     /// Steps `batch` for `warm_up` chunks, then counts the allocations of `measured` chunks:
-    /// `(ours, rapier's and parry's, physics steps)`. `act(chunk, obs, actions)` fills one
+    /// `(ours, rapier's and parry's, physics steps)`. `act(chunk, batch, actions)` fills one
     /// chunk of `k` actions per env.
     fn count_allocations(
         batch: &mut BatchEnv,
         pool: &rayon::ThreadPool,
         k: usize,
         (warm_up, measured): (usize, usize),
-        mut act: impl FnMut(usize, &BatchBuffers, &mut [f32]),
+        mut act: impl FnMut(usize, &BatchEnv, &mut [f32]),
     ) -> (u64, u64, u64) {
         let mut actions = vec![0.0f32; batch.num_envs() * k * ACT_DIM];
         let mut run = |batch: &mut BatchEnv, chunks: std::ops::Range<usize>| {
             for c in chunks {
-                act(c, batch.buffers(), &mut actions);
+                act(c, batch, &mut actions);
                 pool.install(|| batch.step_chunk(&actions, k, 0.99));
             }
         };
@@ -497,9 +497,10 @@ mod tests {
     /// against each other while they touch (full updates of cuboid–cuboid manifolds, 1.1
     /// allocations per physics step before `contacts`), with the cube kept awake: less than once
     /// per 100 physics steps (growing buffers, most of them the arm's contact jacobians as more
-    /// pad contacts appear). With the cube allowed to sleep (the default), rapier's island
-    /// manager allocates when it falls asleep and when the pads wake it: ~0.07 per physics step
-    /// here, not counted by this test.
+    /// pad contacts appear). With the cube allowed to sleep (the default) the same window counts
+    /// ~113 (537 before 2026-12-24, when rapier's island manager allocated whenever the cube fell
+    /// asleep and the pads woke it): more buffers growing, which the next test lets reach their
+    /// sizes first.
     #[test]
     fn stepping_allocates_only_to_grow_rapiers_buffers_through_grasps() {
         let mut cfg = EnvConfig { episode_length_s: 3.0, ..EnvConfig::default() };
@@ -510,17 +511,59 @@ mod tests {
         let mut holding = 0u64;
         // Warm-up: one episode; then three.
         let (ours, rapier, physics_steps) = count_allocations(&mut batch, &pool, 1, (150, 450), |_, b, a| {
-            for i in (0..8).filter(|&i| b.done(i)) {
+            for i in (0..8).filter(|&i| b.buffers().done(i)) {
                 expert.episode_ended(i);
             }
             holding +=
                 (0..8).filter(|&i| matches!(expert.phase(i), crate::expert::Phase::Lift | crate::expert::Phase::Carry)).count() as u64;
-            expert.act(&b.obs, a);
+            expert.act(&b.buffers().obs, a);
         });
         eprintln!("allocations in 450 steps: ours {ours}, rapier's {rapier} in {physics_steps} physics steps; {holding} env-steps holding the cube");
         assert!(holding > 450, "the window must include lifts ({holding} env-steps holding the cube)");
         assert_eq!(ours, 0, "BatchEnv::step_chunk allocated outside rapier");
         assert!(rapier * 100 < physics_steps, "rapier allocated {rapier} times in {physics_steps} physics steps");
+    }
+
+    /// The same with the cube allowed to sleep (the default): it falls asleep whenever it rests
+    /// on the table long enough, the pads (or a reset) wake it, and rapier's island manager moves
+    /// it out of and back into the awake island each time. Once the manager's lists and its pools
+    /// of retired islands reached their sizes that allocates nothing: what is left are buffers
+    /// growing to a new largest size, as with the cube kept awake, after more episodes of warm-up
+    /// (each world's first island splits size the split's workspace). Under 1 per 100 physics
+    /// steps and under one per sleep or wake-up (47 for 80 of each); before 2026-12-24, 11–13
+    /// per sleep and wake-up (1,049 here, 537 in the window of the grasp test above).
+    #[test]
+    fn stepping_allocates_only_to_grow_rapiers_buffers_through_sleep_and_wake_up() {
+        let cfg = EnvConfig { episode_length_s: 3.0, ..EnvConfig::default() };
+        assert!(cfg.scene.cube_can_sleep);
+        let (_one_at_a_time, pool) = alloc_count::measured_pool(2);
+        let mut batch = pool.install(|| BatchEnv::new(&cfg, 8, 4)).unwrap();
+        let mut expert = crate::expert::Expert::new(&cfg, batch.model(), 8, 4, 0.1);
+        let (mut asleep, mut fell_asleep, mut woken, mut holding) = ([false; 8], 0u64, 0u64, 0u64);
+        // Warm-up: four episodes; then six.
+        let warm_up = 600;
+        let (ours, rapier, physics_steps) = count_allocations(&mut batch, &pool, 1, (warm_up, 900), |c, b, a| {
+            for i in (0..8).filter(|_| c >= warm_up) {
+                let sleeping = b.env(i).cube_is_sleeping();
+                fell_asleep += (sleeping && !asleep[i]) as u64;
+                woken += (!sleeping && asleep[i]) as u64;
+                asleep[i] = sleeping;
+                holding += matches!(expert.phase(i), crate::expert::Phase::Lift | crate::expert::Phase::Carry) as u64;
+            }
+            for i in (0..8).filter(|&i| b.buffers().done(i)) {
+                expert.episode_ended(i);
+            }
+            expert.act(&b.buffers().obs, a);
+        });
+        eprintln!(
+            "allocations in 900 steps: ours {ours}, rapier's {rapier} in {physics_steps} physics steps; the cube fell \
+             asleep {fell_asleep} times and was woken {woken} times; {holding} env-steps holding it"
+        );
+        assert!(fell_asleep >= 16 && woken >= 16, "the cube fell asleep {fell_asleep} times and was woken {woken} times");
+        assert!(holding > 900, "the window must include lifts ({holding} env-steps holding the cube)");
+        assert_eq!(ours, 0, "BatchEnv::step_chunk allocated outside rapier");
+        assert!(rapier * 100 < physics_steps, "rapier allocated {rapier} times in {physics_steps} physics steps");
+        assert!(rapier < fell_asleep + woken, "rapier allocated {rapier} times for {} sleeps and wake-ups", fell_asleep + woken);
     }
 
     /// While no contact begins (zero actions: the arm holds its pose, the cube rests on the

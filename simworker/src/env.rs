@@ -356,6 +356,11 @@ impl LiftEnv {
         self.world.cube_pose()
     }
 
+    /// Whether the physics has put the cube to sleep (see `scene.cube_can_sleep`).
+    pub fn cube_is_sleeping(&self) -> bool {
+        self.world.cube_is_sleeping()
+    }
+
     /// TCP position (base frame, m) as of the last observation.
     pub fn tcp_position(&self) -> Vector {
         self.measured.tcp

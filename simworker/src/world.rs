@@ -329,6 +329,11 @@ impl World {
         *self.physics.bodies[self.cube].position()
     }
 
+    /// Whether rapier has put the cube to sleep (at rest long enough, if `scene.cube_can_sleep`).
+    pub fn cube_is_sleeping(&self) -> bool {
+        self.physics.bodies[self.cube].is_sleeping()
+    }
+
     /// The cube's linear velocity (m/s).
     pub fn cube_linvel(&self) -> Vector {
         self.physics.bodies[self.cube].linvel()
