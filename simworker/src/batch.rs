@@ -498,7 +498,7 @@ mod tests {
     /// allocations per physics step before `contacts`), with the cube kept awake: less than once
     /// per 100 physics steps (growing buffers, most of them the arm's contact jacobians as more
     /// pad contacts appear). With the cube allowed to sleep (the default) the same window counts
-    /// ~113 (537 before 2026-12-24, when rapier's island manager allocated whenever the cube fell
+    /// ~113 (537 before 2026-12-23, when rapier's island manager allocated whenever the cube fell
     /// asleep and the pads woke it): more buffers growing, which the next test lets reach their
     /// sizes first.
     #[test]
@@ -530,7 +530,7 @@ mod tests {
     /// of retired islands reached their sizes that allocates nothing: what is left are buffers
     /// growing to a new largest size, as with the cube kept awake, after more episodes of warm-up
     /// (each world's first island splits size the split's workspace). Under 1 per 100 physics
-    /// steps and under one per sleep or wake-up (47 for 80 of each); before 2026-12-24, 11–13
+    /// steps and under one per sleep or wake-up (47 for 80 of each); before 2026-12-23, 11–13
     /// per sleep and wake-up (1,049 here, 537 in the window of the grasp test above).
     #[test]
     fn stepping_allocates_only_to_grow_rapiers_buffers_through_sleep_and_wake_up() {
