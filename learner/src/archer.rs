@@ -313,7 +313,7 @@ impl Archer {
         let heads = self.model.forward_train(&mut self.ws, obs, act, true)?;
         self.hg.zero();
         let hg = &mut self.hg;
-        let q_loss = value_loss(heads.q, &self.y[..b], None, c.q_coef, &mut hg.q[..b]);
+        let q_loss = value_loss(heads.q, &self.y[..b], None, c.q_coef, b, &mut hg.q[..b]);
         let v_loss = expectile_loss(heads.value, &self.q_bar[..b], c.expectile, c.v_coef, &mut hg.value[..b]);
         for i in 0..b {
             self.adv[i] = self.q_bar[i] - heads.value[i];

@@ -10,7 +10,8 @@
 //! 2. **epochs × minibatches** — for a random permutation of all (segment, step, env)
 //!    samples: gather the minibatch, one teacher-forced pass for log π(chunk | s), V and the
 //!    entropy, the clipped surrogate + (clipped) value loss − entropy bonus (on the entropy
-//!    per control step), backward, AdamW
+//!    per control step), backward (the three micro-shard by micro-shard:
+//!    [`ActorCritic::train_step`](shared::nn::ActorCritic::train_step)), AdamW
 //!    with gradient-norm clipping; the adaptive-KL rule adjusts the learning rates after every
 //!    minibatch (rsl_rl's);
 //! 3. **normaliser** — the observation statistics absorb this iteration's observations, after
@@ -43,7 +44,7 @@ use shared::layout::OBS_DIM;
 use shared::nn::checkpoint::{self, CheckpointError, TrainState};
 use shared::nn::loss::{gaussian_entropy, gaussian_log_prob, gaussian_log_prob_backward, kl_to_prior, ppo_clip_loss, value_loss};
 use shared::nn::{
-    ActorCritic, AdamW, AdamWConfig, BackwardScope, HeadGradBuf, InferWorkspace, NnError, OptimError, ParamGroup, TrainWorkspace,
+    ActorCritic, AdamW, AdamWConfig, BackwardScope, HeadGradBuf, InferWorkspace, NnError, OptimError, ParamGroup, ShardLoss, TrainWorkspace,
 };
 
 use crate::rollout::Rollout;
@@ -339,37 +340,54 @@ impl Net {
                 return Err(NnError::Shape { what, expected: want, found: got }.into());
             }
         }
-        let heads = self.model.forward_train(&mut self.ws, mb.obs, mb.actions, false)?;
-        self.hg.zero();
-        let d_logp = &mut self.d_logp[..b];
-        d_logp.fill(0.0);
-        let logp = &mut self.logp[..b];
-        let (mu_len, hg) = (b * ka, &mut self.hg);
-        gaussian_log_prob(heads.mu, heads.log_std, mb.actions, logp);
-        let ppo = ppo_clip_loss(logp, mb.logp_old, mb.advantages, c.clip, 1.0, d_logp);
-        let max_abs_log_ratio = logp.iter().zip(mb.logp_old).map(|(a, b)| (a - b).abs()).fold(0.0f32, f32::max);
-        gaussian_log_prob_backward(heads.mu, heads.log_std, mb.actions, d_logp, &mut hg.mu[..mu_len], &mut hg.log_std[..mu_len]);
-        // The bonus is on the entropy per control step (the chunk's over k): advantages are
-        // normalised, so a bonus on the chunk's entropy would weigh k times more against the
-        // surrogate than rsl_rl's coefficient means.
         let per_step = 1.0 / self.model.config().chunk_len as f32;
-        let entropy = gaussian_entropy(heads.log_std, b, -c.entropy_coef * per_step, &mut hg.log_std[..mu_len]);
-        let kl_prior = if c.kl_prior_coef > 0.0 && !mb.prior_mu.is_empty() {
+        let mu_len = b * ka;
+        let kl_prior_on = c.kl_prior_coef > 0.0 && !mb.prior_mu.is_empty();
+        if kl_prior_on {
             for (what, found) in [("prior_mu", mb.prior_mu.len()), ("prior_log_std", mb.prior_log_std.len())] {
                 if found != mu_len {
                     return Err(NnError::Shape { what, expected: mu_len, found }.into());
                 }
             }
+        }
+        // The loss of each micro-shard's samples, as a mean over the minibatch (`b`): the
+        // clipped surrogate, the entropy bonus (per control step: advantages are normalised, so
+        // a bonus on the chunk's entropy would weigh k times more against the surrogate than
+        // rsl_rl's coefficient means), the KL to the prior, the (clipped) value loss.
+        let loss = |s: ShardLoss<'_>| {
+            let (r, n) = (s.rows.clone(), s.rows.len());
+            let (ra, acts) = (r.start * ka..r.end * ka, &mb.actions[r.start * ka..r.end * ka]);
+            let (logp, d_logp) = s.scratch.split_at_mut(n);
+            gaussian_log_prob(s.heads.mu, s.heads.log_std, acts, logp);
+            d_logp.fill(0.0);
+            ppo_clip_loss(logp, &mb.logp_old[r.clone()], &mb.advantages[r.clone()], c.clip, 1.0, b, d_logp);
+            gaussian_log_prob_backward(s.heads.mu, s.heads.log_std, acts, d_logp, s.d_mu, s.d_log_std);
+            gaussian_entropy(s.heads.log_std, b, -c.entropy_coef * per_step, s.d_log_std);
+            if kl_prior_on {
+                let (pm, pl) = (&mb.prior_mu[ra.clone()], &mb.prior_log_std[ra]);
+                kl_to_prior(s.heads.mu, s.heads.log_std, pm, pl, b, c.kl_prior_coef, s.d_mu, s.d_log_std);
+            }
+            let clipped = c.clipped_value_loss.then(|| (&mb.v_old[r.clone()], c.clip));
+            value_loss(s.heads.value, &mb.returns[r], clipped, c.value_coef, b, s.d_value);
+        };
+        self.grads.fill(0.0);
+        let heads = self.model.train_step(&mut self.ws, mb.obs, mb.actions, &mut self.grads, self.scope, &loss)?;
+        // The minibatch's statistics, from its heads as a whole (the gradients these calls add
+        // go to scratch; the ones the step used were the shards').
+        self.hg.zero();
+        let (logp, d_logp, hg) = (&mut self.logp[..b], &mut self.d_logp[..b], &mut self.hg);
+        gaussian_log_prob(heads.mu, heads.log_std, mb.actions, logp);
+        let ppo = ppo_clip_loss(logp, mb.logp_old, mb.advantages, c.clip, 1.0, b, d_logp);
+        let max_abs_log_ratio = logp.iter().zip(mb.logp_old).map(|(a, b)| (a - b).abs()).fold(0.0f32, f32::max);
+        let entropy = gaussian_entropy(heads.log_std, b, 0.0, &mut hg.log_std[..mu_len]);
+        let kl_prior = if kl_prior_on {
             let (dm, ds) = (&mut hg.mu[..mu_len], &mut hg.log_std[..mu_len]);
-            kl_to_prior(heads.mu, heads.log_std, mb.prior_mu, mb.prior_log_std, b, c.kl_prior_coef, dm, ds)
+            kl_to_prior(heads.mu, heads.log_std, mb.prior_mu, mb.prior_log_std, b, 0.0, dm, ds)
         } else {
             0.0
         };
         let clipped = c.clipped_value_loss.then_some((mb.v_old, c.clip));
-        let value_loss = value_loss(heads.value, mb.returns, clipped, c.value_coef, &mut hg.value[..b]);
-        let d = shared::nn::HeadGrads { mu: &hg.mu[..mu_len], log_std: &hg.log_std[..mu_len], value: &hg.value[..b], q: &[] };
-        self.grads.fill(0.0);
-        self.model.backward_scoped(&mut self.ws, &d, &mut self.grads, self.scope)?;
+        let value_loss = value_loss(heads.value, mb.returns, clipped, 0.0, b, &mut hg.value[..b]);
         let st = self.opt.step(self.model.params_mut(), &mut self.grads).map_err(|source| PpoError::Optim { iteration, source })?;
         Ok(MinibatchStats { ppo, max_abs_log_ratio, value_loss, entropy, grad_norm: st.grad_norm, kl_prior })
     }

@@ -98,16 +98,16 @@ fn behaviour_log_prob_of_an_older_policy_shows_in_the_first_ratio_and_recompute_
 fn value_clipping_behaves_as_documented() {
     use shared::nn::loss::value_loss;
     let mut d = [0.0f32; 1];
-    let l = value_loss(&[0.5], &[1.0], Some((&[0.0], 0.2)), 1.0, &mut d);
+    let l = value_loss(&[0.5], &[1.0], Some((&[0.0], 0.2)), 1.0, 1, &mut d);
     assert!((l - 0.64).abs() < 1e-6, "loss {l}");
     assert_eq!(d[0], 0.0);
     let mut d = [0.0f32; 1];
-    let l = value_loss(&[0.1], &[1.0], Some((&[0.0], 0.2)), 1.0, &mut d);
+    let l = value_loss(&[0.1], &[1.0], Some((&[0.0], 0.2)), 1.0, 1, &mut d);
     assert!((l - 0.81).abs() < 1e-6, "loss {l}");
     assert!((d[0] - 2.0 * (0.1 - 1.0)).abs() < 1e-6, "gradient {}", d[0]);
     // Overshooting away from the target: the unclipped error is larger and counts.
     let mut d = [0.0f32; 1];
-    let l = value_loss(&[-0.5], &[1.0], Some((&[0.0], 0.2)), 1.0, &mut d);
+    let l = value_loss(&[-0.5], &[1.0], Some((&[0.0], 0.2)), 1.0, 1, &mut d);
     assert!((l - 2.25).abs() < 1e-6, "loss {l}");
     assert!((d[0] - 2.0 * (-1.5)).abs() < 1e-6);
 }

@@ -132,17 +132,21 @@ pub struct PpoStats {
     pub ratio_mean: f32,
 }
 
-/// PPO's clipped surrogate on chunk log-probabilities, `r = exp(logp − logp_old)`. Adds
-/// `coef · dL/dlogp` into `d_logp`: `−r·A/B` where the unclipped term is the minimum (or `r`
-/// is inside the clip range), 0 where clipping holds it constant.
-pub fn ppo_clip_loss(logp: &[f32], logp_old: &[f32], adv: &[f32], clip: f32, coef: f32, d_logp: &mut [f32]) -> PpoStats {
-    let b = logp.len();
-    if b == 0 {
+/// PPO's clipped surrogate on chunk log-probabilities, `r = exp(logp − logp_old)`, as a mean
+/// over `batch` samples of which the slices hold `logp.len() ≤ batch` (the whole minibatch, or
+/// a part of it: the parts' gradients are then the whole's, bit for bit, and their statistics
+/// add up to its). Adds `coef · dL/dlogp` into `d_logp`: `−r·A/B` where the unclipped term is
+/// the minimum (or `r` is inside the clip range), 0 where clipping holds it constant.
+pub fn ppo_clip_loss(logp: &[f32], logp_old: &[f32], adv: &[f32], clip: f32, coef: f32, batch: usize, d_logp: &mut [f32]) -> PpoStats {
+    let n = logp.len();
+    assert!(n <= batch, "ppo_clip_loss: {n} samples of a batch of {batch}");
+    if n == 0 {
         return PpoStats::default();
     }
+    let b = batch;
     let inv_b = 1.0 / b as f32;
     let (mut loss, mut clipped, mut kl, mut rs) = (0.0f64, 0usize, 0.0f64, 0.0f64);
-    for i in 0..b {
+    for i in 0..n {
         let lr = logp[i] - logp_old[i];
         let r = lr.exp();
         let rc = r.clamp(1.0 - clip, 1.0 + clip);
@@ -162,16 +166,19 @@ pub fn ppo_clip_loss(logp: &[f32], logp_old: &[f32], adv: &[f32], clip: f32, coe
 }
 
 /// Value regression `mean((v − R)²)` (rsl_rl's, no ½), or with `clipped = Some((v_old, ε))`
-/// the clipped form `mean(max((v − R)², (v_old + clip(v − v_old, ±ε) − R)²))`. Adds
+/// the clipped form `mean(max((v − R)², (v_old + clip(v − v_old, ±ε) − R)²))`, the mean over
+/// `batch` samples of which the slices hold `v.len() ≤ batch` (see [`ppo_clip_loss`]). Adds
 /// `coef · dL/dv` into `d_v`.
-pub fn value_loss(v: &[f32], returns: &[f32], clipped: Option<(&[f32], f32)>, coef: f32, d_v: &mut [f32]) -> f32 {
-    let b = v.len();
-    if b == 0 {
+pub fn value_loss(v: &[f32], returns: &[f32], clipped: Option<(&[f32], f32)>, coef: f32, batch: usize, d_v: &mut [f32]) -> f32 {
+    let n = v.len();
+    assert!(n <= batch, "value_loss: {n} samples of a batch of {batch}");
+    if n == 0 {
         return 0.0;
     }
+    let b = batch;
     let g = 2.0 * coef / b as f32;
     let mut loss = 0.0f64;
-    for i in 0..b {
+    for i in 0..n {
         let e = v[i] - returns[i];
         match clipped {
             None => {
@@ -342,10 +349,10 @@ mod tests {
         let mut lp: Vec<f32> = old.iter().enumerate().map(|(i, &o)| o + [-0.5, -0.1, 0.05, 0.4][i % 4]).collect();
         let adv: Vec<f32> = (0..b).map(|i| if i % 3 == 0 { -1.3 } else { 0.7 + i as f32 * 0.1 }).collect();
         let mut d = vec![0.0; b];
-        let st = ppo_clip_loss(&lp, &old, &adv, 0.2, 1.0, &mut d);
+        let st = ppo_clip_loss(&lp, &old, &adv, 0.2, 1.0, 8, &mut d);
         assert_eq!(st.clip_frac, 0.5);
         assert!(st.approx_kl > 0.0);
-        check_grad("ppo surrogate", &mut lp, &d, 1e-3, |l| ppo_clip_loss(l, &old, &adv, 0.2, 1.0, &mut [0.0; 8]).loss as f64);
+        check_grad("ppo surrogate", &mut lp, &d, 1e-3, |l| ppo_clip_loss(l, &old, &adv, 0.2, 1.0, 8, &mut [0.0; 8]).loss as f64);
     }
 
     #[test]
@@ -355,11 +362,35 @@ mod tests {
         let old = randn(b, 1.0, 47);
         let mut v: Vec<f32> = old.iter().enumerate().map(|(i, &o)| o + [-0.5, -0.1, 0.05, 0.4, 0.7, -0.3][i]).collect();
         let mut d = vec![0.0; b];
-        value_loss(&v, &ret, None, 0.5, &mut d);
-        check_grad("value loss", &mut v, &d, 1e-2, |v| 0.5 * value_loss(v, &ret, None, 1.0, &mut [0.0; 6]) as f64);
+        value_loss(&v, &ret, None, 0.5, 6, &mut d);
+        check_grad("value loss", &mut v, &d, 1e-2, |v| 0.5 * value_loss(v, &ret, None, 1.0, 6, &mut [0.0; 6]) as f64);
         let mut d = vec![0.0; b];
-        value_loss(&v, &ret, Some((&old, 0.2)), 1.0, &mut d);
-        check_grad("clipped value loss", &mut v, &d, 1e-3, |v| value_loss(v, &ret, Some((&old, 0.2)), 1.0, &mut [0.0; 6]) as f64);
+        value_loss(&v, &ret, Some((&old, 0.2)), 1.0, 6, &mut d);
+        check_grad("clipped value loss", &mut v, &d, 1e-3, |v| value_loss(v, &ret, Some((&old, 0.2)), 1.0, 6, &mut [0.0; 6]) as f64);
+    }
+
+    /// A minibatch's losses taken in parts (the micro-shards of a fused training step) give the
+    /// whole's gradients bit for bit, and their statistics add up to the whole's.
+    #[test]
+    fn losses_in_parts_are_the_whole() {
+        let b = 11;
+        let (old, adv, ret) = (randn(b, 1.0, 48), randn(b, 1.0, 49), randn(b, 1.0, 50));
+        let lp: Vec<f32> = old.iter().enumerate().map(|(i, &o)| o + (i as f32 - 5.0) * 0.07).collect();
+        let v: Vec<f32> = ret.iter().map(|r| r * 0.8 + 0.1).collect();
+        let (mut dp, mut dv) = (vec![0.0; b], vec![0.0; b]);
+        let whole = ppo_clip_loss(&lp, &old, &adv, 0.2, 1.0, b, &mut dp);
+        let whole_v = value_loss(&v, &ret, Some((&old, 0.2)), 0.5, b, &mut dv);
+        let (mut pp, mut pv) = (vec![0.0; b], vec![0.0; b]);
+        let (mut loss, mut kl, mut vl) = (0.0, 0.0, 0.0);
+        for r in [0..4, 4..5, 5..11] {
+            let st = ppo_clip_loss(&lp[r.clone()], &old[r.clone()], &adv[r.clone()], 0.2, 1.0, b, &mut pp[r.clone()]);
+            (loss, kl) = (loss + st.loss, kl + st.approx_kl);
+            vl += value_loss(&v[r.clone()], &ret[r.clone()], Some((&old[r.clone()], 0.2)), 0.5, b, &mut pv[r]);
+        }
+        assert_eq!(pp.iter().map(|x| x.to_bits()).collect::<Vec<_>>(), dp.iter().map(|x| x.to_bits()).collect::<Vec<_>>());
+        assert_eq!(pv.iter().map(|x| x.to_bits()).collect::<Vec<_>>(), dv.iter().map(|x| x.to_bits()).collect::<Vec<_>>());
+        assert!((loss - whole.loss).abs() < 1e-6 && (kl - whole.approx_kl).abs() < 1e-6 && (vl - whole_v).abs() < 1e-6);
+        assert!(dp.iter().any(|&x| x != 0.0) && dv.iter().any(|&x| x != 0.0));
     }
 
     #[test]

@@ -102,4 +102,4 @@ pub use ops::{LayerNorm, Linear};
 pub use optim::{polyak_update, AdamW, AdamWConfig, OptimError, StepStats};
 pub use params::{Init, LayoutBuilder, ParamEntry, ParamGroup, ParamLayout};
 pub use simd::{simd_level_name, simd_peak};
-pub use train::{BackwardScope, TrainWorkspace, MICRO_BATCH};
+pub use train::{BackwardScope, ShardLoss, TrainWorkspace, MICRO_BATCH};

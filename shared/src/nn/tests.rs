@@ -484,10 +484,10 @@ fn freeze_keeps_the_actor_bit_identical() {
         grads.fill(0.0);
         let h = model.forward_train(&mut tws, &obs, &act, false).unwrap();
         gaussian_log_prob(h.mu, h.log_std, &act, &mut logp);
-        ppo_clip_loss(&logp, &logp_old, &adv, 0.2, 1.0, &mut d_logp);
+        ppo_clip_loss(&logp, &logp_old, &adv, 0.2, 1.0, b, &mut d_logp);
         gaussian_log_prob_backward(h.mu, h.log_std, &act, &d_logp, &mut d.mu, &mut d.log_std);
         gaussian_entropy(h.log_std, b, -0.006, &mut d.log_std);
-        value_loss(h.value, &returns, None, 1.0, &mut d.value);
+        value_loss(h.value, &returns, None, 1.0, b, &mut d.value);
         model.backward(&mut tws, &d.without_q(), &mut grads).unwrap();
         opt.step(model.params_mut(), &mut grads).unwrap();
     }
@@ -761,10 +761,10 @@ fn no_allocation_after_warm_up() {
         grads.fill(0.0);
         let h = model.forward_train(&mut tws, &obs, &a, false).unwrap();
         gaussian_log_prob(h.mu, h.log_std, &a, &mut logp);
-        ppo_clip_loss(&logp, &l, &adv, 0.2, 1.0, &mut d_logp);
+        ppo_clip_loss(&logp, &l, &adv, 0.2, 1.0, b, &mut d_logp);
         gaussian_log_prob_backward(h.mu, h.log_std, &a, &d_logp, &mut d.mu, &mut d.log_std);
         gaussian_entropy(h.log_std, b, -0.006, &mut d.log_std);
-        value_loss(h.value, &adv, Some((&v, 0.2)), 1.0, &mut d.value);
+        value_loss(h.value, &adv, Some((&v, 0.2)), 1.0, b, &mut d.value);
         model.backward(&mut tws, &d.without_q(), &mut grads).unwrap();
         opt.step(model.params_mut(), &mut grads).unwrap();
     };
@@ -797,4 +797,68 @@ fn dump_reference() {
         "q": h.q, "logp": lp, "mean_actions": a,
     });
     std::fs::write(dir.join("outputs.json"), j.to_string()).unwrap();
+}
+
+/// The fused step (`train_step`: forward, loss and backward one micro-shard at a time) gives
+/// the two-pass step's heads and gradients bit for bit, with PPO's loss given the minibatch's
+/// size: on one thread and on two (gradient groups), for batches of one to several
+/// micro-shards with a ragged last one, with the backward's scope cut short or not.
+#[test]
+fn the_fused_step_is_the_two_pass_step_bit_for_bit() {
+    let k = 4;
+    let (model, obs_all) = model_with_norm(ModelConfig::preset("small", k).unwrap(), 31, 400);
+    let ka = k * 8;
+    let act_all = randn(400 * ka, 0.8, 32);
+    let (old_all, adv_all, ret_all) = (randn(400, 1.0, 33), randn(400, 1.0, 34), randn(400, 1.0, 35));
+    let bits = |v: &[f32]| v.iter().map(|x| x.to_bits()).collect::<Vec<_>>();
+    let mut cases = 0;
+    for threads in [1, 2] {
+        let pool = rayon::ThreadPoolBuilder::new().num_threads(threads).build().unwrap();
+        for b in [16, 100, 384, 400] {
+            for scope in [BackwardScope::FULL, BackwardScope { dec_from: 1, encoder: false }] {
+                let (obs, act) = (&obs_all[..b * crate::layout::OBS_DIM], &act_all[..b * ka]);
+                let (old, adv, ret) = (&old_all[..b], &adv_all[..b], &ret_all[..b]);
+                pool.install(|| {
+                    // Two passes, as PPO's minibatch step did.
+                    let mut ws = TrainWorkspace::with_threads(&model, b, threads);
+                    let h = model.forward_train(&mut ws, obs, act, false).unwrap();
+                    let (mu, log_std, value) = (h.mu.to_vec(), h.log_std.to_vec(), h.value.to_vec());
+                    let mut d = HeadGradBuf::new(model.config(), b);
+                    let (mut logp, mut d_logp) = (vec![0.0; b], vec![0.0; b]);
+                    gaussian_log_prob(&mu, &log_std, act, &mut logp);
+                    ppo_clip_loss(&logp, old, adv, 0.2, 1.0, b, &mut d_logp);
+                    gaussian_log_prob_backward(&mu, &log_std, act, &d_logp, &mut d.mu, &mut d.log_std);
+                    gaussian_entropy(&log_std, b, -0.006, &mut d.log_std);
+                    value_loss(&value, ret, Some((old, 0.2)), 1.0, b, &mut d.value);
+                    let mut want = vec![0.0; model.num_params()];
+                    model.backward_scoped(&mut ws, &d.without_q(), &mut want, scope).unwrap();
+                    // Fused.
+                    let mut ws = TrainWorkspace::with_threads(&model, b, threads);
+                    let mut got = vec![0.0; model.num_params()];
+                    let loss = |s: ShardLoss<'_>| {
+                        let r = s.rows.clone();
+                        let (logp, d_logp) = s.scratch.split_at_mut(r.len());
+                        let a = &act[r.start * ka..r.end * ka];
+                        gaussian_log_prob(s.heads.mu, s.heads.log_std, a, logp);
+                        d_logp.fill(0.0);
+                        ppo_clip_loss(logp, &old[r.clone()], &adv[r.clone()], 0.2, 1.0, b, d_logp);
+                        gaussian_log_prob_backward(s.heads.mu, s.heads.log_std, a, d_logp, s.d_mu, s.d_log_std);
+                        gaussian_entropy(s.heads.log_std, b, -0.006, s.d_log_std);
+                        value_loss(s.heads.value, &ret[r.clone()], Some((&old[r], 0.2)), 1.0, b, s.d_value);
+                    };
+                    let h = model.train_step(&mut ws, obs, act, &mut got, scope, &loss).unwrap();
+                    let what = format!("{threads} thread(s), batch {b}, {scope:?}");
+                    assert_eq!((bits(h.mu), bits(h.log_std), bits(h.value)), (bits(&mu), bits(&log_std), bits(&value)), "{what}: heads");
+                    assert!(want.iter().any(|&g| g != 0.0), "{what}: no gradient");
+                    assert!(
+                        bits(&got) == bits(&want),
+                        "{what}: {} gradients differ",
+                        got.iter().zip(&want).filter(|(a, b)| a.to_bits() != b.to_bits()).count()
+                    );
+                });
+                cases += 1;
+            }
+        }
+    }
+    assert_eq!(cases, 16);
 }

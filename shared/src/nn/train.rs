@@ -1,5 +1,8 @@
 //! The teacher-forced training pass: [`ActorCritic::forward_train`] caches every activation the
-//! backward needs, [`ActorCritic::backward`] walks the same layers in reverse.
+//! backward needs, [`ActorCritic::backward`] walks the same layers in reverse;
+//! [`ActorCritic::train_step`] does both with a loss in between, one micro-shard at a time (a
+//! shard's activations wait in cache for its backward, not behind the whole batch's), with the
+//! same results for a loss that is a sum over samples (PPO's minibatch step runs it).
 //!
 //! Shapes, per shard of `n` samples padded to `np` (a multiple of [`LANES`]; padding samples
 //! have zero inputs and zero head gradients, so they contribute nothing): E = 5 encoder tokens,
@@ -112,6 +115,35 @@ pub(crate) struct TrainShard {
     d_hid: Vec<f32>,      // [Hh, np]
     d_scalar: Vec<f32>,   // [1, np]  dV or dQ, padded
     ln_scratch: Vec<f32>, // [2·max(ne, nt)]
+    // the loss's part of a fused step (`ActorCritic::train_step`)
+    loss: LossBufs,
+}
+
+/// The head gradients and scratch a micro-shard's loss fills in a fused step.
+#[derive(Default)]
+struct LossBufs {
+    d_mu: Vec<f32>,      // [n, k, A]
+    d_log_std: Vec<f32>, // [n, k, A]
+    d_value: Vec<f32>,   // [n]
+    scratch: Vec<f32>,   // [2n]
+}
+
+/// One micro-shard's part of a fused training step ([`ActorCritic::train_step`]): its rows of
+/// the batch, its heads, and the head gradients its loss adds into (zeroed before the call),
+/// with `2·n` floats of scratch for the loss's own use.
+pub struct ShardLoss<'a> {
+    /// The shard's samples: rows `rows` of the batch (`n = rows.len()`).
+    pub rows: std::ops::Range<usize>,
+    /// μ, log σ `[n, k, 8]` and V `[n]` of those samples (no Q).
+    pub heads: Heads<'a>,
+    /// dL/dμ `[n, k, 8]`.
+    pub d_mu: &'a mut [f32],
+    /// dL/d log σ `[n, k, 8]`.
+    pub d_log_std: &'a mut [f32],
+    /// dL/dV `[n]`.
+    pub d_value: &'a mut [f32],
+    /// `2·n` floats for the loss.
+    pub scratch: &'a mut [f32],
 }
 
 impl TrainShard {
@@ -184,6 +216,12 @@ impl TrainShard {
             d_hid: vec![0.0; d.hh * cap],
             d_scalar: vec![0.0; cap],
             ln_scratch: vec![0.0; 2 * rmax],
+            loss: LossBufs {
+                d_mu: vec![0.0; cap * d.k * d.a],
+                d_log_std: vec![0.0; cap * d.k * d.a],
+                d_value: vec![0.0; cap],
+                scratch: vec![0.0; 2 * cap],
+            },
         }
     }
 
@@ -289,6 +327,33 @@ impl TrainShard {
             net.q.fc2.forward(p, &mut self.q_out, np, fm(&self.q_act, np, hh, np), false);
             self.q[..n].copy_from_slice(&self.q_out[..n]);
         }
+    }
+
+    /// One micro-shard of a fused step: the forward (without Q), the loss on its heads, and the
+    /// backward of what the loss asked, accumulating into `g`.
+    #[allow(clippy::too_many_arguments)]
+    fn forward_loss_backward(
+        &mut self,
+        m: &ActorCritic,
+        obs: &[f32],
+        actions: &[f32],
+        rows: std::ops::Range<usize>,
+        loss: &(dyn Fn(ShardLoss<'_>) + Sync),
+        g: &mut [f32],
+        scope: BackwardScope,
+    ) {
+        self.forward(m, obs, actions, false);
+        let (n, ka) = (self.n, m.dims().k * m.dims().a);
+        let mut lb = std::mem::take(&mut self.loss);
+        let (d_mu, d_log_std, d_value) = (&mut lb.d_mu[..n * ka], &mut lb.d_log_std[..n * ka], &mut lb.d_value[..n]);
+        d_mu.fill(0.0);
+        d_log_std.fill(0.0);
+        d_value.fill(0.0);
+        let heads = Heads { mu: &self.mu[..n * ka], log_std: &self.log_std[..n * ka], value: &self.value[..n], q: &[] };
+        loss(ShardLoss { rows, heads, d_mu, d_log_std, d_value, scratch: &mut lb.scratch[..2 * n] });
+        let d = HeadGrads { mu: &lb.d_mu[..n * ka], log_std: &lb.d_log_std[..n * ka], value: &lb.d_value[..n], q: &[] };
+        self.backward(m, &d, g, scope);
+        self.loss = lb;
     }
 
     /// Backward of the last forward, accumulating into `g`.
@@ -648,6 +713,20 @@ impl TrainWorkspace {
         self.cap
     }
 
+    /// Copies the micro-shards' heads into the batch's, and records the pass for a backward.
+    fn gather(&mut self, plan: Plan, b: usize, ka: usize, with_q: bool) {
+        for (j, s) in self.shards[..plan.count].iter().enumerate() {
+            let (lo, n) = (j * plan.micro, s.n);
+            self.mu[lo * ka..(lo + n) * ka].copy_from_slice(&s.mu[..n * ka]);
+            self.log_std[lo * ka..(lo + n) * ka].copy_from_slice(&s.log_std[..n * ka]);
+            self.value[lo..lo + n].copy_from_slice(&s.value[..n]);
+            if with_q {
+                self.q[lo..lo + n].copy_from_slice(&s.q[..n]);
+            }
+        }
+        (self.batch, self.plan, self.with_q, self.ready) = (b, plan, with_q, true);
+    }
+
     fn reserve(&mut self, model: &ActorCritic, batch: usize) {
         if batch <= self.cap {
             return;
@@ -742,17 +821,82 @@ impl ActorCritic {
             // One task per micro-shard (no reduction here: each writes its own buffers).
             ws.shards[..count].par_iter_mut().with_max_len(1).enumerate().for_each(|(j, s)| run(j, s));
         }
-        for (j, s) in ws.shards[..count].iter().enumerate() {
-            let (lo, n) = (j * micro, s.n);
-            ws.mu[lo * ka..(lo + n) * ka].copy_from_slice(&s.mu[..n * ka]);
-            ws.log_std[lo * ka..(lo + n) * ka].copy_from_slice(&s.log_std[..n * ka]);
-            ws.value[lo..lo + n].copy_from_slice(&s.value[..n]);
-            if with_q {
-                ws.q[lo..lo + n].copy_from_slice(&s.q[..n]);
-            }
-        }
-        (ws.batch, ws.plan, ws.with_q, ws.ready) = (b, plan, with_q, true);
+        ws.gather(plan, b, ka, with_q);
         Ok(Heads { mu: &ws.mu[..b * ka], log_std: &ws.log_std[..b * ka], value: &ws.value[..b], q: if with_q { &ws.q[..b] } else { &[] } })
+    }
+
+    /// [`forward_train`](Self::forward_train) (without Q), a loss and
+    /// [`backward_scoped`](Self::backward_scoped) in one pass over the micro-shards: each
+    /// shard's forward, then `loss` on its heads (it adds dL/dμ, dL/d log σ and dL/dV for the
+    /// shard's rows), then its backward, accumulating (`+=`) dL/dθ into `grads`. Returns the
+    /// heads of the whole batch, as `forward_train` would.
+    ///
+    /// Why: between a layer's forward and its backward, the two-pass way keeps a whole
+    /// minibatch's activations (~60 KB per sample: 24 MB at 384), far past L2 and past what L3
+    /// keeps on a shared machine, so the backward reads them from memory; here one shard's
+    /// (~6 MB at 96) wait. `bench policy --train-only` ran 1.1× faster per sample with one
+    /// micro-shard per thread than with two, Adam's extra steps included (Zen 3).
+    ///
+    /// For a loss that is a sum over samples (PPO's: give the loss functions the whole
+    /// minibatch's size as their `batch`), the gradients are those of the two passes, bit for
+    /// bit: the same shards run the same arithmetic and accumulate in the same order.
+    #[allow(clippy::too_many_arguments)]
+    pub fn train_step<'w>(
+        &self,
+        ws: &'w mut TrainWorkspace,
+        obs: &[f32],
+        actions: &[f32],
+        grads: &mut [f32],
+        scope: BackwardScope,
+        loss: &(dyn Fn(ShardLoss<'_>) + Sync),
+    ) -> Result<Heads<'w>, NnError> {
+        if ws.fingerprint != self.fingerprint() {
+            return Err(NnError::WorkspaceMismatch);
+        }
+        let d = self.dims();
+        let b = self.batch_of(obs)?;
+        NnError::check_len("actions", b * d.k * d.a, actions.len())?;
+        NnError::check_len("grads", self.num_params(), grads.len())?;
+        ws.reserve(self, b);
+        ws.ready = false;
+        let plan = Plan::new(b, ws.threads, ws.micro_cap);
+        let (micro, count, group, groups) = (plan.micro, plan.count, plan.group, plan.groups());
+        let (ka, o) = (d.k * d.a, OBS_DIM);
+        let run = |j: usize, s: &mut TrainShard, g: &mut [f32]| {
+            let (lo, hi) = (j * micro, ((j + 1) * micro).min(b));
+            s.forward_loss_backward(self, &obs[lo * o..hi * o], &actions[lo * ka..hi * ka], lo..hi, loss, g, scope);
+        };
+        if groups <= 1 {
+            for (j, s) in ws.shards[..count].iter_mut().enumerate() {
+                run(j, s, grads);
+            }
+        } else {
+            // As in `backward_scoped`: group 0 into `grads`, groups 1.. into their own slabs,
+            // then the sum in group order.
+            let np = self.num_params();
+            let (first, rest) = ws.shards[..count].split_at_mut(group);
+            let slabs = &mut ws.grads[..groups - 1];
+            rayon::join(
+                || first.iter_mut().enumerate().for_each(|(j, s)| run(j, s, grads)),
+                || {
+                    rest.par_chunks_mut(group).zip(slabs.par_iter_mut()).with_max_len(1).enumerate().for_each(|(gi, (chunk, g))| {
+                        g.resize(np, 0.0);
+                        g.fill(0.0);
+                        for (jj, s) in chunk.iter_mut().enumerate() {
+                            run((gi + 1) * group + jj, s, g);
+                        }
+                    })
+                },
+            );
+            let slabs = &ws.grads[..groups - 1];
+            grads.par_chunks_mut(SUM_CHUNK).enumerate().for_each(|(ci, g)| {
+                for s in slabs {
+                    add_assign(g, &s[ci * SUM_CHUNK..ci * SUM_CHUNK + g.len()]);
+                }
+            });
+        }
+        ws.gather(plan, b, ka, false);
+        Ok(Heads { mu: &ws.mu[..b * ka], log_std: &ws.log_std[..b * ka], value: &ws.value[..b], q: &[] })
     }
 
     /// Backward of the last [`forward_train`](Self::forward_train) on `ws`, which must have
