@@ -48,10 +48,9 @@
 //! Stepping allocates nothing of its own (buffers are sized at construction; unit tests in
 //! `batch` count heap allocations around `BatchEnv::step_chunk`, rapier's step in a bin of its
 //! own, and assert zero for ours). rapier (patched, `vendor/README.md`) with parry allocates
-//! nothing while the contacts persist, and through resets and grasps only to grow a buffer past
-//! its largest size so far; the cuboid–cuboid manifolds come from [`contacts`], parry's code
-//! without its per-update copy to the heap. What still allocates: rapier's island manager when
-//! the cube falls asleep or is woken.
+//! nothing while the contacts persist, and through resets, grasps and the cube's falling asleep
+//! and waking only to grow a buffer past its largest size so far; the cuboid–cuboid manifolds
+//! come from [`contacts`], parry's code without its per-update copy to the heap.
 
 #![warn(missing_docs)]
 
