@@ -713,6 +713,41 @@ impl TrainWorkspace {
         self.cap
     }
 
+    /// Runs `run(j, micro-shard j, slab)` for the plan's micro-shards, each accumulating into
+    /// its gradient group's slab: one group all into `grads`, in shard order; several as tasks
+    /// any thread takes (group 0 into `grads`, groups 1.. into slabs of `np` floats kept here),
+    /// then the slabs are added into `grads` in group order (see `Plan`).
+    fn accumulate_in_groups(&mut self, plan: Plan, np: usize, grads: &mut [f32], run: impl Fn(usize, &mut TrainShard, &mut [f32]) + Sync) {
+        let (count, group, groups) = (plan.count, plan.group, plan.groups());
+        if groups <= 1 {
+            for (j, s) in self.shards[..count].iter_mut().enumerate() {
+                run(j, s, grads);
+            }
+            return;
+        }
+        let (first, rest) = self.shards[..count].split_at_mut(group);
+        let slabs = &mut self.grads[..groups - 1];
+        rayon::join(
+            || first.iter_mut().enumerate().for_each(|(j, s)| run(j, s, grads)),
+            || {
+                rest.par_chunks_mut(group).zip(slabs.par_iter_mut()).with_max_len(1).enumerate().for_each(|(gi, (chunk, g))| {
+                    g.resize(np, 0.0);
+                    g.fill(0.0);
+                    for (jj, s) in chunk.iter_mut().enumerate() {
+                        run((gi + 1) * group + jj, s, g);
+                    }
+                })
+            },
+        );
+        // The sum in group order, split over the parameters.
+        let slabs = &self.grads[..groups - 1];
+        grads.par_chunks_mut(SUM_CHUNK).enumerate().for_each(|(ci, g)| {
+            for s in slabs {
+                add_assign(g, &s[ci * SUM_CHUNK..ci * SUM_CHUNK + g.len()]);
+            }
+        });
+    }
+
     /// Copies the micro-shards' heads into the batch's, and records the pass for a backward.
     fn gather(&mut self, plan: Plan, b: usize, ka: usize, with_q: bool) {
         for (j, s) in self.shards[..plan.count].iter().enumerate() {
@@ -860,41 +895,13 @@ impl ActorCritic {
         ws.reserve(self, b);
         ws.ready = false;
         let plan = Plan::new(b, ws.threads, ws.micro_cap);
-        let (micro, count, group, groups) = (plan.micro, plan.count, plan.group, plan.groups());
+        let micro = plan.micro;
         let (ka, o) = (d.k * d.a, OBS_DIM);
         let run = |j: usize, s: &mut TrainShard, g: &mut [f32]| {
             let (lo, hi) = (j * micro, ((j + 1) * micro).min(b));
             s.forward_loss_backward(self, &obs[lo * o..hi * o], &actions[lo * ka..hi * ka], lo..hi, loss, g, scope);
         };
-        if groups <= 1 {
-            for (j, s) in ws.shards[..count].iter_mut().enumerate() {
-                run(j, s, grads);
-            }
-        } else {
-            // As in `backward_scoped`: group 0 into `grads`, groups 1.. into their own slabs,
-            // then the sum in group order.
-            let np = self.num_params();
-            let (first, rest) = ws.shards[..count].split_at_mut(group);
-            let slabs = &mut ws.grads[..groups - 1];
-            rayon::join(
-                || first.iter_mut().enumerate().for_each(|(j, s)| run(j, s, grads)),
-                || {
-                    rest.par_chunks_mut(group).zip(slabs.par_iter_mut()).with_max_len(1).enumerate().for_each(|(gi, (chunk, g))| {
-                        g.resize(np, 0.0);
-                        g.fill(0.0);
-                        for (jj, s) in chunk.iter_mut().enumerate() {
-                            run((gi + 1) * group + jj, s, g);
-                        }
-                    })
-                },
-            );
-            let slabs = &ws.grads[..groups - 1];
-            grads.par_chunks_mut(SUM_CHUNK).enumerate().for_each(|(ci, g)| {
-                for s in slabs {
-                    add_assign(g, &s[ci * SUM_CHUNK..ci * SUM_CHUNK + g.len()]);
-                }
-            });
-        }
+        ws.accumulate_in_groups(plan, self.num_params(), grads, run);
         ws.gather(plan, b, ka, false);
         Ok(Heads { mu: &ws.mu[..b * ka], log_std: &ws.log_std[..b * ka], value: &ws.value[..b], q: &[] })
     }
@@ -946,37 +953,7 @@ impl ActorCritic {
             value: &d.value[part(d.value, j, 1)],
             q: &d.q[part(d.q, j, 1)],
         };
-        let (count, group, groups) = (plan.count, plan.group, plan.groups());
-        if groups <= 1 {
-            for (j, s) in ws.shards[..count].iter_mut().enumerate() {
-                s.backward(self, &shard_grads(j), grads, scope);
-            }
-            return Ok(());
-        }
-        // Group 0 accumulates into `grads`, groups 1.. into their own slabs; any thread runs
-        // any group (see `Plan`).
-        let np = self.num_params();
-        let (first, rest) = ws.shards[..count].split_at_mut(group);
-        let slabs = &mut ws.grads[..groups - 1];
-        rayon::join(
-            || first.iter_mut().enumerate().for_each(|(j, s)| s.backward(self, &shard_grads(j), grads, scope)),
-            || {
-                rest.par_chunks_mut(group).zip(slabs.par_iter_mut()).with_max_len(1).enumerate().for_each(|(gi, (chunk, g))| {
-                    g.resize(np, 0.0);
-                    g.fill(0.0);
-                    for (jj, s) in chunk.iter_mut().enumerate() {
-                        s.backward(self, &shard_grads((gi + 1) * group + jj), g, scope);
-                    }
-                })
-            },
-        );
-        // The sum in group order, split over the parameters.
-        let slabs = &ws.grads[..groups - 1];
-        grads.par_chunks_mut(SUM_CHUNK).enumerate().for_each(|(ci, g)| {
-            for s in slabs {
-                add_assign(g, &s[ci * SUM_CHUNK..ci * SUM_CHUNK + g.len()]);
-            }
-        });
+        ws.accumulate_in_groups(plan, self.num_params(), grads, |j, s, g| s.backward(self, &shard_grads(j), g, scope));
         Ok(())
     }
 }
