@@ -382,8 +382,8 @@ mod tests {
     /// The in-place LU rapier's multibodies factor their mass matrices with (patched in
     /// `vendor/rapier3d`: nalgebra's `LU::new` allocated twice per factorization) gives the
     /// bits of nalgebra's `LU::new(block).solve_mut` — pivoting, a zero column, a leading block
-    /// of a larger matrix, several right-hand sides — while one value is refactored at sizes
-    /// that change and come back.
+    /// of a larger matrix, several right-hand sides, the sizes it solves on the stack (up to 16)
+    /// and one above them — while one value is refactored at sizes that change and come back.
     #[test]
     fn rapiers_in_place_lu_gives_nalgebras_bits() {
         use rapier3d::dynamics::MassMatrixLu;
@@ -395,7 +395,7 @@ mod tests {
         };
         let mut lu = MassMatrixLu::default();
         let mut pivoted = 0;
-        for (case, &(size, dim)) in [(1, 1), (3, 3), (9, 9), (12, 9), (9, 9), (5, 4), (2, 2), (9, 9), (16, 16)].iter().enumerate() {
+        for (case, &(size, dim)) in [(1, 1), (3, 3), (9, 9), (12, 9), (9, 9), (5, 4), (2, 2), (9, 9), (16, 16), (20, 18)].iter().enumerate() {
             let mut m = DMatrix::<f32>::from_fn(size, size, |_, _| rnd());
             if case == 4 {
                 m.column_mut(3).fill(0.0); // singular: no pivot in column 3
