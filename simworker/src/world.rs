@@ -395,7 +395,8 @@ mod tests {
         };
         let mut lu = MassMatrixLu::default();
         let mut pivoted = 0;
-        for (case, &(size, dim)) in [(1, 1), (3, 3), (9, 9), (12, 9), (9, 9), (5, 4), (2, 2), (9, 9), (16, 16), (20, 18)].iter().enumerate() {
+        for (case, &(size, dim)) in [(1, 1), (3, 3), (9, 9), (12, 9), (9, 9), (5, 4), (2, 2), (9, 9), (16, 16), (20, 18)].iter().enumerate()
+        {
             let mut m = DMatrix::<f32>::from_fn(size, size, |_, _| rnd());
             if case == 4 {
                 m.column_mut(3).fill(0.0); // singular: no pivot in column 3
@@ -418,6 +419,48 @@ mod tests {
             pivoted += (permuted != order) as usize;
         }
         assert!(pivoted >= 4, "only {pivoted} cases pivoted");
+    }
+
+    /// After `invert` (what rapier's solver calls in a step with contacts on the arm; patched
+    /// in `vendor/rapier3d`) `solve_mut` is a product with `M⁻¹`: it solves mass matrices of
+    /// sizes 1–16 to within rounding of the factors' answers, a singular matrix keeps the
+    /// factors' `false`, and the next `factor` drops the inverse (nalgebra's bits again).
+    #[test]
+    fn rapiers_inverted_mass_matrix_solves_like_its_factors() {
+        use rapier3d::dynamics::MassMatrixLu;
+        use rapier3d::na::LU;
+        let mut seed = 0x9e37_79b9_7f4a_7c15u64;
+        let mut rnd = move || {
+            seed = seed.wrapping_mul(6_364_136_223_846_793_005).wrapping_add(1_442_695_040_888_963_407);
+            ((seed >> 40) as f32 / (1u64 << 24) as f32) * 2.0 - 1.0
+        };
+        let mut lu = MassMatrixLu::default();
+        for dim in [1, 2, 5, 9, 16] {
+            let a = DMatrix::<f32>::from_fn(dim, dim, |_, _| rnd());
+            let m = &a * a.transpose() + DMatrix::<f32>::identity(dim, dim) * 0.5;
+            let b = DMatrix::<f32>::from_fn(dim, 3, |_, _| rnd());
+            lu.factor(&m, dim);
+            let mut want = b.clone();
+            assert!(lu.solve_mut(&mut want));
+            lu.invert();
+            let mut got = b.clone();
+            assert!(lu.solve_mut(&mut got));
+            let err = (&got - &want).amax() / want.amax();
+            assert!(err < 1e-4, "size {dim}: {got} against the factors' {want} (relative error {err})");
+            let residual = (&m * &got - &b).amax() / b.amax();
+            assert!(residual < 1e-4, "size {dim}: M x - b is {residual} of b");
+            // A new factorization drops the inverse.
+            let m2 = DMatrix::<f32>::from_fn(dim, dim, |_, _| rnd()) + DMatrix::<f32>::identity(dim, dim) * 3.0;
+            lu.factor(&m2, dim);
+            let (mut got, mut want) = (b.clone(), b.clone());
+            assert_eq!(lu.solve_mut(&mut got), LU::new(m2.clone()).solve_mut(&mut want));
+            assert_eq!(got, want, "size {dim}: after a new factor, not nalgebra's bits");
+        }
+        let mut singular = DMatrix::<f32>::identity(4, 4);
+        singular.column_mut(2).fill(0.0);
+        lu.factor(&singular, 4);
+        lu.invert();
+        assert!(!lu.solve_mut(&mut DMatrix::<f32>::from_element(4, 1, 1.0)), "a singular matrix solved");
     }
 
     /// The joint-space mass matrix rapier factors for the robot (rapier's own code, patched in
