@@ -379,6 +379,14 @@ mod tests {
     use super::*;
     use rapier3d::na::{DMatrix, DVector};
 
+    /// Uniform numbers in [-1, 1) from a 64-bit LCG seeded with `seed` (test matrices).
+    fn uniform(mut seed: u64) -> impl FnMut() -> f32 {
+        move || {
+            seed = seed.wrapping_mul(6_364_136_223_846_793_005).wrapping_add(1_442_695_040_888_963_407);
+            ((seed >> 40) as f32 / (1u64 << 24) as f32) * 2.0 - 1.0
+        }
+    }
+
     /// The in-place LU rapier's multibodies factor their mass matrices with (patched in
     /// `vendor/rapier3d`: nalgebra's `LU::new` allocated twice per factorization) gives the
     /// bits of nalgebra's `LU::new(block).solve_mut` — pivoting, a zero column, a leading block
@@ -388,11 +396,7 @@ mod tests {
     fn rapiers_in_place_lu_gives_nalgebras_bits() {
         use rapier3d::dynamics::MassMatrixLu;
         use rapier3d::na::LU;
-        let mut seed = 0x2545_f491_4f6c_dd1du64;
-        let mut rnd = move || {
-            seed = seed.wrapping_mul(6_364_136_223_846_793_005).wrapping_add(1_442_695_040_888_963_407);
-            ((seed >> 40) as f32 / (1u64 << 24) as f32) * 2.0 - 1.0
-        };
+        let mut rnd = uniform(0x2545_f491_4f6c_dd1d);
         let mut lu = MassMatrixLu::default();
         let mut pivoted = 0;
         for (case, &(size, dim)) in [(1, 1), (3, 3), (9, 9), (12, 9), (9, 9), (5, 4), (2, 2), (9, 9), (16, 16), (20, 18)].iter().enumerate()
@@ -429,11 +433,7 @@ mod tests {
     fn rapiers_inverted_mass_matrix_solves_like_its_factors() {
         use rapier3d::dynamics::MassMatrixLu;
         use rapier3d::na::LU;
-        let mut seed = 0x9e37_79b9_7f4a_7c15u64;
-        let mut rnd = move || {
-            seed = seed.wrapping_mul(6_364_136_223_846_793_005).wrapping_add(1_442_695_040_888_963_407);
-            ((seed >> 40) as f32 / (1u64 << 24) as f32) * 2.0 - 1.0
-        };
+        let mut rnd = uniform(0x9e37_79b9_7f4a_7c15);
         let mut lu = MassMatrixLu::default();
         for dim in [1, 2, 5, 9, 16] {
             let a = DMatrix::<f32>::from_fn(dim, dim, |_, _| rnd());
