@@ -27,15 +27,18 @@ import subprocess
 import sys
 import tempfile
 
+from compare import EPISODE_STEPS, ORDERS, ROOT
+
 HERE = os.path.dirname(os.path.abspath(__file__))
-ROOT = os.path.dirname(HERE)
+# Bytes per cache line, simulated and reported.
+LINE = 64
 
 
 def counted(cmd, d1, ll):
     """Runs `cmd` under cachegrind; returns (instructions, last-level data misses, its stdout)."""
     with tempfile.TemporaryDirectory() as tmp:
         vg = [
-            "valgrind", "--tool=cachegrind", "--cache-sim=yes", f"--D1={d1},8,64", f"--LL={ll},8,64",
+            "valgrind", "--tool=cachegrind", "--cache-sim=yes", f"--D1={d1},8,{LINE}", f"--LL={ll},8,{LINE}",
             f"--cachegrind-out-file={os.path.join(tmp, 'cg.out')}",
         ]
         p = subprocess.run(vg + cmd, capture_output=True, text=True)
@@ -93,18 +96,19 @@ def main():
     if a.envs < 1 or not 0 < a.seconds[0] < a.seconds[1]:
         raise SystemExit("cache_misses.py: --envs must be at least 1 and --seconds SHORT LONG with 0 < SHORT < LONG")
 
-    def ours(chunk):
-        return lambda s: [a.liftrl, "bench", "sim", "--policy", "random", "--envs", str(a.envs), "--threads", "1",
-                          "--chunk", str(chunk), "--seconds", str(s), "--json"]
+    def common(s):
+        return ["--envs", str(a.envs), "--threads", "1", "--seconds", str(s), "--json"]
+
+    def ours(order):
+        return lambda s: [a.liftrl, "bench", "sim", "--policy", "random"] + ORDERS[order][0] + common(s)
 
     rows = [
-        per_step("liftrl lockstep (--chunk 1)", ours(1), a.seconds, a.d1_bytes, a.ll_bytes),
-        per_step("liftrl episode order (--chunk 250)", ours(250), a.seconds, a.d1_bytes, a.ll_bytes),
+        per_step("liftrl lockstep (--chunk 1)", ours("lockstep"), a.seconds, a.d1_bytes, a.ll_bytes),
+        per_step(f"liftrl episode order (--chunk {EPISODE_STEPS})", ours("episode"), a.seconds, a.d1_bytes, a.ll_bytes),
     ]
     peer = os.path.join(HERE, "peers", "mujoco_lift.py")
     if os.access(a.python, os.X_OK) and subprocess.run([a.python, "-c", "import mujoco"], capture_output=True).returncode == 0:
-        rows.append(per_step("MuJoCo lockstep (--lockstep)",
-                             lambda s: [a.python, peer, "--envs", str(a.envs), "--threads", "1", "--seconds", str(s), "--lockstep", "--json"],
+        rows.append(per_step("MuJoCo lockstep (--lockstep)", lambda s: [a.python, peer] + ORDERS["lockstep"][1] + common(s),
                              a.seconds, a.d1_bytes, a.ll_bytes))
     else:
         print("cache_misses.py: no mujoco in --python; run bench/peers/setup.sh for the peer's row", file=sys.stderr)
@@ -113,7 +117,7 @@ def main():
         return
     print(f"last-level data misses per env step, {a.envs} envs, 1 thread, simulated LL {a.ll_bytes // 1024} KB:")
     for r in rows:
-        print(f"  {r['name']:<38} {r['misses_per_env_step']:8.1f} misses ({r['misses_per_env_step'] * 64 / 1024:5.1f} KB)"
+        print(f"  {r['name']:<38} {r['misses_per_env_step']:8.1f} misses ({r['misses_per_env_step'] * LINE / 1024:5.1f} KB)"
               f"  {r['instructions_per_env_step'] / 1000:7.1f}k instructions  {r['misses_per_1000_instructions']:6.2f} per 1,000")
 
 
