@@ -9,7 +9,7 @@ warming up and exiting cancel out:
 
 - liftrl `bench sim --policy random --threads 1` in lockstep (`--chunk 1`: every env one control
   step in turn, a batched RL env's order) and in episode order (`--chunk 250`);
-- MuJoCo (bench/peers/mujoco_lift.py, if bench/peers/.venv has it) in lockstep (`--lockstep`).
+- MuJoCo (bench/peers/mujoco_lift.py, if bench/peers/.venv has it) in lockstep (`--chunk 1`).
 
 The last level is set to a core's L2 (default 512 KB, 8-way: Zen 1 to Zen 3), so a miss there
 is a trip to L3 or memory, the part of a step that slows when the neighbours load the host.
@@ -108,7 +108,7 @@ def main():
     ]
     peer = os.path.join(HERE, "peers", "mujoco_lift.py")
     if os.access(a.python, os.X_OK) and subprocess.run([a.python, "-c", "import mujoco"], capture_output=True).returncode == 0:
-        rows.append(per_step("MuJoCo lockstep (--lockstep)", lambda s: [a.python, peer] + ORDERS["lockstep"][1] + common(s),
+        rows.append(per_step("MuJoCo lockstep (--chunk 1)", lambda s: [a.python, peer] + ORDERS["lockstep"][1] + common(s),
                              a.seconds, a.d1_bytes, a.ll_bytes))
     else:
         print("cache_misses.py: no mujoco in --python; run bench/peers/setup.sh for the peer's row", file=sys.stderr)

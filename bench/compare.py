@@ -3,11 +3,13 @@
 
 Two comparisons, each run in turn with its peer, A B A B …, at the same sizes and threads:
 - sim: `liftrl bench sim --policy random` against MuJoCo stepping the same scene
-  (bench/peers/mujoco_lift.py), env-steps/s at the same envs, threads and seconds, in both
-  orders of stepping: "lockstep", every env one control step per call (a batched RL env's
-  order: ours `--chunk 1`, MuJoCo `--lockstep`), and "episode", each env's whole 250-step
-  episode in turn (`mujoco.rollout`'s order: ours `--chunk 250`). The order matters to both:
-  an env stepped many times in a row stays in the core's caches;
+  (bench/peers/mujoco_lift.py), env-steps/s at the same envs, threads and seconds, in
+  three orders of stepping: "lockstep", every env one control step per call (a batched RL
+  env's order with one action per policy pass: `--chunk 1` on both sides); "chunk", every env
+  4 control steps per call (the order `liftrl train`'s workers step in, k = 4 actions per
+  pass: `--chunk 4`); and "episode", each env's whole 250-step episode in turn
+  (`mujoco.rollout`'s order: `--chunk 250`). The order matters to both: an env stepped many
+  times in a row stays in the core's caches;
 - policy: `liftrl bench policy` against PyTorch running the same model from the same checkpoint
   (bench/peers/torch_policy.py), inference chunks/s at batch 64 and PPO training samples/s at
   minibatch 512.
@@ -45,10 +47,13 @@ def run_json(cmd):
 
 # Control steps per episode (liftrl's default, bench/peers/mujoco_lift.py's EPISODE_STEPS).
 EPISODE_STEPS = 250
-# The two orders of stepping: (name, liftrl bench sim's flags, mujoco_lift.py's flags).
+# Actions per policy pass in `liftrl train` (the default `model.chunk_len`).
+TRAIN_CHUNK = 4
+# The orders of stepping: name → (liftrl bench sim's flags, mujoco_lift.py's flags).
 ORDERS = {
-    "lockstep": (["--chunk", "1"], ["--lockstep"]),
-    "episode": (["--chunk", str(EPISODE_STEPS)], []),
+    "lockstep": (["--chunk", "1"], ["--chunk", "1"]),
+    "chunk": (["--chunk", str(TRAIN_CHUNK)], ["--chunk", str(TRAIN_CHUNK)]),
+    "episode": (["--chunk", str(EPISODE_STEPS)], ["--chunk", str(EPISODE_STEPS)]),
 }
 
 
@@ -58,7 +63,7 @@ def sim_pairs(a, t, order):
     ours_flags, peer_flags = ORDERS[order]
     pairs, version = [], None
     for i in range(a.pairs):
-        ours = run_json([a.liftrl, "bench", "sim", "--policy", "random"] + ours_flags + common)
+        ours = run_json([a.liftrl, "bench", "sim", "--policy", "random"] + ours_flags + common + [x for kv in a.liftrl_set for x in ("--set", kv)])
         theirs = run_json([a.python, peer] + peer_flags + common)
         version = theirs["mujoco_version"]
         ratio = ours["env_steps_per_s"] / theirs["env_steps_per_s"]
@@ -70,6 +75,7 @@ def sim_pairs(a, t, order):
         "peer": "mujoco",
         "mujoco_version": version,
         "order": order,
+        "liftrl_set": a.liftrl_set,
         "envs": a.envs,
         "threads": t,
         "seconds": a.seconds,
@@ -120,7 +126,8 @@ def main():
     ap.add_argument("--threads", type=int, action="append", help="thread counts (repeatable; default 1 and 2)")
     ap.add_argument("--pairs", type=int, default=5, help="A B pairs per comparison and thread count (default 5)")
     ap.add_argument("--seconds", type=float, default=10.0, help="sim: measured seconds per run (default 10)")
-    ap.add_argument("--order", choices=["lockstep", "episode", "both"], default="both", help="sim: the order of stepping (default both; see above)")
+    ap.add_argument("--order", choices=list(ORDERS) + ["all"], default="all", help="sim: the order of stepping (default all three; see above)")
+    ap.add_argument("--liftrl-set", action="append", default=[], metavar="KEY=VALUE", help="sim: an env config override for our side (repeatable), e.g. env.solver.implicit_coriolis=false")
     ap.add_argument("--policy-seconds", type=float, default=1.0, help="policy: seconds per timed run, 3 runs per figure (default 1)")
     ap.add_argument("--torch-compile", action="store_true", help="policy: run the PyTorch peer under torch.compile (~1 min of compiling per run)")
     ap.add_argument("--json", action="store_true", help="print one JSON object instead of the table")
@@ -133,7 +140,7 @@ def main():
         raise SystemExit("compare.py: --pairs must be at least 1")
     out = {}
     if a.only in (None, "sim"):
-        orders = ["lockstep", "episode"] if a.order == "both" else [a.order]
+        orders = list(ORDERS) if a.order == "all" else [a.order]
         out["sim"] = [sim_pairs(a, t, order) for order in orders for t in threads]
     if a.only in (None, "policy"):
         with tempfile.TemporaryDirectory(prefix="liftrl-compare-") as d:
@@ -145,7 +152,7 @@ def main():
         print(json.dumps(out))
         return
     if "sim" in out:
-        print("simulation, %d envs, random actions (liftrl bench sim vs bench/peers/mujoco_lift.py)" % a.envs)
+        print("simulation, %d envs, random actions (liftrl bench sim%s vs bench/peers/mujoco_lift.py)" % (a.envs, "".join(" --set " + kv for kv in a.liftrl_set)))
         print("%-10s %-8s %14s %14s %22s" % ("order", "threads", "liftrl /s", "mujoco /s", "ratio median (min-max)"))
         for r in out["sim"]:
             ours = statistics.median(p["liftrl"] for p in r["pairs"])

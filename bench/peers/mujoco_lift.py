@@ -17,15 +17,18 @@ the default pose with the cube at a random spawn, then the next episode starts.
 What is timed: `mujoco.rollout` (MuJoCo's C++ multi-episode stepper; no Python per step) over
 `--envs` episodes at once on `--threads` threads, writing the full physics state of every step
 into a preallocated array. By default each env runs its whole episode in one go (rollout's own
-order: an env stays in the core's caches for 500 physics steps); with `--lockstep` every env
-advances one control step per call, the order of a batched RL env (`liftrl bench sim --chunk 1`),
-with the states carried between calls — but not the solver's warm start, which rollout neither
-reads from the full-physics state nor returns — and one Python call per control step. What is
-not timed: building the model, drawing the random controls.
+order: an env stays in the core's caches for 500 physics steps); with `--chunk K` every env
+advances K control steps per call, the order of a batched RL env that gets K actions per env
+from each policy pass (`liftrl bench sim --chunk K`; `liftrl train`'s workers play chunks of
+k = 4), and `--lockstep` is `--chunk 1`, one control step per call. Between calls the states are
+carried — but not the solver's warm start, which rollout neither reads from the full-physics
+state nor returns — and each call is one Python call for all envs. An episode's last chunk is
+what is left of its 250 control steps (2 for K = 4), as in liftrl. What is not timed: building
+the model, drawing the random controls.
 MuJoCo does not compute our observations, rewards or resets inside the timed loop, so this
 favours the peer slightly.
 
-Usage: python bench/peers/mujoco_lift.py --envs 64 --threads 1 --seconds 10 [--lockstep] [--json]
+Usage: python bench/peers/mujoco_lift.py --envs 64 --threads 1 --seconds 10 [--chunk K | --lockstep] [--json]
 Needs the `mujoco` package (bench/peers/setup.sh installs it into bench/peers/.venv).
 """
 
@@ -170,10 +173,12 @@ def main():
     ap.add_argument("--seconds", type=float, default=10.0, help="wall-clock seconds to measure, at least (default 10)")
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument(
-        "--lockstep",
-        action="store_true",
-        help="advance every env one control step per call (a batched RL env's order) instead of each env's whole episode in turn",
+        "--chunk",
+        type=int,
+        default=EPISODE_STEPS,
+        help="control steps every env advances per call (1 = lockstep, a batched RL env's order; default %d, each env's whole episode in turn)" % EPISODE_STEPS,
     )
+    ap.add_argument("--lockstep", action="store_true", help="the same as --chunk 1")
     ap.add_argument("--print-mjcf", action="store_true", help="print the generated MJCF and exit")
     ap.add_argument("--json", action="store_true", help="print one JSON object instead of the table")
     a = ap.parse_args()
@@ -187,8 +192,12 @@ def main():
         from mujoco import rollout
     except ImportError as e:
         raise SystemExit("mujoco_lift.py: %s; run bench/peers/setup.sh first (it installs mujoco into bench/peers/.venv)" % e)
+    if a.lockstep:
+        a.chunk = 1
     if a.envs < 1 or a.threads < 1 or not a.seconds > 0:
         raise SystemExit("mujoco_lift.py: --envs and --threads must be at least 1, --seconds positive")
+    if not 1 <= a.chunk <= EPISODE_STEPS:
+        raise SystemExit("mujoco_lift.py: --chunk must be 1..=%d control steps, got %d" % (EPISODE_STEPS, a.chunk))
 
     model = mujoco.MjModel.from_xml_string(xml)
     assert model.nu == n_arm + n_finger == 9, "expected 7 arm and 2 finger actuators, got %d" % model.nu
@@ -220,28 +229,31 @@ def main():
     ctrl[:, :, :n_arm] = np.asarray(DEFAULT_Q) + ACTION_SCALE * actions[:, :, :7]
     ctrl[:, :, n_arm:] = np.where(actions[:, :, 7:8] >= 0.0, FINGER_OPEN, FINGER_CLOSED)
     ctrl = np.ascontiguousarray(np.repeat(ctrl, DECIMATION, axis=1))
-    # Physics steps per rollout call: a whole episode, or one control step in lockstep.
-    nstep = DECIMATION if a.lockstep else EPISODE_STEPS * DECIMATION
-    state = np.empty((a.envs, nstep, nstate))
-    sensordata = np.empty((a.envs, nstep, model.nsensordata))
+    # Physics steps per rollout call: `--chunk` control steps (the episode's last call gets what
+    # is left of it); one preallocated output per call length.
+    lens = [min(a.chunk, EPISODE_STEPS - t) for t in range(0, EPISODE_STEPS, a.chunk)]
+    outs = {n: (np.empty((a.envs, n * DECIMATION, nstate)), np.empty((a.envs, n * DECIMATION, model.nsensordata))) for n in set(lens)}
+    state = outs[lens[-1]][0]
 
-    if a.lockstep:
-        # Every env one control step per call, as a batched RL env steps: the states carried
-        # from call to call (the solver's warm start is not: rollout neither takes it in the
-        # full-physics state nor returns it, so each call's first physics step starts cold).
+    if a.chunk == EPISODE_STEPS:
+
+        def one_round():
+            st, sd = outs[EPISODE_STEPS]
+            rollout.rollout(model, data, init, ctrl, nstep=EPISODE_STEPS * DECIMATION, state=st, sensordata=sd, persistent_pool=a.threads > 1)
+
+    else:
+        # Every env `--chunk` control steps per call, as a batched RL env steps: the states
+        # carried from call to call (the solver's warm start is not: rollout neither takes it in
+        # the full-physics state nor returns it, so each call's first physics step starts cold).
         cur = np.empty_like(init)
+        calls = [(t * DECIMATION, n * DECIMATION, outs[n]) for t, n in zip(range(0, EPISODE_STEPS, a.chunk), lens)]
+        ctrls = [np.ascontiguousarray(ctrl[:, lo : lo + n]) for lo, n, _ in calls]
 
         def one_round():
             cur[:] = init
-            for t in range(EPISODE_STEPS):
-                c = ctrl[:, t * DECIMATION : (t + 1) * DECIMATION]
-                rollout.rollout(model, data, cur, c, nstep=nstep, state=state, sensordata=sensordata, persistent_pool=a.threads > 1)
-                cur[:] = state[:, -1]
-
-    else:
-
-        def one_round():
-            rollout.rollout(model, data, init, ctrl, nstep=nstep, state=state, sensordata=sensordata, persistent_pool=a.threads > 1)
+            for (_, n, (st, sd)), c in zip(calls, ctrls):
+                rollout.rollout(model, data, cur, c, nstep=n, state=st, sensordata=sd, persistent_pool=a.threads > 1)
+                cur[:] = st[:, -1]
 
     one_round()  # warm-up, not counted
     rounds, t0 = 0, time.perf_counter()
@@ -260,7 +272,8 @@ def main():
         "mujoco_version": mujoco.__version__,
         "envs": a.envs,
         "threads": a.threads,
-        "lockstep": a.lockstep,
+        "chunk": a.chunk,
+        "lockstep": a.chunk == 1,
         "env_steps": env_steps,
         "wall_s": wall,
         "env_steps_per_s": rate,
