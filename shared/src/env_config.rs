@@ -221,6 +221,13 @@ pub struct SolverConfig {
     /// (default: `false`). Reused points go stale in a grasp: with it on, the held cube pivoted
     /// up to 40–70° in the hand; with it off, under 8°.
     pub contact_recycling: bool,
+    /// Integrate the robot's velocity-dependent forces (Coriolis, centrifugal, gyroscopic)
+    /// semi-implicitly, rapier's way (default: `true`): every physics step builds and factors a
+    /// second 9 × 9 matrix with their linearisation for the free-motion solve. `false` applies
+    /// them explicitly at the current velocities with the mass matrix the constraints use, as
+    /// MuJoCo's `implicitfast` does (its peer in `bench/peers/mujoco_lift.py`); damping,
+    /// armature and the PD springs stay implicit either way.
+    pub implicit_coriolis: bool,
 }
 
 impl EnvConfig {
@@ -451,6 +458,7 @@ impl Default for SolverConfig {
             contact_natural_frequency: 100.0,
             contact_damping_ratio: 10.0,
             contact_recycling: false,
+            implicit_coriolis: true,
         }
     }
 }
@@ -508,6 +516,7 @@ mod tests {
         assert_eq!((v.iterations, v.pgs_iterations, v.stabilization_iterations), (1, 2, 1));
         assert_eq!((v.contact_natural_frequency, v.contact_damping_ratio), (100.0, 10.0));
         assert!(!v.contact_recycling);
+        assert!(v.implicit_coriolis);
 
         c.validate().expect("the defaults are valid");
     }

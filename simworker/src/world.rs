@@ -148,6 +148,7 @@ impl World {
             model.joints.iter().map(|j| physics.multibody_joints.rigid_body_link(robot_bodies[j.child]).expect("inserted").id).collect();
         let mb = physics.multibody_joints.get_multibody_mut(robot).expect("robot multibody");
         mb.set_self_contacts_enabled(false);
+        mb.set_implicit_coriolis(cfg.solver.implicit_coriolis);
         // Resolve the fixed root now (rapier would do it in the first step): 9 DoFs from here on.
         mb.forward_kinematics(&physics.bodies, true);
 

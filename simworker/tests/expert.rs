@@ -7,7 +7,12 @@ use simworker::expert::Expert;
 
 /// Success rate and lift rate of the expert over `episodes` episodes per env.
 fn expert_rates(n: usize, episodes: usize, seed: u64, noise_std: f32) -> (f64, f64, usize) {
-    let cfg = EnvConfig::default();
+    expert_rates_with(&EnvConfig::default(), n, episodes, seed, noise_std)
+}
+
+/// [`expert_rates`] in the envs of `cfg`.
+fn expert_rates_with(cfg: &EnvConfig, n: usize, episodes: usize, seed: u64, noise_std: f32) -> (f64, f64, usize) {
+    let cfg = cfg.clone();
     let mut batch = BatchEnv::new(&cfg, n, seed).unwrap();
     let mut expert = Expert::new(&cfg, batch.model(), n, seed, noise_std);
     let mut actions = vec![0.0; n * ACT_DIM];
@@ -42,6 +47,20 @@ fn expert_succeeds_in_at_least_95_percent_of_1024_episodes() {
     assert!(success >= 0.95, "success rate {success}");
     // A held lift (1 s above 4 cm): every successful episode carried the cube to a goal at
     // 0.25–0.5 m, so it held it for far longer.
+    assert!(lifted >= success, "held-lift rate {lifted} below the success rate {success}");
+}
+
+/// With the robot's velocity-dependent forces explicit (`solver.implicit_coriolis = false`, the
+/// way MuJoCo's `implicitfast` treats them: no second mass matrix per step) the grasp holds as
+/// well: ≥ 95 % of 256 episodes.
+#[test]
+fn expert_succeeds_with_explicit_velocity_forces() {
+    let mut cfg = EnvConfig::default();
+    cfg.solver.implicit_coriolis = false;
+    let (success, lifted, total) = expert_rates_with(&cfg, 64, 4, 2025, 0.0);
+    eprintln!("expert, explicit velocity forces: {total} episodes, success {success:.3}, lifted {lifted:.3}");
+    assert_eq!(total, 256);
+    assert!(success >= 0.95, "success rate {success}");
     assert!(lifted >= success, "held-lift rate {lifted} below the success rate {success}");
 }
 

@@ -186,9 +186,13 @@ fn joint_limits_are_never_exceeded() {
 /// Plays `steps` control steps of seeded pseudo-random actions on a batch; returns every
 /// observation seen.
 fn trajectory(n: usize, seed: u64, steps: usize, threads: usize) -> Vec<f32> {
+    trajectory_with(EnvConfig { episode_length_s: 2.0, ..EnvConfig::default() }, n, seed, steps, threads)
+}
+
+/// [`trajectory`] in the envs of `cfg`.
+fn trajectory_with(cfg: EnvConfig, n: usize, seed: u64, steps: usize, threads: usize) -> Vec<f32> {
     let pool = rayon::ThreadPoolBuilder::new().num_threads(threads).build().unwrap();
     pool.install(|| {
-        let cfg = EnvConfig { episode_length_s: 2.0, ..EnvConfig::default() };
         let mut batch = BatchEnv::new(&cfg, n, seed).unwrap();
         let mut out = Vec::new();
         let mut actions = vec![0.0; n * ACT_DIM];
@@ -224,6 +228,32 @@ fn same_seed_gives_the_same_trajectory_bit_for_bit() {
     }
     let other = trajectory(4, 22, steps, 2);
     assert_ne!(a, other, "another seed must give another trajectory");
+}
+
+/// The robot's velocity-dependent forces applied explicitly (`solver.implicit_coriolis =
+/// false`) move the arm as the semi-implicit default does, to within what one integrator's
+/// O(dt) differs from the other's: the same actions from the same states give joint positions
+/// within 0.01 rad of each other over 1 s of fast pseudo-random motion — and not the same bits
+/// (the setting reaches rapier). The arm also holds its default pose as before.
+#[test]
+fn explicit_velocity_forces_move_the_arm_like_the_semi_implicit_ones() {
+    let cfg = EnvConfig { episode_length_s: 2.0, ..EnvConfig::default() };
+    let mut explicit = cfg.clone();
+    explicit.solver.implicit_coriolis = false;
+    let steps = 50; // 1 s, inside the first episode
+    let (a, b) = (trajectory_with(cfg, 4, 5, steps, 1), trajectory_with(explicit.clone(), 4, 5, steps, 1));
+    let mut worst = 0.0f32;
+    for (oa, ob) in a.chunks(OBS_DIM).zip(b.chunks(OBS_DIM)) {
+        for j in 0..ROBOT_DOF {
+            worst = worst.max((oa[j] - ob[j]).abs());
+        }
+    }
+    assert!(b.iter().all(|x| x.is_finite()), "explicit velocity forces gave a non-finite observation");
+    eprintln!("explicit against semi-implicit velocity forces: largest joint difference {worst} rad over {steps} steps");
+    assert!(worst > 0.0, "the two settings gave the same bits: implicit_coriolis does not reach rapier");
+    assert!(worst < 0.01, "explicit velocity forces moved a joint {worst} rad away from the semi-implicit ones");
+    let sag = max_sag(EnvConfig { episode_length_s: 6.0, ..explicit }, 250);
+    assert!(sag < 0.01, "with explicit velocity forces the compensated arm moved {sag} rad");
 }
 
 /// NaN, ±inf and huge actions never put NaN/inf into observations and never panic: huge finite

@@ -52,6 +52,9 @@ pub struct Args {
     /// Seed of the envs' randomisation and of the policy.
     #[arg(long, default_value_t = 0)]
     seed: u64,
+    /// Override one env config value (repeatable), e.g. `--set env.solver.implicit_coriolis=false`.
+    #[arg(long = "set", value_name = "KEY=VALUE")]
+    set: Vec<String>,
     /// Print one JSON object on stdout instead of the table.
     #[arg(long)]
     json: bool,
@@ -135,7 +138,7 @@ impl Episodes {
 /// Runs the command.
 pub fn run(args: Args) -> anyhow::Result<()> {
     let plan = args.plan()?;
-    let cfg = EnvConfig::default();
+    let cfg = shared::config::RunConfig::resolve("default", None, &args.set)?.env;
     let pool = rayon::ThreadPoolBuilder::new()
         .num_threads(plan.threads)
         .thread_name(|i| format!("sim-{i}"))
@@ -290,6 +293,7 @@ impl Report<'_> {
             "threads": self.plan.threads,
             "chunk": self.plan.chunk,
             "seed": self.args.seed,
+            "set": self.args.set,
             "urdf": self.args.urdf.as_ref().map(|p| p.display().to_string()),
             "wall_s": self.m.wall,
             "env_steps": self.m.env_steps,
