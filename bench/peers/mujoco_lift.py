@@ -246,12 +246,15 @@ def main():
         # carried from call to call (the solver's warm start is not: rollout neither takes it in
         # the full-physics state nor returns it, so each call's first physics step starts cold).
         cur = np.empty_like(init)
-        calls = [(t * DECIMATION, n * DECIMATION, outs[n]) for t, n in zip(range(0, EPISODE_STEPS, a.chunk), lens)]
-        ctrls = [np.ascontiguousarray(ctrl[:, lo : lo + n]) for lo, n, _ in calls]
+        # Per call: its controls (contiguous, sliced before timing), physics steps and outputs.
+        calls = [
+            (np.ascontiguousarray(ctrl[:, t * DECIMATION : (t + n) * DECIMATION]), n * DECIMATION, outs[n])
+            for t, n in zip(range(0, EPISODE_STEPS, a.chunk), lens)
+        ]
 
         def one_round():
             cur[:] = init
-            for (_, n, (st, sd)), c in zip(calls, ctrls):
+            for c, n, (st, sd) in calls:
                 rollout.rollout(model, data, cur, c, nstep=n, state=st, sensordata=sd, persistent_pool=a.threads > 1)
                 cur[:] = st[:, -1]
 

@@ -12,9 +12,8 @@ fn expert_rates(n: usize, episodes: usize, seed: u64, noise_std: f32) -> (f64, f
 
 /// [`expert_rates`] in the envs of `cfg`.
 fn expert_rates_with(cfg: &EnvConfig, n: usize, episodes: usize, seed: u64, noise_std: f32) -> (f64, f64, usize) {
-    let cfg = cfg.clone();
-    let mut batch = BatchEnv::new(&cfg, n, seed).unwrap();
-    let mut expert = Expert::new(&cfg, batch.model(), n, seed, noise_std);
+    let mut batch = BatchEnv::new(cfg, n, seed).unwrap();
+    let mut expert = Expert::new(cfg, batch.model(), n, seed, noise_std);
     let mut actions = vec![0.0; n * ACT_DIM];
     let mut finished = vec![0usize; n];
     let (mut total, mut success, mut lifted) = (0usize, 0usize, 0usize);
