@@ -127,7 +127,7 @@ def main():
     ap.add_argument("--pairs", type=int, default=5, help="A B pairs per comparison and thread count (default 5)")
     ap.add_argument("--seconds", type=float, default=10.0, help="sim: measured seconds per run (default 10)")
     ap.add_argument("--order", choices=list(ORDERS) + ["all"], default="all", help="sim: the order of stepping (default all three; see above)")
-    ap.add_argument("--liftrl-set", action="append", default=[], metavar="KEY=VALUE", help="sim: an env config override for our side (repeatable), e.g. env.solver.implicit_coriolis=false")
+    ap.add_argument("--liftrl-set", action="append", default=[], metavar="KEY=VALUE", help="sim: an env config override for our side (repeatable), e.g. env.solver.implicit_coriolis=true")
     ap.add_argument("--policy-seconds", type=float, default=1.0, help="policy: seconds per timed run, 3 runs per figure (default 1)")
     ap.add_argument("--torch-compile", action="store_true", help="policy: run the PyTorch peer under torch.compile (~1 min of compiling per run)")
     ap.add_argument("--json", action="store_true", help="print one JSON object instead of the table")

@@ -222,11 +222,12 @@ pub struct SolverConfig {
     /// up to 40–70° in the hand; with it off, under 8°.
     pub contact_recycling: bool,
     /// Integrate the robot's velocity-dependent forces (Coriolis, centrifugal, gyroscopic)
-    /// semi-implicitly, rapier's way (default: `true`): every physics step builds and factors a
-    /// second 9 × 9 matrix with their linearisation for the free-motion solve. `false` applies
-    /// them explicitly at the current velocities with the mass matrix the constraints use, as
-    /// MuJoCo's `implicitfast` does (its peer in `bench/peers/mujoco_lift.py`); damping,
-    /// armature and the PD springs stay implicit either way.
+    /// semi-implicitly, rapier's way (default: `false`). `true`: every physics step builds and
+    /// factors a second 9 × 9 matrix with their linearisation for the free-motion solve (30 % of
+    /// a physics step's instructions). `false` applies them explicitly at the current velocities
+    /// with the mass matrix the constraints use, as MuJoCo's `implicitfast` does (its peer in
+    /// `bench/peers/mujoco_lift.py`); damping, armature and the PD springs stay implicit either
+    /// way. The learning results before 2026-12-24 were made with `true`.
     pub implicit_coriolis: bool,
 }
 
@@ -458,7 +459,7 @@ impl Default for SolverConfig {
             contact_natural_frequency: 100.0,
             contact_damping_ratio: 10.0,
             contact_recycling: false,
-            implicit_coriolis: true,
+            implicit_coriolis: false,
         }
     }
 }
@@ -516,7 +517,7 @@ mod tests {
         assert_eq!((v.iterations, v.pgs_iterations, v.stabilization_iterations), (1, 2, 1));
         assert_eq!((v.contact_natural_frequency, v.contact_damping_ratio), (100.0, 10.0));
         assert!(!v.contact_recycling);
-        assert!(v.implicit_coriolis);
+        assert!(!v.implicit_coriolis);
 
         c.validate().expect("the defaults are valid");
     }

@@ -478,7 +478,9 @@ mod tests {
     /// retired contact pairs, a collider's pair list, parry's tree-optimisation queue). Before
     /// 2026-12-23 it allocated 0.4 times per physics step: parry's cuboid–cuboid manifold cloned
     /// its points on every full update (`contacts`), rapier built its list of touch transitions
-    /// and of new broad-phase pairs afresh whenever it had one.
+    /// and of new broad-phase pairs afresh whenever it had one. The growth dies out: counted in
+    /// consecutive windows of 300 chunks after the first 100, 11, 2, 1, 0, 0 (7, 1, 1, 1, 0 with
+    /// semi-implicit velocity forces), hence the warm-up of 400 chunks.
     #[test]
     fn stepping_allocates_only_to_grow_rapiers_buffers_through_resets() {
         let cfg = EnvConfig { episode_length_s: 0.2, ..EnvConfig::default() }; // resets every 10 steps
@@ -486,7 +488,7 @@ mod tests {
         let mut batch = pool.install(|| BatchEnv::new(&cfg, 8, 3)).unwrap();
         // Warm-up: rapier's buffers and rayon's queues reach their usual sizes.
         let (ours, rapier, physics_steps) =
-            count_allocations(&mut batch, &pool, 2, (100, 300), |c, _, a| a.copy_from_slice(&random_actions(8, 2, c as u64)));
+            count_allocations(&mut batch, &pool, 2, (400, 300), |c, _, a| a.copy_from_slice(&random_actions(8, 2, c as u64)));
         eprintln!("allocations in 300 chunks: ours {ours}, rapier's {rapier} in {physics_steps} physics steps");
         assert!(batch.buffers().truncated.iter().any(|&t| t != 0), "the window must include resets");
         assert_eq!(ours, 0, "BatchEnv::step_chunk allocated outside rapier");

@@ -49,15 +49,15 @@ fn expert_succeeds_in_at_least_95_percent_of_1024_episodes() {
     assert!(lifted >= success, "held-lift rate {lifted} below the success rate {success}");
 }
 
-/// With the robot's velocity-dependent forces explicit (`solver.implicit_coriolis = false`, the
-/// way MuJoCo's `implicitfast` treats them: no second mass matrix per step) the grasp holds as
-/// well: ≥ 95 % of 256 episodes.
+/// With the robot's velocity-dependent forces semi-implicit (`solver.implicit_coriolis = true`,
+/// rapier's own treatment and the default before 2026-12-24: a second mass matrix per step) the
+/// grasp holds as well: ≥ 95 % of 256 episodes.
 #[test]
-fn expert_succeeds_with_explicit_velocity_forces() {
+fn expert_succeeds_with_semi_implicit_velocity_forces() {
     let mut cfg = EnvConfig::default();
-    cfg.solver.implicit_coriolis = false;
+    cfg.solver.implicit_coriolis = true;
     let (success, lifted, total) = expert_rates_with(&cfg, 64, 4, 2025, 0.0);
-    eprintln!("expert, explicit velocity forces: {total} episodes, success {success:.3}, lifted {lifted:.3}");
+    eprintln!("expert, semi-implicit velocity forces: {total} episodes, success {success:.3}, lifted {lifted:.3}");
     assert_eq!(total, 256);
     assert!(success >= 0.95, "success rate {success}");
     assert!(lifted >= success, "held-lift rate {lifted} below the success rate {success}");

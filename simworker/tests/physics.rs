@@ -230,30 +230,33 @@ fn same_seed_gives_the_same_trajectory_bit_for_bit() {
     assert_ne!(a, other, "another seed must give another trajectory");
 }
 
-/// The robot's velocity-dependent forces applied explicitly (`solver.implicit_coriolis =
-/// false`) move the arm as the semi-implicit default does, to within what one integrator's
-/// O(dt) differs from the other's: the same actions from the same states give joint positions
-/// within 0.01 rad of each other over 1 s of fast pseudo-random motion — and not the same bits
-/// (the setting reaches rapier). The arm also holds its default pose as before.
+/// The robot's velocity-dependent forces applied explicitly (the default,
+/// `solver.implicit_coriolis = false`) move the arm as rapier's semi-implicit treatment
+/// (`true`) does, to within what one integrator's O(dt) differs from the other's: the same
+/// actions from the same states give joint positions within 0.01 rad of each other over 1 s of
+/// fast pseudo-random motion — and not the same bits (the setting reaches rapier). The arm also
+/// holds its default pose with the semi-implicit setting
+/// (`zero_action_holds_the_default_pose_for_five_seconds` checks the default).
 #[test]
 fn explicit_velocity_forces_move_the_arm_like_the_semi_implicit_ones() {
     let cfg = EnvConfig { episode_length_s: 2.0, ..EnvConfig::default() };
-    let mut explicit = cfg.clone();
-    explicit.solver.implicit_coriolis = false;
+    assert!(!cfg.solver.implicit_coriolis, "the default applies the velocity-dependent forces explicitly");
+    let mut semi_implicit = cfg.clone();
+    semi_implicit.solver.implicit_coriolis = true;
     let steps = 50; // 1 s, inside the first episode
-    let (a, b) = (trajectory_with(cfg, 4, 5, steps, 1), trajectory_with(explicit.clone(), 4, 5, steps, 1));
+    let (a, b) = (trajectory_with(semi_implicit.clone(), 4, 5, steps, 1), trajectory_with(cfg, 4, 5, steps, 1));
     let mut worst = 0.0f32;
     for (oa, ob) in a.chunks(OBS_DIM).zip(b.chunks(OBS_DIM)) {
         for j in 0..ROBOT_DOF {
             worst = worst.max((oa[j] - ob[j]).abs());
         }
     }
-    assert!(b.iter().all(|x| x.is_finite()), "explicit velocity forces gave a non-finite observation");
+    assert!(a.iter().all(|x| x.is_finite()), "semi-implicit velocity forces gave a non-finite observation");
     eprintln!("explicit against semi-implicit velocity forces: largest joint difference {worst} rad over {steps} steps");
     assert!(worst > 0.0, "the two settings gave the same bits: implicit_coriolis does not reach rapier");
     assert!(worst < 0.01, "explicit velocity forces moved a joint {worst} rad away from the semi-implicit ones");
-    let sag = max_sag(EnvConfig { episode_length_s: 6.0, ..explicit }, 250);
-    assert!(sag < 0.01, "with explicit velocity forces the compensated arm moved {sag} rad");
+    let sag = max_sag(EnvConfig { episode_length_s: 6.0, ..semi_implicit }, 250);
+    assert!(sag < 0.01, "with semi-implicit velocity forces the compensated arm moved {sag} rad");
 }
 
 /// NaN, ±inf and huge actions never put NaN/inf into observations and never panic: huge finite

@@ -52,7 +52,7 @@ pub struct Args {
     /// Seed of the envs' randomisation and of the policy.
     #[arg(long, default_value_t = 0)]
     seed: u64,
-    /// Override one env config value (repeatable), e.g. `--set env.solver.implicit_coriolis=false`.
+    /// Override one env config value (repeatable), e.g. `--set env.solver.implicit_coriolis=true` (rapier's semi-implicit velocity forces).
     #[arg(long = "set", value_name = "KEY=VALUE")]
     set: Vec<String>,
     /// Print one JSON object on stdout instead of the table.
