@@ -132,6 +132,8 @@ fn ctrl_c_writes_a_final_checkpoint_and_resume_continues_from_it() {
     assert_eq!(its, (1..=done + 2).collect::<Vec<_>>(), "the resumed run continues the iteration count");
     let steps: Vec<u64> = column(&metrics, "env_steps");
     assert!(steps.windows(2).all(|w| w[1] > w[0]), "env steps continue: {steps:?}");
+    let wall: Vec<f64> = column(&metrics, "wall_s");
+    assert!(wall.windows(2).all(|w| w[1] > w[0]), "the training's wall-clock continues across the resume: {wall:?}");
 
     // Provenance: one entry per launch, with the build and the command line; the final
     // checkpoint names the same build and the run; `eval` reports it.

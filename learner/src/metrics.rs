@@ -100,6 +100,7 @@ pub struct StageSums {
 pub struct Row {
     pub iteration: u64,
     pub env_steps: u64,
+    /// Wall-clock seconds of training so far, continued across `--resume`.
     pub wall_s: f64,
     pub env_steps_per_s: f64,
     pub collect_s: f64,

@@ -290,10 +290,13 @@ impl Session {
         self.last_iter_end_s = wall_s;
         let learner_cpu_s = self.cpu.lap() as f64 * 1e-9;
         let ep = &self.ep;
+        // Seconds of training so far, the launches before a `--resume` included (like
+        // `iteration` and `env_steps`; the checkpoint and TensorBoard's time axis count the same).
+        let trained_s = self.wall_before + wall_s;
         let row = Row {
             iteration: version,
             env_steps: self.env_steps_total,
-            wall_s,
+            wall_s: trained_s,
             env_steps_per_s: ep.env_steps as f64 / iter_s,
             collect_s: c.collect_s,
             update_s: c.update_s,
@@ -319,7 +322,6 @@ impl Session {
             iteration_env_steps: ep.env_steps,
         };
         self.csv.write(&row).map_err(|e| log_error(self.csv.path(), e))?;
-        let trained_s = self.wall_before + wall_s;
         if let Some((by_iteration, by_time)) = &mut self.tb {
             by_iteration.scalars(version, &row.tensorboard_scalars()).map_err(|e| log_error(by_iteration.path(), e))?;
             by_time.scalars(trained_s as u64, &row.tensorboard_time_scalars()).map_err(|e| log_error(by_time.path(), e))?;
