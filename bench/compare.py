@@ -15,7 +15,10 @@ Two comparisons, each run in turn with its peer, A B A B …, at the same sizes 
   minibatch 512.
 Each pair's ratio is ours / the peer's, reported with the min–max over the pairs. The pairs are
 taken one right after the other so that a change in the machine's load hits both sides of a
-pair alike; the load average is reported with every run.
+pair alike; the load average is reported with every run, and the host's pace as our side saw
+it ("pace": the FMAs fed from L1 over the register-only FMA peak, from our JSON; ~1.0 when the
+core's caches serve us alone, 0.6-0.7 when they are shared, which slows both sides but not
+always at the same moment: compare pairs taken at the same pace).
 
 Usage:
   bench/peers/setup.sh [--torch]           # once: MuJoCo (and PyTorch) into bench/peers/.venv
@@ -67,9 +70,10 @@ def sim_pairs(a, t, order):
         theirs = run_json([a.python, peer] + peer_flags + common)
         version = theirs["mujoco_version"]
         ratio = ours["env_steps_per_s"] / theirs["env_steps_per_s"]
-        pairs.append({"liftrl": ours["env_steps_per_s"], "mujoco": theirs["env_steps_per_s"], "ratio": ratio, "loadavg_1min": theirs["loadavg_1min"]})
+        pace = [ours["pace"][at]["l1_fma_of_peak"] for at in ("start", "end")]
+        pairs.append({"liftrl": ours["env_steps_per_s"], "mujoco": theirs["env_steps_per_s"], "ratio": ratio, "loadavg_1min": theirs["loadavg_1min"], "pace": pace})
         if not a.json:
-            print("sim, %s, threads %d, pair %d: liftrl %.0f, mujoco %.0f env-steps/s, ratio %.2f (load %.2f)" % (order, t, i + 1, pairs[-1]["liftrl"], pairs[-1]["mujoco"], ratio, pairs[-1]["loadavg_1min"]), file=sys.stderr)
+            print("sim, %s, threads %d, pair %d: liftrl %.0f, mujoco %.0f env-steps/s, ratio %.2f (load %.2f, pace %.2f/%.2f)" % (order, t, i + 1, pairs[-1]["liftrl"], pairs[-1]["mujoco"], ratio, pairs[-1]["loadavg_1min"], pace[0], pace[1]), file=sys.stderr)
     ratios = [p["ratio"] for p in pairs]
     return {
         "peer": "mujoco",
@@ -94,14 +98,14 @@ def policy_pairs(a, t, checkpoint):
         ours = run_json([a.liftrl, "bench", "policy", "--preset", "small"] + sizes)
         theirs = run_json([a.python, peer, "--checkpoint", checkpoint] + sizes + (["--compile"] if a.torch_compile else []))
         version = theirs["torch_version"]
-        p = {"loadavg_1min": theirs["loadavg_1min"]}
+        p = {"loadavg_1min": theirs["loadavg_1min"], "pace": [ours["l1_fma_of_peak_min"], ours["l1_fma_of_peak_max"]]}
         for what, key in [("infer", "infer_chunks_per_s"), ("train", "train_samples_per_s")]:
             p[what] = {"liftrl": ours[key], "pytorch": theirs[key], "ratio": ours[key] / theirs[key]}
         pairs.append(p)
         if not a.json:
             print(
-                "policy, threads %d, pair %d: inference liftrl %.0f, pytorch %.0f chunks/s (%.2f); training liftrl %.0f, pytorch %.0f samples/s (%.2f) (load %.2f)"
-                % (t, i + 1, p["infer"]["liftrl"], p["infer"]["pytorch"], p["infer"]["ratio"], p["train"]["liftrl"], p["train"]["pytorch"], p["train"]["ratio"], p["loadavg_1min"]),
+                "policy, threads %d, pair %d: inference liftrl %.0f, pytorch %.0f chunks/s (%.2f); training liftrl %.0f, pytorch %.0f samples/s (%.2f) (load %.2f, pace %.2f-%.2f)"
+                % (t, i + 1, p["infer"]["liftrl"], p["infer"]["pytorch"], p["infer"]["ratio"], p["train"]["liftrl"], p["train"]["pytorch"], p["train"]["ratio"], p["loadavg_1min"], p["pace"][0], p["pace"][1]),
                 file=sys.stderr,
             )
     out = {"peer": "pytorch", "torch_version": version, "torch_compile": a.torch_compile, "threads": t, "batch": 64, "minibatch": 512, "pairs": pairs}

@@ -55,6 +55,12 @@ fn infer_only_and_progress_on_stderr() {
     assert!(stderr.contains("inference run 1/1"), "{stderr}");
     let r = bench_json(&["--infer-only"]);
     assert!(r.get("train_samples_per_s").is_none() && r["infer_chunks_per_s"].as_f64().is_some(), "{r}");
+    // One run, so the pace is that run's L1-fed FMA rate over the peak measured before it.
+    let f = |key: &str| r[key].as_f64().unwrap_or_else(|| panic!("{key} missing in {r}"));
+    assert!(f("l1_fma_gflops_per_thread") > 0.0, "{r}");
+    let want = f("l1_fma_gflops_per_thread") / f("peak_gflops_per_thread");
+    assert!((f("l1_fma_of_peak") - want).abs() <= 1e-12, "l1_fma_of_peak {} against {want}", f("l1_fma_of_peak"));
+    assert!(f("l1_fma_of_peak_min") == f("l1_fma_of_peak") && f("l1_fma_of_peak_max") == f("l1_fma_of_peak"), "{r}");
 }
 
 /// Bad arguments fail with a message that names them.

@@ -90,6 +90,13 @@ fn json_report_has_the_documented_fields() {
     assert!((sum - 1.0).abs() < 1e-6, "stage fractions sum to {sum}");
     assert!(fractions["physics"].as_f64().unwrap() > 0.5, "physics should dominate: {fractions:?}");
     assert!(String::from_utf8_lossy(&out.stderr).contains("env-steps/s"), "no progress line on stderr");
+    // The host's pace before and after the run: the L1-fed FMA rate over the peak, both positive.
+    for at in ["start", "end"] {
+        let p = &v["pace"][at];
+        let f = |k: &str| p[k].as_f64().unwrap_or_else(|| panic!("pace.{at}.{k} missing in {v}"));
+        assert!(f("peak_gflops") > 0.0 && f("l1_fma_gflops") > 0.0, "pace.{at}: {p}");
+        assert!((f("l1_fma_of_peak") - f("l1_fma_gflops") / f("peak_gflops")).abs() <= 1e-12, "pace.{at}: {p}");
+    }
 }
 
 /// The expert through the command: episodes finish and nearly all succeed (a 7 s run of 8 envs

@@ -14,8 +14,12 @@
 //! the clock and the FMA units' width are not known in a VM, so the peak is not computed from
 //! them), times the threads. The share of the peak is taken run by run, each run against the
 //! peak measured right before it, so that a neighbour slowing the machine for a while slows both
-//! sides of the ratio; its median and spread are reported. Progress goes to stderr, the result
-//! to stdout.
+//! sides of the ratio; its median and spread are reported. Beside the peak, before each run, the
+//! same FMAs with one operand loaded from L1 ([`shared::nn::simd_l1_rate`]): its share of the
+//! peak (`l1_fma_of_peak`) is the host's pace — ~1.0 when the core's caches serve us alone,
+//! 0.6–0.7 when something else shares them (most likely another tenant's hyperthread) — and the
+//! model's rates follow it while the peak does not.
+//! Progress goes to stderr, the result to stdout.
 
 use std::time::{Duration, Instant};
 
@@ -28,7 +32,11 @@ use shared::nn::{ActMode, ActorCritic, InferWorkspace, ModelConfig};
 /// Runs on a rayon pool of `--threads` threads; the batch is split between them. Timings are
 /// noisy when other processes use the cores: each figure is the median of `--repeat` runs, the
 /// report includes the load average, and every rate is also given per CPU-second of this
-/// process (what an idle machine would show, roughly).
+/// process (what an idle machine would show, roughly). Before each run it measures the FMA peak
+/// and the same FMAs fed from the L1 cache: their ratio (`l1_fma_of_peak`, ~1.0 on a core whose
+/// caches serve us alone) falls to 0.6–0.7 when something else shares the core (most likely
+/// another tenant's hyperthread), and the model's rates fall with it: compare runs taken at the
+/// same pace.
 ///
 /// Example: `liftrl bench policy --preset small --batch 64 --threads 1 --json`
 #[derive(clap::Args, Debug)]
@@ -109,6 +117,9 @@ struct Rate {
     runs: Vec<f64>,
     /// The FMA peak (GFLOP/s per thread) measured just before each run, in run order.
     peaks: Vec<f64>,
+    /// The L1-fed FMA rate ([`shared::nn::simd_l1_rate`], GFLOP/s per thread) measured just
+    /// before each run, after its peak, in run order.
+    l1: Vec<f64>,
 }
 
 impl Rate {
@@ -148,9 +159,11 @@ fn measure(what: &str, units: usize, seconds: f64, repeat: usize, mut step: impl
     while warm.elapsed() < Duration::from_secs_f64((seconds / 4.0).min(0.5)) {
         step()?;
     }
-    let (mut wall, mut cpu, mut peaks) = (Vec::with_capacity(repeat), Vec::with_capacity(repeat), Vec::with_capacity(repeat));
+    let (mut wall, mut cpu) = (Vec::with_capacity(repeat), Vec::with_capacity(repeat));
+    let (mut peaks, mut l1) = (Vec::with_capacity(repeat), Vec::with_capacity(repeat));
     for r in 0..repeat {
         peaks.push(shared::nn::simd_peak());
+        l1.push(shared::nn::simd_l1_rate());
         let (t0, c0, mut n) = (Instant::now(), cpu_seconds(), 0usize);
         while t0.elapsed().as_secs_f64() < seconds {
             step()?;
@@ -159,17 +172,18 @@ fn measure(what: &str, units: usize, seconds: f64, repeat: usize, mut step: impl
         let rate = (n * units) as f64 / t0.elapsed().as_secs_f64();
         let cpu_rate = c0.zip(cpu_seconds()).map(|(a, b)| (n * units) as f64 / (b - a).max(1e-9));
         eprintln!(
-            "  {what} run {}/{repeat}: {rate:.0}/s wall, {}/s CPU ({n} calls; FMA peak just before: {:.1} GFLOP/s per thread)",
+            "  {what} run {}/{repeat}: {rate:.0}/s wall, {}/s CPU ({n} calls; just before: FMA peak {:.1}, fed from L1 {:.1} GFLOP/s per thread)",
             r + 1,
             cpu_rate.map_or("?".into(), |c| format!("{c:.0}")),
-            peaks[r]
+            peaks[r],
+            l1[r]
         );
         wall.push(rate);
         cpu.extend(cpu_rate);
     }
     let (median_w, min, max) = median(wall.clone());
     let cpu_median = (cpu.len() == repeat).then(|| median(cpu).0);
-    Ok(Rate { median: median_w, min, max, cpu_median, runs: wall, peaks })
+    Ok(Rate { median: median_w, min, max, cpu_median, runs: wall, peaks, l1 })
 }
 
 /// Runs the command.
@@ -273,6 +287,10 @@ pub fn run(args: Args) -> anyhow::Result<()> {
 
     let simd = shared::nn::simd_level_name();
     let peak = median(infer.iter().chain(&train).flat_map(|r| r.peaks.iter().copied()).collect()).0;
+    // The host's pace: each run's L1-fed FMA rate against the peak measured just before it.
+    let runs = || infer.iter().chain(&train).flat_map(|r| r.peaks.iter().zip(&r.l1));
+    let l1_rate = median(runs().map(|(_, l)| *l).collect()).0;
+    let (l1_share, l1_share_min, l1_share_max) = median(runs().map(|(p, l)| l / p).collect());
     let gflops = |rate: &Rate, per: u64| rate.median * per as f64 / 1e9;
     if args.json {
         let mut o = serde_json::json!({
@@ -288,6 +306,10 @@ pub fn run(args: Args) -> anyhow::Result<()> {
             "cpu": super::machine::cpu(),
             "simd": simd,
             "peak_gflops_per_thread": peak,
+            "l1_fma_gflops_per_thread": l1_rate,
+            "l1_fma_of_peak": l1_share,
+            "l1_fma_of_peak_min": l1_share_min,
+            "l1_fma_of_peak_max": l1_share_max,
             "flops_per_chunk": flops.infer_per_chunk,
             "flops_per_train_sample": flops.train_step_per_sample,
             "trainable": serde_json::to_value(args.trainable.config())?,
@@ -357,6 +379,12 @@ pub fn run(args: Args) -> anyhow::Result<()> {
                 r.cpu_median.map_or("?".into(), |c| format!("{c:.0}"))
             );
         }
+        println!(
+            "the core fed its FMA units from L1 at {l1_rate:.1} GFLOP/s per thread, {:.0}% [{:.0} – {:.0}] of the peak (~100%: the core's caches serve us alone; 60–70%: they are shared and the model runs slower)",
+            100.0 * l1_share,
+            100.0 * l1_share_min,
+            100.0 * l1_share_max
+        );
     }
     Ok(())
 }

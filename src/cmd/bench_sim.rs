@@ -65,7 +65,10 @@ const AFTER_HELP: &str = "\
 Env-steps are control steps (0.02 s of simulated time = 2 physics steps) summed over all envs.
 us_per_env_step is the core time one control step of one env costs (threads / env_steps_per_s),
 comparable across thread counts. Progress goes to stderr, the report to stdout. Timings move
-with the machine's load: the report includes the load average.
+with the machine's load: the report includes the load average, and the host's pace before and
+after the run (pace.*.l1_fma_of_peak: FMAs fed from L1 against the register-only FMA peak, ~1.0
+when the core's caches serve us alone, 0.6–0.7 when they are shared, most likely by another
+tenant's hyperthread, which slows the simulator too).
 
 Examples:
   liftrl bench sim --envs 64 --threads 1 --seconds 10 --json
@@ -145,10 +148,12 @@ pub fn run(args: Args) -> anyhow::Result<()> {
         .build()
         .context("cannot start the thread pool")?;
     let load_start = super::machine::load_average();
-    // The whole loop runs on a pool thread: handing every step from the main thread to the pool
-    // would cost two thread wake-ups (~40 µs each on this VM) per step.
+    let pace_start = pool.install(super::machine::pace); // on the thread that steps (for one thread)
+                                                         // The whole loop runs on a pool thread: handing every step from the main thread to the pool
+                                                         // would cost two thread wake-ups (~40 µs each on this VM) per step.
     let measured = pool.install(|| measure(&plan, &args, &cfg))?;
-    let report = Report { plan: &plan, args: &args, cfg: &cfg, m: &measured, load: (load_start, super::machine::load_average()) };
+    let load = (load_start, super::machine::load_average());
+    let report = Report { plan: &plan, args: &args, cfg: &cfg, m: &measured, load, pace: (pace_start, pool.install(super::machine::pace)) };
     if args.json {
         println!("{}", serde_json::to_string_pretty(&report.json())?);
     } else {
@@ -253,6 +258,8 @@ struct Report<'a> {
     cfg: &'a EnvConfig,
     m: &'a Measured,
     load: (Option<f64>, Option<f64>),
+    /// [`super::machine::pace`] before and after the run.
+    pace: (serde_json::Value, serde_json::Value),
 }
 
 impl Report<'_> {
@@ -326,6 +333,7 @@ impl Report<'_> {
                 "parallel_efficiency": self.parallel_efficiency(),
             },
             "loadavg_1min": { "start": self.load.0, "end": self.load.1 },
+            "pace": { "start": self.pace.0, "end": self.pace.1 },
             "cpu": super::machine::cpu(),
         })
     }
@@ -371,6 +379,12 @@ impl Report<'_> {
         println!("  env stages (CPU): {}", fractions.join(", "));
         let fmt = |l: Option<f64>| l.map_or("?".to_owned(), |v| format!("{v:.2}"));
         println!("  load average (1 min): {} at start, {} at end", fmt(self.load.0), fmt(self.load.1));
+        let share = |p: &serde_json::Value| p["l1_fma_of_peak"].as_f64().map_or("?".to_owned(), |v| format!("{:.0}%", 100.0 * v));
+        println!(
+            "  pace: FMAs fed from L1 at {} of the FMA peak at start, {} at end (~100%: the core's caches serve us alone; 60–70%: shared, slower for us)",
+            share(&self.pace.0),
+            share(&self.pace.1)
+        );
         println!("  cpu: {}", super::machine::cpu_line());
     }
 }

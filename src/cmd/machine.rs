@@ -6,6 +6,16 @@ pub fn load_average() -> Option<f64> {
     std::fs::read_to_string("/proc/loadavg").ok()?.split_whitespace().next()?.parse().ok()
 }
 
+/// The host's pace on the calling thread: `{peak, l1, l1_of_peak}` — the FMA peak
+/// ([`shared::nn::simd_peak`]), the same FMAs fed from L1 ([`shared::nn::simd_l1_rate`]), both
+/// GFLOP/s, and their ratio: ~1.0 when the core's caches serve us alone, 0.6–0.7 when they are
+/// shared (most likely another tenant's hyperthread); our rates drop with it, the peak does
+/// not. ~0.4 s.
+pub fn pace() -> serde_json::Value {
+    let (peak, l1) = (shared::nn::simd_peak(), shared::nn::simd_l1_rate());
+    serde_json::json!({ "peak_gflops": peak, "l1_fma_gflops": l1, "l1_fma_of_peak": l1 / peak })
+}
+
 /// The value of the first `/proc/cpuinfo` line named `field` (`model name`, `cpu MHz`), if any.
 pub fn cpuinfo(field: &str) -> Option<String> {
     field_of(&std::fs::read_to_string("/proc/cpuinfo").ok()?, field)

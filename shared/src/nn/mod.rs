@@ -101,5 +101,5 @@ pub use norm::ObsNorm;
 pub use ops::{LayerNorm, Linear};
 pub use optim::{polyak_update, AdamW, AdamWConfig, OptimError, StepStats};
 pub use params::{Init, LayoutBuilder, ParamEntry, ParamGroup, ParamLayout};
-pub use simd::{simd_level_name, simd_peak};
+pub use simd::{simd_l1_rate, simd_level_name, simd_peak};
 pub use train::{BackwardScope, ShardLoss, TrainWorkspace, MICRO_BATCH};

@@ -127,6 +127,107 @@ fn fma_chains(iters: u64) -> u64 {
     iters * 8 * 4 * 2
 }
 
+/// The f32 GFLOP/s of the same multiply-adds as [`simd_peak`] with one operand of each loaded
+/// from a 16 KB buffer (inside any L1 data cache), **measured** on the calling thread the same
+/// way: ~20 ms runs, the best of 5 after a warm-up. It is how fast the core feeds its FMA units
+/// from its own cache right now, which a matmul kernel needs and a register-only chain does not:
+/// 0.95–1.00 of the peak on a first-generation EPYC VM at its fast pace, 0.6–0.7 at its slow one
+/// (most likely another tenant's hyperthread busy on the same physical core), while
+/// [`simd_peak`] holds; the model's rates follow this figure, not the peak.
+pub fn simd_l1_rate() -> f64 {
+    let buf = vec![1e-7f32; L1_FLOATS];
+    let rate = || {
+        let t = std::time::Instant::now();
+        let flops = fma_from(&buf, L1_PASSES);
+        flops as f64 / t.elapsed().as_secs_f64() / 1e9
+    };
+    rate();
+    (0..5).map(|_| rate()).fold(0.0, f64::max)
+}
+
+/// Floats of [`simd_l1_rate`]'s buffer: 16 KB, half the smallest L1 data cache of an x86-64
+/// core with AVX2.
+const L1_FLOATS: usize = 4096;
+
+/// Passes over that buffer per timed run (~20 ms at 30 GFLOP/s).
+const L1_PASSES: u64 = 75_000;
+
+/// `passes` times over `buf` (a multiple of 128 floats): 8 independent accumulators, each
+/// multiply-add taking one operand from `buf` (the multiplier behind `black_box`, so that LLVM
+/// cannot fold a product by 1 into an add); returns the FLOPs done.
+fn fma_from(buf: &[f32], passes: u64) -> u64 {
+    assert!(buf.len().is_multiple_of(128), "whole rounds of 8 × 16 lanes");
+    let flops = passes * buf.len() as u64 * 2;
+    #[cfg(target_arch = "x86_64")]
+    {
+        use std::arch::x86_64::*;
+        /// 8 chains of 16 lanes, each round one 512-byte stretch of `buf`.
+        #[target_feature(enable = "avx512f,avx512vl,avx2,fma")]
+        fn v4(buf: &[f32], passes: u64) {
+            #[allow(unused_unsafe)]
+            // SAFETY: the intrinsics need the features this function is compiled with; every
+            // load reads 16 floats inside `buf` (its length is a multiple of 128).
+            unsafe {
+                let m = _mm512_set1_ps(std::hint::black_box(0.999_999));
+                let mut a = [_mm512_setzero_ps(); 8];
+                for _ in 0..std::hint::black_box(passes) {
+                    for round in buf.chunks_exact(128) {
+                        for (j, x) in a.iter_mut().enumerate() {
+                            *x = _mm512_fmadd_ps(_mm512_loadu_ps(round.as_ptr().add(16 * j)), m, *x);
+                        }
+                    }
+                }
+                std::hint::black_box(a);
+            }
+        }
+        /// 8 chains of 8 lanes, two rounds of 256 bytes per 128 floats.
+        #[target_feature(enable = "avx2,fma")]
+        fn v3(buf: &[f32], passes: u64) {
+            #[allow(unused_unsafe)]
+            // SAFETY: as above, 8 floats per load.
+            unsafe {
+                let m = _mm256_set1_ps(std::hint::black_box(0.999_999));
+                let mut a = [_mm256_setzero_ps(); 8];
+                for _ in 0..std::hint::black_box(passes) {
+                    for round in buf.chunks_exact(64) {
+                        for (j, x) in a.iter_mut().enumerate() {
+                            *x = _mm256_fmadd_ps(_mm256_loadu_ps(round.as_ptr().add(8 * j)), m, *x);
+                        }
+                    }
+                }
+                std::hint::black_box(a);
+            }
+        }
+        match level() {
+            // SAFETY: `level()` checked that the CPU has these features.
+            Level::V4 => {
+                unsafe { v4(buf, passes) };
+                return flops;
+            }
+            // SAFETY: as above.
+            Level::V3 => {
+                unsafe { v3(buf, passes) };
+                return flops;
+            }
+            Level::Base => {}
+        }
+    }
+    // Baseline: 8 chains of 4 lanes, a separate multiply and add.
+    let m = std::hint::black_box(0.999_999f32);
+    let mut a = [[0.0f32; 4]; 8];
+    for _ in 0..std::hint::black_box(passes) {
+        for round in buf.chunks_exact(32) {
+            for (j, x) in a.iter_mut().enumerate() {
+                for (l, v) in x.iter_mut().enumerate() {
+                    *v += round[4 * j + l] * m;
+                }
+            }
+        }
+    }
+    std::hint::black_box(a);
+    flops
+}
+
 /// Defines `fn name(args) -> ret { body }` compiled for each [`Level`] and dispatched at run
 /// time. The body must not be generic; helpers it calls must be `#[inline(always)]` so they are
 /// compiled with the caller's target features.
