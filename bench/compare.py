@@ -18,7 +18,9 @@ taken one right after the other so that a change in the machine's load hits both
 pair alike; the load average is reported with every run, and the host's pace as our side saw
 it ("pace": the FMAs fed from L1 over the register-only FMA peak, from our JSON; ~1.0 when the
 core's caches serve us alone, 0.6-0.7 when they are shared, which slows both sides but not
-always at the same moment: compare pairs taken at the same pace).
+always at the same moment). `liftrl bench pace` probes it before and after each peer run too;
+a pair is "at one pace" when every probe of both sides reads >= 0.8 ("fast") or every one < 0.8
+("slow"), and the ratios of those pairs are reported per pace beside the overall ones.
 
 Usage:
   bench/peers/setup.sh [--torch]           # once: MuJoCo (and PyTorch) into bench/peers/.venv
@@ -48,6 +50,47 @@ def run_json(cmd):
     return json.loads(p.stdout)
 
 
+def pace(a):
+    """The host's pace now (`liftrl bench pace`): FMAs fed from L1 over the register-only peak."""
+    return run_json([a.liftrl, "bench", "pace", "--json"])["l1_fma_of_peak"]
+
+
+def peer_run(a, cmd):
+    """The peer's run between two pace probes: (its JSON, [pace before, pace after])."""
+    before = pace(a)
+    out = run_json(cmd)
+    return out, [before, pace(a)]
+
+
+# A pair is taken at one pace when every probe of both sides is on one side of this: ~1.0 when
+# the core's caches serve the process alone, 0.6-0.7 when they are shared (see the docstring).
+PACE_SPLIT = 0.8
+
+
+def one_pace(paces):
+    """"fast" or "slow" if every probe agrees, else None."""
+    if all(p >= PACE_SPLIT for p in paces):
+        return "fast"
+    if all(p < PACE_SPLIT for p in paces):
+        return "slow"
+    return None
+
+
+def by_pace(pairs, ratio):
+    """Median and min-max of `ratio(pair)` over the pairs taken at one pace, per pace."""
+    out = {}
+    for which in ("fast", "slow"):
+        r = [ratio(p) for p in pairs if p["at_one_pace"] == which]
+        if r:
+            out[which] = {"pairs": len(r), "ratio_median": statistics.median(r), "ratio_min": min(r), "ratio_max": max(r)}
+    return out
+
+
+def pace_text(d):
+    """`by_pace`'s result in one cell: `fast 3: 1.52 (1.40-1.60); slow 4: ...`."""
+    return "; ".join("%s %d: %.2f (%.2f-%.2f)" % (k, v["pairs"], v["ratio_median"], v["ratio_min"], v["ratio_max"]) for k, v in d.items()) or "none at one pace"
+
+
 # Control steps per episode (liftrl's default, bench/peers/mujoco_lift.py's EPISODE_STEPS).
 EPISODE_STEPS = 250
 # Actions per policy pass in `liftrl train` (the default `model.chunk_len`).
@@ -67,13 +110,18 @@ def sim_pairs(a, t, order):
     pairs, version = [], None
     for i in range(a.pairs):
         ours = run_json([a.liftrl, "bench", "sim", "--policy", "random"] + ours_flags + common + [x for kv in a.liftrl_set for x in ("--set", kv)])
-        theirs = run_json([a.python, peer] + peer_flags + common)
+        theirs, peer_pace = peer_run(a, [a.python, peer] + peer_flags + common)
         version = theirs["mujoco_version"]
         ratio = ours["env_steps_per_s"] / theirs["env_steps_per_s"]
-        pace = [ours["pace"][at]["l1_fma_of_peak"] for at in ("start", "end")]
-        pairs.append({"liftrl": ours["env_steps_per_s"], "mujoco": theirs["env_steps_per_s"], "ratio": ratio, "loadavg_1min": theirs["loadavg_1min"], "pace": pace})
+        pace = {"liftrl": [ours["pace"][at]["l1_fma_of_peak"] for at in ("start", "end")], "mujoco": peer_pace}
+        at = one_pace(pace["liftrl"] + pace["mujoco"])
+        pairs.append({"liftrl": ours["env_steps_per_s"], "mujoco": theirs["env_steps_per_s"], "ratio": ratio, "loadavg_1min": theirs["loadavg_1min"], "pace": pace, "at_one_pace": at})
         if not a.json:
-            print("sim, %s, threads %d, pair %d: liftrl %.0f, mujoco %.0f env-steps/s, ratio %.2f (load %.2f, pace %.2f/%.2f)" % (order, t, i + 1, pairs[-1]["liftrl"], pairs[-1]["mujoco"], ratio, pairs[-1]["loadavg_1min"], pace[0], pace[1]), file=sys.stderr)
+            print(
+                "sim, %s, threads %d, pair %d: liftrl %.0f, mujoco %.0f env-steps/s, ratio %.2f (load %.2f, pace %s: %.2f/%.2f, %.2f/%.2f)"
+                % (order, t, i + 1, pairs[-1]["liftrl"], pairs[-1]["mujoco"], ratio, pairs[-1]["loadavg_1min"], at or "changed", *pace["liftrl"], *pace["mujoco"]),
+                file=sys.stderr,
+            )
     ratios = [p["ratio"] for p in pairs]
     return {
         "peer": "mujoco",
@@ -87,6 +135,7 @@ def sim_pairs(a, t, order):
         "ratio_median": statistics.median(ratios),
         "ratio_min": min(ratios),
         "ratio_max": max(ratios),
+        "at_one_pace": by_pace(pairs, lambda p: p["ratio"]),
     }
 
 
@@ -96,16 +145,17 @@ def policy_pairs(a, t, checkpoint):
     pairs, version = [], None
     for i in range(a.pairs):
         ours = run_json([a.liftrl, "bench", "policy", "--preset", "small"] + sizes)
-        theirs = run_json([a.python, peer, "--checkpoint", checkpoint] + sizes + (["--compile"] if a.torch_compile else []))
+        theirs, peer_pace = peer_run(a, [a.python, peer, "--checkpoint", checkpoint] + sizes + (["--compile"] if a.torch_compile else []))
         version = theirs["torch_version"]
-        p = {"loadavg_1min": theirs["loadavg_1min"], "pace": [ours["l1_fma_of_peak_min"], ours["l1_fma_of_peak_max"]]}
+        pace = {"liftrl": [ours["l1_fma_of_peak_min"], ours["l1_fma_of_peak_max"]], "pytorch": peer_pace}
+        p = {"loadavg_1min": theirs["loadavg_1min"], "pace": pace, "at_one_pace": one_pace(pace["liftrl"] + pace["pytorch"])}
         for what, key in [("infer", "infer_chunks_per_s"), ("train", "train_samples_per_s")]:
             p[what] = {"liftrl": ours[key], "pytorch": theirs[key], "ratio": ours[key] / theirs[key]}
         pairs.append(p)
         if not a.json:
             print(
-                "policy, threads %d, pair %d: inference liftrl %.0f, pytorch %.0f chunks/s (%.2f); training liftrl %.0f, pytorch %.0f samples/s (%.2f) (load %.2f, pace %.2f-%.2f)"
-                % (t, i + 1, p["infer"]["liftrl"], p["infer"]["pytorch"], p["infer"]["ratio"], p["train"]["liftrl"], p["train"]["pytorch"], p["train"]["ratio"], p["loadavg_1min"], p["pace"][0], p["pace"][1]),
+                "policy, threads %d, pair %d: inference liftrl %.0f, pytorch %.0f chunks/s (%.2f); training liftrl %.0f, pytorch %.0f samples/s (%.2f) (load %.2f, pace %s)"
+                % (t, i + 1, p["infer"]["liftrl"], p["infer"]["pytorch"], p["infer"]["ratio"], p["train"]["liftrl"], p["train"]["pytorch"], p["train"]["ratio"], p["loadavg_1min"], p["at_one_pace"] or "changed"),
                 file=sys.stderr,
             )
     out = {"peer": "pytorch", "torch_version": version, "torch_compile": a.torch_compile, "threads": t, "batch": 64, "minibatch": 512, "pairs": pairs}
@@ -117,6 +167,7 @@ def policy_pairs(a, t, checkpoint):
             "ratio_median": statistics.median(ratios),
             "ratio_min": min(ratios),
             "ratio_max": max(ratios),
+            "at_one_pace": by_pace(pairs, lambda p, what=what: p[what]["ratio"]),
         }
     return out
 
@@ -157,19 +208,19 @@ def main():
         return
     if "sim" in out:
         print("simulation, %d envs, random actions (liftrl bench sim%s vs bench/peers/mujoco_lift.py)" % (a.envs, "".join(" --set " + kv for kv in a.liftrl_set)))
-        print("%-10s %-8s %14s %14s %22s" % ("order", "threads", "liftrl /s", "mujoco /s", "ratio median (min-max)"))
+        print("%-10s %-8s %14s %14s %22s   %s" % ("order", "threads", "liftrl /s", "mujoco /s", "ratio median (min-max)", "pairs at one pace"))
         for r in out["sim"]:
             ours = statistics.median(p["liftrl"] for p in r["pairs"])
             theirs = statistics.median(p["mujoco"] for p in r["pairs"])
-            print("%-10s %-8d %14.0f %14.0f %10.2f (%.2f-%.2f)" % (r["order"], r["threads"], ours, theirs, r["ratio_median"], r["ratio_min"], r["ratio_max"]))
+            print("%-10s %-8d %14.0f %14.0f %10.2f (%.2f-%.2f)   %s" % (r["order"], r["threads"], ours, theirs, r["ratio_median"], r["ratio_min"], r["ratio_max"], pace_text(r["at_one_pace"])))
     if "policy" in out:
         mode = "torch.compile" if a.torch_compile else "eager"
         print("policy, small model, k = 4 (liftrl bench policy vs bench/peers/torch_policy.py, PyTorch %s)" % mode)
-        print("%-8s %-28s %12s %12s %22s" % ("threads", "figure", "liftrl /s", "pytorch /s", "ratio median (min-max)"))
+        print("%-8s %-28s %12s %12s %22s   %s" % ("threads", "figure", "liftrl /s", "pytorch /s", "ratio median (min-max)", "pairs at one pace"))
         for r in out["policy"]:
             for what, label in [("infer", "inference chunks, batch 64"), ("train", "PPO samples, minibatch 512")]:
                 x = r[what]
-                print("%-8d %-28s %12.0f %12.0f %10.2f (%.2f-%.2f)" % (r["threads"], label, x["liftrl_median"], x["pytorch_median"], x["ratio_median"], x["ratio_min"], x["ratio_max"]))
+                print("%-8d %-28s %12.0f %12.0f %10.2f (%.2f-%.2f)   %s" % (r["threads"], label, x["liftrl_median"], x["pytorch_median"], x["ratio_median"], x["ratio_min"], x["ratio_max"], pace_text(x["at_one_pace"])))
 
 
 if __name__ == "__main__":

@@ -77,3 +77,18 @@ fn bad_arguments_are_refused() {
         assert!(err.contains(needle), "{a:?}: {err}");
     }
 }
+
+/// `bench pace`: the FMA peak, the FMAs fed from L1 and their ratio, as JSON and as one line.
+#[test]
+fn pace_reports_the_peak_and_the_l1_fed_rate() {
+    let out = run(&["bench", "pace", "--json"], DEADLINE);
+    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    let r: serde_json::Value = serde_json::from_slice(&out.stdout).expect("one JSON object");
+    let f = |key: &str| r[key].as_f64().unwrap_or_else(|| panic!("{key} missing in {r}"));
+    assert!(f("peak_gflops") > 0.0 && f("l1_fma_gflops") > 0.0, "{r}");
+    assert!((f("l1_fma_of_peak") - f("l1_fma_gflops") / f("peak_gflops")).abs() <= 1e-12, "{r}");
+    assert_eq!(r["cpu"]["simd"].as_str().map(|s| ["avx512", "avx2", "baseline"].contains(&s)), Some(true), "{r}");
+    let out = run(&["bench", "pace"], DEADLINE);
+    let line = String::from_utf8_lossy(&out.stdout);
+    assert!(out.status.success() && line.contains("FMA peak") && line.contains("fed from L1"), "{line}");
+}

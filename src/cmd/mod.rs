@@ -1,6 +1,7 @@
 //! The subcommands, one file each.
 
 mod augment;
+mod bench_pace;
 mod bench_pipeline;
 mod bench_policy;
 mod bench_sim;
@@ -109,6 +110,8 @@ enum Bench {
     Policy(bench_policy::Args),
     /// Env-steps/s of the whole multi-process pipeline vs the same work in one process.
     Pipeline(bench_pipeline::Args),
+    /// Measure the host's pace: the FMA peak and the FMAs fed from L1 (GFLOP/s per thread).
+    Pace(bench_pace::Args),
 }
 
 /// An output file argument (`flag`) must name a file in an existing folder.
@@ -133,6 +136,7 @@ pub fn run(cli: Cli) -> anyhow::Result<()> {
         Command::Bench(Bench::Sim(a)) => bench_sim::run(a),
         Command::Bench(Bench::Policy(a)) => bench_policy::run(a),
         Command::Bench(Bench::Pipeline(a)) => bench_pipeline::run(a),
+        Command::Bench(Bench::Pace(a)) => bench_pace::run(a),
         Command::Record(a) => record::run(a),
         Command::Render(a) => render::run(a),
         Command::Demos(a) => demos::run(a),
