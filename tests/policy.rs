@@ -91,4 +91,6 @@ fn pace_reports_the_peak_and_the_l1_fed_rate() {
     let out = run(&["bench", "pace"], DEADLINE);
     let line = String::from_utf8_lossy(&out.stdout);
     assert!(out.status.success() && line.contains("FMA peak") && line.contains("fed from L1"), "{line}");
+    let help = String::from_utf8_lossy(&run(&["bench", "pace", "--help"], DEADLINE).stdout).into_owned();
+    assert!(help.contains("l1_fma_of_peak") && help.contains("hyperthread"), "the help says what the figures mean:\n{help}");
 }

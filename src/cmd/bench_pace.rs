@@ -7,9 +7,21 @@
 //! model and the simulator run at ~0.5–0.6 of their rates while the peak does not move. A peer
 //! benchmark (`bench/compare.py`) runs it beside its own runs, which report no pace themselves.
 
+/// What the figures mean, shown after the options.
+const AFTER_HELP: &str = "\
+peak_gflops is register-only FMA chains on this thread (the figure `bench policy` takes its
+share of the peak against); l1_fma_gflops the same FMAs with one operand of each loaded from a
+16 KB buffer, inside the L1 cache; l1_fma_of_peak their ratio. ~1.0: the core's caches serve
+this process alone. 0.6-0.7: something else shares them (most likely another tenant's
+hyperthread on the same physical core); the model and the simulator then run at ~0.5-0.6 of
+their rates while the peak does not move, so compare figures taken at the same pace.
+
+Example:
+  liftrl bench pace --json";
+
 /// Measure the host's pace: the FMA peak and the FMAs fed from L1 (GFLOP/s per thread).
 #[derive(clap::Args, Debug)]
-#[command(after_help = "Example: liftrl bench pace --json")]
+#[command(after_help = AFTER_HELP)]
 pub struct Args {
     /// Print one JSON object on stdout instead of a line.
     #[arg(long)]
