@@ -148,9 +148,10 @@ pub fn run(args: Args) -> anyhow::Result<()> {
         .build()
         .context("cannot start the thread pool")?;
     let load_start = super::machine::load_average();
-    let pace_start = pool.install(super::machine::pace); // on the thread that steps (for one thread)
-                                                         // The whole loop runs on a pool thread: handing every step from the main thread to the pool
-                                                         // would cost two thread wake-ups (~40 µs each on this VM) per step.
+    // The pace on a pool thread: with one thread, the one that steps.
+    let pace_start = pool.install(super::machine::pace);
+    // The whole loop runs on a pool thread: handing every step from the main thread to the pool
+    // would cost two thread wake-ups (~40 µs each on this VM) per step.
     let measured = pool.install(|| measure(&plan, &args, &cfg))?;
     let load = (load_start, super::machine::load_average());
     let report = Report { plan: &plan, args: &args, cfg: &cfg, m: &measured, load, pace: (pace_start, pool.install(super::machine::pace)) };

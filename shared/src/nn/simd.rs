@@ -55,12 +55,18 @@ pub fn simd_level_name() -> &'static str {
 /// width of the FMA units differs within one instruction set (Zen 1 runs a 256-bit FMA as two
 /// 128-bit halves, half the rate of Zen 3 or a Xeon at the same clock).
 pub fn simd_peak() -> f64 {
+    best_gflops(|| fma_chains(PEAK_ITERS))
+}
+
+/// GFLOP/s of `run` (which returns the FLOPs it did): the best of 5 timed runs after one
+/// untimed warm-up, in which clocks and (on Xeons) the wide-vector frequency licence settle.
+fn best_gflops(run: impl Fn() -> u64) -> f64 {
     let rate = || {
         let t = std::time::Instant::now();
-        let flops = fma_chains(PEAK_ITERS);
+        let flops = run();
         flops as f64 / t.elapsed().as_secs_f64() / 1e9
     };
-    rate(); // warm-up: clocks and (on Xeons) the wide-vector frequency licence settle
+    rate();
     (0..5).map(|_| rate()).fold(0.0, f64::max)
 }
 
@@ -136,13 +142,7 @@ fn fma_chains(iters: u64) -> u64 {
 /// [`simd_peak`] holds; the model's rates follow this figure, not the peak.
 pub fn simd_l1_rate() -> f64 {
     let buf = vec![1e-7f32; L1_FLOATS];
-    let rate = || {
-        let t = std::time::Instant::now();
-        let flops = fma_from(&buf, L1_PASSES);
-        flops as f64 / t.elapsed().as_secs_f64() / 1e9
-    };
-    rate();
-    (0..5).map(|_| rate()).fold(0.0, f64::max)
+    best_gflops(|| fma_from(&buf, L1_PASSES))
 }
 
 /// Floats of [`simd_l1_rate`]'s buffer: 16 KB, half the smallest L1 data cache of an x86-64
@@ -157,7 +157,21 @@ const L1_PASSES: u64 = 75_000;
 /// cannot fold a product by 1 into an add); returns the FLOPs done.
 fn fma_from(buf: &[f32], passes: u64) -> u64 {
     assert!(buf.len().is_multiple_of(128), "whole rounds of 8 × 16 lanes");
-    let flops = passes * buf.len() as u64 * 2;
+    /// 8 chains of 4 lanes, a separate multiply and add (what SSE2 loops can do).
+    fn base(buf: &[f32], passes: u64) {
+        let m = std::hint::black_box(0.999_999f32);
+        let mut a = [[0.0f32; 4]; 8];
+        for _ in 0..std::hint::black_box(passes) {
+            for round in buf.chunks_exact(32) {
+                for (j, x) in a.iter_mut().enumerate() {
+                    for (l, v) in x.iter_mut().enumerate() {
+                        *v += round[4 * j + l] * m;
+                    }
+                }
+            }
+        }
+        std::hint::black_box(a);
+    }
     #[cfg(target_arch = "x86_64")]
     {
         use std::arch::x86_64::*;
@@ -200,32 +214,15 @@ fn fma_from(buf: &[f32], passes: u64) -> u64 {
         }
         match level() {
             // SAFETY: `level()` checked that the CPU has these features.
-            Level::V4 => {
-                unsafe { v4(buf, passes) };
-                return flops;
-            }
+            Level::V4 => unsafe { v4(buf, passes) },
             // SAFETY: as above.
-            Level::V3 => {
-                unsafe { v3(buf, passes) };
-                return flops;
-            }
-            Level::Base => {}
+            Level::V3 => unsafe { v3(buf, passes) },
+            Level::Base => base(buf, passes),
         }
     }
-    // Baseline: 8 chains of 4 lanes, a separate multiply and add.
-    let m = std::hint::black_box(0.999_999f32);
-    let mut a = [[0.0f32; 4]; 8];
-    for _ in 0..std::hint::black_box(passes) {
-        for round in buf.chunks_exact(32) {
-            for (j, x) in a.iter_mut().enumerate() {
-                for (l, v) in x.iter_mut().enumerate() {
-                    *v += round[4 * j + l] * m;
-                }
-            }
-        }
-    }
-    std::hint::black_box(a);
-    flops
+    #[cfg(not(target_arch = "x86_64"))]
+    base(buf, passes);
+    passes * buf.len() as u64 * 2
 }
 
 /// Defines `fn name(args) -> ret { body }` compiled for each [`Level`] and dispatched at run
