@@ -113,13 +113,13 @@ def sim_pairs(a, t, order):
         theirs, peer_pace = peer_run(a, [a.python, peer] + peer_flags + common)
         version = theirs["mujoco_version"]
         ratio = ours["env_steps_per_s"] / theirs["env_steps_per_s"]
-        pace = {"liftrl": [ours["pace"][at]["l1_fma_of_peak"] for at in ("start", "end")], "mujoco": peer_pace}
-        at = one_pace(pace["liftrl"] + pace["mujoco"])
-        pairs.append({"liftrl": ours["env_steps_per_s"], "mujoco": theirs["env_steps_per_s"], "ratio": ratio, "loadavg_1min": theirs["loadavg_1min"], "pace": pace, "at_one_pace": at})
+        paces = {"liftrl": [ours["pace"][at]["l1_fma_of_peak"] for at in ("start", "end")], "mujoco": peer_pace}
+        at = one_pace(paces["liftrl"] + paces["mujoco"])
+        pairs.append({"liftrl": ours["env_steps_per_s"], "mujoco": theirs["env_steps_per_s"], "ratio": ratio, "loadavg_1min": theirs["loadavg_1min"], "pace": paces, "at_one_pace": at})
         if not a.json:
             print(
                 "sim, %s, threads %d, pair %d: liftrl %.0f, mujoco %.0f env-steps/s, ratio %.2f (load %.2f, pace %s: %.2f/%.2f, %.2f/%.2f)"
-                % (order, t, i + 1, pairs[-1]["liftrl"], pairs[-1]["mujoco"], ratio, pairs[-1]["loadavg_1min"], at or "changed", *pace["liftrl"], *pace["mujoco"]),
+                % (order, t, i + 1, pairs[-1]["liftrl"], pairs[-1]["mujoco"], ratio, pairs[-1]["loadavg_1min"], at or "changed", *paces["liftrl"], *paces["mujoco"]),
                 file=sys.stderr,
             )
     ratios = [p["ratio"] for p in pairs]
@@ -147,8 +147,8 @@ def policy_pairs(a, t, checkpoint):
         ours = run_json([a.liftrl, "bench", "policy", "--preset", "small"] + sizes)
         theirs, peer_pace = peer_run(a, [a.python, peer, "--checkpoint", checkpoint] + sizes + (["--compile"] if a.torch_compile else []))
         version = theirs["torch_version"]
-        pace = {"liftrl": [ours["l1_fma_of_peak_min"], ours["l1_fma_of_peak_max"]], "pytorch": peer_pace}
-        p = {"loadavg_1min": theirs["loadavg_1min"], "pace": pace, "at_one_pace": one_pace(pace["liftrl"] + pace["pytorch"])}
+        paces = {"liftrl": [ours["l1_fma_of_peak_min"], ours["l1_fma_of_peak_max"]], "pytorch": peer_pace}
+        p = {"loadavg_1min": theirs["loadavg_1min"], "pace": paces, "at_one_pace": one_pace(paces["liftrl"] + paces["pytorch"])}
         for what, key in [("infer", "infer_chunks_per_s"), ("train", "train_samples_per_s")]:
             p[what] = {"liftrl": ours[key], "pytorch": theirs[key], "ratio": ours[key] / theirs[key]}
         pairs.append(p)
