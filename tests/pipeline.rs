@@ -360,3 +360,104 @@ fn record_every_writes_evaluation_episodes_into_the_run() {
         }
     }
 }
+
+/// `python3 bench/train_against.py …` with our build on both sides, started as its own process
+/// group (the `train` runs it starts are in it) under a deadline; (exit status, output).
+fn train_against(dir: &std::path::Path, tag: &str, args: &[&str]) -> (std::process::ExitStatus, String) {
+    let script = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("bench/train_against.py");
+    let mut all = vec![s(&script), "--liftrl", env!("CARGO_BIN_EXE_liftrl")];
+    all.extend_from_slice(args);
+    let mut p = Proc::start_command_group(std::process::Command::new("python3"), dir, tag, &all);
+    let Some(status) = p.wait(LONG) else {
+        p.signal_group(SIGTERM);
+        p.wait(Duration::from_secs(30));
+        p.signal_group(SIGKILL);
+        panic!("bench/train_against.py did not finish within {LONG:?}:\n{}", p.log());
+    };
+    (status, p.log())
+}
+
+/// The training-speed comparison of two builds runs them in turn, the first side alternating
+/// between pairs, and its figures are what they say: each run's rate the median of its own
+/// `metrics.csv` over the iterations after `--skip`, each ratio ours / the baseline's, the
+/// summary the median and min–max of the pairs'. Our build stands in for the baseline.
+#[test]
+fn train_against_alternates_the_builds_and_reports_each_runs_median_and_the_ratios() {
+    let dir = TempDir::new("train-against");
+    let runs = dir.path().join("runs");
+    let small = small_train_args(dir.path(), "-", "-");
+    let mut args =
+        vec!["--baseline", env!("CARGO_BIN_EXE_liftrl"), "--pairs", "2", "--iterations", "4", "--skip", "1", "--keep", s(&runs), "--json"];
+    // Everything after `train --runs-dir D --name N --iterations I`: the small run's sizes.
+    let train_args: Vec<String> = small[7..].iter().map(|a| format!("--train-arg={a}")).collect();
+    args.extend(train_args.iter().map(String::as_str));
+    let (status, log) = train_against(dir.path(), "train-against", &args);
+    assert!(status.success(), "{log}");
+    let out: serde_json::Value =
+        serde_json::from_str(log.lines().last().unwrap_or_default()).unwrap_or_else(|e| panic!("not JSON ({e}): {log}"));
+
+    let pairs = out["pairs"].as_array().unwrap();
+    assert_eq!(pairs.len(), 2);
+    assert_eq!((pairs[0]["first"].as_str(), pairs[1]["first"].as_str()), (Some("baseline"), Some("ours")), "the first side alternates");
+    // serde_json's float parsing may be one ulp off Python's shortest repr: compare to 1e-12.
+    let close = |a: Option<f64>, b: f64| a.is_some_and(|a| (a - b).abs() <= 1e-12 * b.abs());
+    let median = |mut v: Vec<f64>| {
+        v.sort_by(f64::total_cmp);
+        let n = v.len();
+        if n % 2 == 1 {
+            v[n / 2]
+        } else {
+            (v[n / 2 - 1] + v[n / 2]) / 2.0
+        }
+    };
+    let mut ratios = Vec::new();
+    for (i, p) in pairs.iter().enumerate() {
+        for side in ["ours", "baseline"] {
+            let run = runs.join(format!("{side}{}", i + 1));
+            let rows: Vec<_> =
+                read_csv(&run.join("metrics.csv")).into_iter().filter(|r| r["iteration"].parse::<usize>().unwrap() > 1).collect();
+            assert_eq!(rows.len(), 3, "{side}{}: iterations 2–4 counted", i + 1);
+            let rate = median(column(&rows, "perf/env_steps_per_s"));
+            assert!(rate > 0.0);
+            assert!(
+                close(p[side]["env_steps_per_s"].as_f64(), rate),
+                "{side}{}: {} is not the median of its metrics.csv, {rate}",
+                i + 1,
+                p[side]["env_steps_per_s"]
+            );
+            assert_eq!(p[side]["iterations_counted"].as_u64(), Some(3));
+            let of_bound = p[side]["of_bound"].as_f64().expect("our build writes perf/of_bound");
+            assert!(of_bound > 0.0 && of_bound <= 1.5, "{side}{}: of_bound {of_bound}", i + 1);
+            for probe in p["pace"][side].as_array().unwrap() {
+                let v = probe.as_f64().unwrap();
+                assert!(v > 0.05 && v < 2.0, "pace probe {v}");
+            }
+            assert_no_process_left(&run, &format!("{side}{}", i + 1));
+        }
+        let r = p["ratio"].as_f64().unwrap();
+        let want = p["ours"]["env_steps_per_s"].as_f64().unwrap() / p["baseline"]["env_steps_per_s"].as_f64().unwrap();
+        assert!(close(Some(r), want), "pair {}: ratio {r}, ours / baseline {want}", i + 1);
+        ratios.push(r);
+    }
+    assert!(close(out["ratio_median"].as_f64(), median(ratios.clone())), "{out}");
+    assert!(close(out["ratio_min"].as_f64(), ratios.iter().copied().fold(f64::INFINITY, f64::min)), "{out}");
+    assert!(close(out["ratio_max"].as_f64(), ratios.iter().copied().fold(f64::NEG_INFINITY, f64::max)), "{out}");
+}
+
+/// A baseline that is not there, or a `--skip` that leaves no iteration, is refused before any
+/// run starts, naming the argument.
+#[test]
+fn train_against_names_a_missing_baseline_and_a_skip_that_leaves_nothing() {
+    let dir = TempDir::new("train-against-errors");
+    let missing = dir.path().join("no-such-liftrl");
+    let (status, log) = train_against(dir.path(), "missing", &["--baseline", s(&missing)]);
+    assert!(!status.success());
+    assert!(log.contains("--baseline") && log.contains(s(&missing)), "{log}");
+    let (status, log) =
+        train_against(dir.path(), "skip", &["--baseline", env!("CARGO_BIN_EXE_liftrl"), "--iterations", "5", "--skip", "5"]);
+    assert!(!status.success());
+    assert!(log.contains("--iterations (5) must exceed --skip (5)"), "{log}");
+    let (status, log) = train_against(dir.path(), "rev", &["--baseline-rev", "no-such-revision"]);
+    assert!(!status.success());
+    assert!(log.contains("--baseline-rev") && log.contains("no-such-revision"), "{log}");
+}

@@ -117,6 +117,15 @@ impl Proc {
         Self::spawn(cmd, dir, tag, args)
     }
 
+    /// Starts another program (`cmd`, e.g. `python3`) with `args…` as the leader of a new
+    /// process group, so that [`signal_group`](Self::signal_group) reaches the `liftrl`
+    /// processes it starts.
+    pub fn start_command_group(mut cmd: Command, dir: &Path, tag: &str, args: &[&str]) -> Self {
+        use std::os::unix::process::CommandExt;
+        cmd.process_group(0);
+        Self::spawn(cmd, dir, tag, args)
+    }
+
     fn spawn(mut cmd: Command, dir: &Path, tag: &str, args: &[&str]) -> Self {
         let log = dir.join(format!("{tag}.log"));
         let f = std::fs::File::create(&log).unwrap();
