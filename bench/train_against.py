@@ -72,7 +72,10 @@ def build_rev(rev):
     if not os.path.isdir(tree):
         print("train_against.py: checking out %s in %s" % (commit[:12], rel(tree)), file=sys.stderr)
         os.makedirs(os.path.dirname(tree), exist_ok=True)
-        subprocess.run(["git", "-C", ROOT, "worktree", "add", "--detach", tree, commit], check=True, stdout=subprocess.DEVNULL)
+        # A worktree whose directory went with `cargo clean` is still registered: forget it first.
+        subprocess.run(["git", "-C", ROOT, "worktree", "prune"], check=False)
+        if subprocess.run(["git", "-C", ROOT, "worktree", "add", "--detach", tree, commit], stdout=subprocess.DEVNULL).returncode != 0:
+            raise SystemExit("train_against.py: --baseline-rev: `git worktree add` of %s in %s failed (its message is above)" % (commit[:12], rel(tree)))
     if not os.access(binary, os.X_OK):
         print("train_against.py: building %s there (cargo build --release: 5-12 min on 2 cores, once)" % commit[:12], file=sys.stderr)
         if subprocess.run(["cargo", "build", "--release"], cwd=tree).returncode != 0:
@@ -92,8 +95,11 @@ def train(binary, args, runs_dir, name):
             tail = f.read()[-2000:]
         raise SystemExit("train_against.py: `%s` failed (exit %d):\n%s" % (" ".join([rel(binary)] + cmd[1:]), code, tail.strip()))
     run = os.path.join(runs_dir, name)
-    with open(os.path.join(run, "metrics.csv"), newline="") as f:
-        rows = [r for r in csv.DictReader(f) if int(r["iteration"]) > args.skip]
+    try:
+        with open(os.path.join(run, "metrics.csv"), newline="") as f:
+            rows = [r for r in csv.DictReader(f) if int(r["iteration"]) > args.skip]
+    except (OSError, KeyError, ValueError) as e:
+        raise SystemExit("train_against.py: %s's run left no readable metrics.csv with iteration and %s columns (%s)" % (rel(binary), RATE, e))
     if not rows:
         raise SystemExit("train_against.py: %s's run has no iteration after --skip %d" % (rel(binary), args.skip))
     out = {"env_steps_per_s": statistics.median(float(r[RATE]) for r in rows), "iterations_counted": len(rows)}
