@@ -361,7 +361,7 @@ fn record_every_writes_evaluation_episodes_into_the_run() {
     }
 }
 
-/// `python3 bench/train_against.py …` with our build on both sides, started as its own process
+/// `python3 bench/train_against.py --liftrl <our build> …`, started as its own process
 /// group (the `train` runs it starts are in it) under a deadline; (exit status, output).
 fn train_against(dir: &std::path::Path, tag: &str, args: &[&str]) -> (std::process::ExitStatus, String) {
     let script = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("bench/train_against.py");
