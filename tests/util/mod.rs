@@ -111,10 +111,7 @@ impl Proc {
     /// Starts `liftrl args…` as the leader of a new process group, as a shell job is: a
     /// [`signal_group`](Self::signal_group) then reaches it and every process it starts.
     pub fn start_group(dir: &Path, tag: &str, args: &[&str]) -> Self {
-        use std::os::unix::process::CommandExt;
-        let mut cmd = liftrl();
-        cmd.process_group(0);
-        Self::spawn(cmd, dir, tag, args)
+        Self::start_command_group(liftrl(), dir, tag, args)
     }
 
     /// Starts another program (`cmd`, e.g. `python3`) with `args…` as the leader of a new
@@ -129,7 +126,7 @@ impl Proc {
     fn spawn(mut cmd: Command, dir: &Path, tag: &str, args: &[&str]) -> Self {
         let log = dir.join(format!("{tag}.log"));
         let f = std::fs::File::create(&log).unwrap();
-        let child = cmd.args(args).stdin(Stdio::null()).stdout(f.try_clone().unwrap()).stderr(f).spawn().expect("start liftrl");
+        let child = cmd.args(args).stdin(Stdio::null()).stdout(f.try_clone().unwrap()).stderr(f).spawn().expect("start the process");
         Self { child: Some(child), stderr_path: log }
     }
 
