@@ -76,13 +76,18 @@ def one_pace(paces):
     return None
 
 
+def ratio_stats(ratios):
+    """The ratios' median and min-max, as every report here gives them."""
+    return {"ratio_median": statistics.median(ratios), "ratio_min": min(ratios), "ratio_max": max(ratios)}
+
+
 def by_pace(pairs, ratio):
     """Median and min-max of `ratio(pair)` over the pairs taken at one pace, per pace."""
     out = {}
     for which in ("fast", "slow"):
         r = [ratio(p) for p in pairs if p["at_one_pace"] == which]
         if r:
-            out[which] = {"pairs": len(r), "ratio_median": statistics.median(r), "ratio_min": min(r), "ratio_max": max(r)}
+            out[which] = {"pairs": len(r), **ratio_stats(r)}
     return out
 
 
@@ -122,7 +127,6 @@ def sim_pairs(a, t, order):
                 % (order, t, i + 1, pairs[-1]["liftrl"], pairs[-1]["mujoco"], ratio, pairs[-1]["loadavg_1min"], at or "changed", *paces["liftrl"], *paces["mujoco"]),
                 file=sys.stderr,
             )
-    ratios = [p["ratio"] for p in pairs]
     return {
         "peer": "mujoco",
         "mujoco_version": version,
@@ -132,9 +136,7 @@ def sim_pairs(a, t, order):
         "threads": t,
         "seconds": a.seconds,
         "pairs": pairs,
-        "ratio_median": statistics.median(ratios),
-        "ratio_min": min(ratios),
-        "ratio_max": max(ratios),
+        **ratio_stats([p["ratio"] for p in pairs]),
         "at_one_pace": by_pace(pairs, lambda p: p["ratio"]),
     }
 
@@ -160,13 +162,10 @@ def policy_pairs(a, t, checkpoint):
             )
     out = {"peer": "pytorch", "torch_version": version, "torch_compile": a.torch_compile, "threads": t, "batch": 64, "minibatch": 512, "pairs": pairs}
     for what in ["infer", "train"]:
-        ratios = [p[what]["ratio"] for p in pairs]
         out[what] = {
             "liftrl_median": statistics.median(p[what]["liftrl"] for p in pairs),
             "pytorch_median": statistics.median(p[what]["pytorch"] for p in pairs),
-            "ratio_median": statistics.median(ratios),
-            "ratio_min": min(ratios),
-            "ratio_max": max(ratios),
+            **ratio_stats([p[what]["ratio"] for p in pairs]),
             "at_one_pace": by_pace(pairs, lambda p, what=what: p[what]["ratio"]),
         }
     return out

@@ -41,7 +41,7 @@ import subprocess
 import sys
 import tempfile
 
-from compare import ROOT, by_pace, one_pace, pace, pace_text
+from compare import ROOT, by_pace, one_pace, pace, pace_text, ratio_stats
 
 # Columns read from a run's metrics.csv, beside the rate (absent from builds before 2026-12-16).
 EXTRA = {
@@ -172,7 +172,6 @@ def main():
         if not a.keep:
             shutil.rmtree(runs_dir, ignore_errors=True)
 
-    ratios = [p["ratio"] for p in pairs]
     out = {
         "ours": {"binary": rel(a.liftrl)},
         "baseline": {"binary": rel(baseline), "rev": rev},
@@ -182,9 +181,7 @@ def main():
         "pairs": pairs,
         "ours_median": statistics.median(p["ours"]["env_steps_per_s"] for p in pairs),
         "baseline_median": statistics.median(p["baseline"]["env_steps_per_s"] for p in pairs),
-        "ratio_median": statistics.median(ratios),
-        "ratio_min": min(ratios),
-        "ratio_max": max(ratios),
+        **ratio_stats([p["ratio"] for p in pairs]),
         "at_one_pace": by_pace(pairs, lambda p: p["ratio"]),
     }
     if a.keep:
