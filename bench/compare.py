@@ -16,9 +16,10 @@ Two comparisons, each run in turn with its peer, A B A B …, at the same sizes 
 Each pair's ratio is ours / the peer's, reported with the min–max over the pairs. The pairs are
 taken one right after the other so that a change in the machine's load hits both sides of a
 pair alike; the load average is reported with every run, and the host's pace as our side saw
-it ("pace": the FMAs fed from L1 over the register-only FMA peak, from our JSON; ~1.0 when the
-core's caches serve us alone, 0.6-0.7 when they are shared, which slows both sides but not
-always at the same moment). `liftrl bench pace` probes it before and after each peer run too;
+it ("pace": the FMAs fed from L1 over the register-only FMA peak, from our JSON; on the
+first-generation EPYC ~1.0 when the core's caches serve us alone, 0.6-0.7 when they are shared,
+which slows both sides but not always at the same moment; on a Zen 5 with AVX-512 it reads ~0.5
+throughout, so there every pair is labelled "slow" and the labels mean nothing). `liftrl bench pace` probes it before and after each peer run too;
 a pair is "at one pace" when every probe of both sides reads >= 0.8 ("fast") or every one < 0.8
 ("slow"), and the ratios of those pairs are reported per pace beside the overall ones.
 
@@ -62,8 +63,9 @@ def peer_run(a, cmd):
     return out, [before, pace(a)]
 
 
-# A pair is taken at one pace when every probe of both sides is on one side of this: ~1.0 when
-# the core's caches serve the process alone, 0.6-0.7 when they are shared (see the docstring).
+# A pair is taken at one pace when every probe of both sides is on one side of this: on the
+# first-generation EPYC ~1.0 when the core's caches serve the process alone, 0.6-0.7 when they
+# are shared (see the docstring; other CPUs read otherwise).
 PACE_SPLIT = 0.8
 
 

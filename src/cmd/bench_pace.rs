@@ -2,19 +2,22 @@
 //!
 //! Two probes on the calling thread ([`super::machine::pace`]): the FMA peak (register-only
 //! chains) and the same FMAs with one operand of each loaded from the L1 cache. Their ratio is
-//! the host's pace: ~1.0 when the core's caches serve us alone, 0.6–0.7 when something else
-//! shares them (most likely another tenant's hyperthread on the same physical core), when the
-//! model and the simulator run at ~0.5–0.6 of their rates while the peak does not move. A peer
+//! the host's pace: on the first-generation EPYC ~1.0 when the core's caches serve us alone,
+//! 0.6–0.7 when something else shares them (most likely another tenant's hyperthread on the same
+//! physical core), when the model and the simulator run at ~0.5–0.6 of their rates while the
+//! peak does not move. Other CPUs read otherwise (see [`super::machine::pace`]). A peer
 //! benchmark (`bench/compare.py`) runs it beside its own runs, which report no pace themselves.
 
 /// What the figures mean, shown after the options.
 const AFTER_HELP: &str = "\
 peak_gflops is register-only FMA chains on this thread (the figure `bench policy` takes its
 share of the peak against); l1_fma_gflops the same FMAs with one operand of each loaded from a
-16 KB buffer, inside the L1 cache; l1_fma_of_peak their ratio. ~1.0: the core's caches serve
-this process alone. 0.6-0.7: something else shares them (most likely another tenant's
-hyperthread on the same physical core); the model and the simulator then run at ~0.5-0.6 of
-their rates while the peak does not move, so compare figures taken at the same pace.
+16 KB buffer, inside the L1 cache; l1_fma_of_peak their ratio. On the first-generation EPYC it
+was measured at ~1.0 when the core's caches serve this process alone and 0.6-0.7 when something
+else shares them (most likely another tenant's hyperthread on the same physical core); the model
+and the simulator then run at ~0.5-0.6 of their rates while the peak does not move, so compare
+figures taken at the same pace. What it reads depends on the CPU: on a Zen 5 with AVX-512 it
+read ~0.5 throughout, whatever the model's rate, and tells nothing apart there.
 
 Example:
   liftrl bench pace --json";
@@ -39,10 +42,11 @@ pub fn run(args: Args) -> anyhow::Result<()> {
     } else {
         let f = |k: &str| p[k].as_f64().unwrap_or(f64::NAN);
         println!(
-            "FMA peak {:.1} GFLOP/s per thread; fed from L1 {:.1} ({:.0}% of the peak: ~100% when the core's caches serve us alone, 60–70% when they are shared); load {}; {}",
+            "FMA peak {:.1} GFLOP/s per thread; fed from L1 {:.1} ({:.0}% of the peak; {}); load {}; {}",
             f("peak_gflops"),
             f("l1_fma_gflops"),
             100.0 * f("l1_fma_of_peak"),
+            super::machine::PACE_HINT,
             load.map_or("?".into(), |l| format!("{l:.2}")),
             super::machine::cpu_line()
         );

@@ -16,9 +16,10 @@
 //! peak measured right before it, so that a neighbour slowing the machine for a while slows both
 //! sides of the ratio; its median and spread are reported. Beside the peak, before each run, the
 //! same FMAs with one operand loaded from L1 ([`shared::nn::simd_l1_rate`]): its share of the
-//! peak (`l1_fma_of_peak`) is the host's pace — ~1.0 when the core's caches serve us alone,
-//! 0.6–0.7 when something else shares them (most likely another tenant's hyperthread) — and the
-//! model's rates follow it while the peak does not.
+//! peak (`l1_fma_of_peak`) is the host's pace — on the first-generation EPYC ~1.0 when the core's
+//! caches serve us alone, 0.6–0.7 when something else shares them (most likely another tenant's
+//! hyperthread) — and the model's rates follow it there while the peak does not (other CPUs:
+//! [`super::machine::pace`]).
 //! Progress goes to stderr, the result to stdout.
 
 use std::time::{Duration, Instant};
@@ -33,10 +34,10 @@ use shared::nn::{ActMode, ActorCritic, InferWorkspace, ModelConfig};
 /// noisy when other processes use the cores: each figure is the median of `--repeat` runs, the
 /// report includes the load average, and every rate is also given per CPU-second of this
 /// process (what an idle machine would show, roughly). Before each run it measures the FMA peak
-/// and the same FMAs fed from the L1 cache: their ratio (`l1_fma_of_peak`, ~1.0 on a core whose
-/// caches serve us alone) falls to 0.6–0.7 when something else shares the core (most likely
-/// another tenant's hyperthread), and the model's rates fall with it: compare runs taken at the
-/// same pace.
+/// and the same FMAs fed from the L1 cache: their ratio (`l1_fma_of_peak`, ~1.0 on a
+/// first-generation EPYC core whose caches serve us alone) falls to 0.6–0.7 when something else
+/// shares the core (most likely another tenant's hyperthread), and the model's rates fall with
+/// it: compare runs taken at the same pace (on a Zen 5 with AVX-512 it reads ~0.5 throughout).
 ///
 /// Example: `liftrl bench policy --preset small --batch 64 --threads 1 --json`
 #[derive(clap::Args, Debug)]
@@ -380,10 +381,11 @@ pub fn run(args: Args) -> anyhow::Result<()> {
             );
         }
         println!(
-            "the core fed its FMA units from L1 at {l1_rate:.1} GFLOP/s per thread, {:.0}% [{:.0} – {:.0}] of the peak (~100%: the core's caches serve us alone; 60–70%: they are shared and the model runs slower)",
+            "the core fed its FMA units from L1 at {l1_rate:.1} GFLOP/s per thread, {:.0}% [{:.0} – {:.0}] of the peak ({})",
             100.0 * l1_share,
             100.0 * l1_share_min,
-            100.0 * l1_share_max
+            100.0 * l1_share_max,
+            super::machine::PACE_HINT
         );
     }
     Ok(())

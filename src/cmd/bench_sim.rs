@@ -66,9 +66,10 @@ Env-steps are control steps (0.02 s of simulated time = 2 physics steps) summed 
 us_per_env_step is the core time one control step of one env costs (threads / env_steps_per_s),
 comparable across thread counts. Progress goes to stderr, the report to stdout. Timings move
 with the machine's load: the report includes the load average, and the host's pace before and
-after the run (pace.*.l1_fma_of_peak: FMAs fed from L1 against the register-only FMA peak, ~1.0
-when the core's caches serve us alone, 0.6–0.7 when they are shared, most likely by another
-tenant's hyperthread, which slows the simulator too).
+after the run (pace.*.l1_fma_of_peak: FMAs fed from L1 against the register-only FMA peak; on
+the first-generation EPYC ~1.0 when the core's caches serve us alone, 0.6–0.7 when they are
+shared, most likely by another tenant's hyperthread, which slows the simulator too; ~0.5
+throughout on a Zen 5 with AVX-512, where it tells nothing apart).
 
 Examples:
   liftrl bench sim --envs 64 --threads 1 --seconds 10 --json
@@ -382,9 +383,10 @@ impl Report<'_> {
         println!("  load average (1 min): {} at start, {} at end", fmt(self.load.0), fmt(self.load.1));
         let share = |p: &serde_json::Value| p["l1_fma_of_peak"].as_f64().map_or("?".to_owned(), |v| format!("{:.0}%", 100.0 * v));
         println!(
-            "  pace: FMAs fed from L1 at {} of the FMA peak at start, {} at end (~100%: the core's caches serve us alone; 60–70%: shared, slower for us)",
+            "  pace: FMAs fed from L1 at {} of the FMA peak at start, {} at end ({})",
             share(&self.pace.0),
-            share(&self.pace.1)
+            share(&self.pace.1),
+            super::machine::PACE_HINT
         );
         println!("  cpu: {}", super::machine::cpu_line());
     }

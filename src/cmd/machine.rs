@@ -8,13 +8,18 @@ pub fn load_average() -> Option<f64> {
 
 /// The host's pace on the calling thread: `{peak, l1, l1_of_peak}` — the FMA peak
 /// ([`shared::nn::simd_peak`]), the same FMAs fed from L1 ([`shared::nn::simd_l1_rate`]), both
-/// GFLOP/s, and their ratio: ~1.0 when the core's caches serve us alone, 0.6–0.7 when they are
-/// shared (most likely another tenant's hyperthread); our rates drop with it, the peak does
-/// not. ~0.4 s.
+/// GFLOP/s, and their ratio: on the first-generation EPYC ~1.0 when the core's caches serve us
+/// alone, 0.6–0.7 when they are shared (most likely another tenant's hyperthread); our rates
+/// drop with it, the peak does not. What it reads depends on the CPU: on a Zen 5 with AVX-512
+/// it read 0.44–0.60 throughout (2026-12-25, idle or not, the model's rates moving by 1.8× meanwhile),
+/// so there it does not tell the two paces apart ([`PACE_HINT`]). ~0.4 s.
 pub fn pace() -> serde_json::Value {
     let (peak, l1) = (shared::nn::simd_peak(), shared::nn::simd_l1_rate());
     serde_json::json!({ "peak_gflops": peak, "l1_fma_gflops": l1, "l1_fma_of_peak": l1 / peak })
 }
+
+/// How to read `l1_fma_of_peak`, for the reports' one-line explanations (see [`pace`]).
+pub const PACE_HINT: &str = "first-generation EPYC: ~100% when the core's caches serve us alone, 60–70% when they are shared; ~50% throughout on a Zen 5 with AVX-512, where it tells nothing apart";
 
 /// The value of the first `/proc/cpuinfo` line named `field` (`model name`, `cpu MHz`), if any.
 pub fn cpuinfo(field: &str) -> Option<String> {
