@@ -18,10 +18,11 @@ taken one right after the other so that a change in the machine's load hits both
 pair alike; the load average is reported with every run, and the host's pace as our side saw
 it ("pace": the FMAs fed from L1 over the register-only FMA peak, from our JSON; on the
 first-generation EPYC ~1.0 when the core's caches serve us alone, 0.6-0.7 when they are shared,
-which slows both sides but not always at the same moment; on a Zen 5 with AVX-512 it reads ~0.5
-throughout, so there every pair is labelled "slow" and the labels mean nothing). `liftrl bench pace` probes it before and after each peer run too;
-a pair is "at one pace" when every probe of both sides reads >= 0.8 ("fast") or every one < 0.8
-("slow"), and the ratios of those pairs are reported per pace beside the overall ones.
+which slows both sides but not always at the same moment; on the one Zen 5 EPYC with AVX-512
+measured it read ~0.5 throughout, so there every pair was labelled "slow" and the labels mean
+nothing). `liftrl bench pace` probes it before and after each peer run too; a pair is "at one
+pace" when every probe of both sides reads >= 0.8 ("fast") or every one < 0.8 ("slow"), and the
+ratios of those pairs are reported per pace beside the overall ones.
 
 Usage:
   bench/peers/setup.sh [--torch]           # once: MuJoCo (and PyTorch) into bench/peers/.venv

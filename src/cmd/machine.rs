@@ -19,7 +19,7 @@ pub fn pace() -> serde_json::Value {
 }
 
 /// How to read `l1_fma_of_peak`, for the reports' one-line explanations (see [`pace`]).
-pub const PACE_HINT: &str = "first-generation EPYC: ~100% when the core's caches serve us alone, 60–70% when they are shared; ~50% throughout on a Zen 5 with AVX-512, where it tells nothing apart";
+pub const PACE_HINT: &str = "first-generation EPYC: ~100% when the core's caches serve us alone, 60–70% when they are shared; the one Zen 5 EPYC (AVX-512) measured read ~50% throughout and told nothing apart";
 
 /// The value of the first `/proc/cpuinfo` line named `field` (`model name`, `cpu MHz`), if any.
 pub fn cpuinfo(field: &str) -> Option<String> {
