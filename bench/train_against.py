@@ -14,10 +14,10 @@ learner, the workers and the actor.
 
 The host's pace is probed with our build (`liftrl bench pace`) before and after every run, and
 pairs whose four probes all read >= 0.8 ("fast") or all < 0.8 ("slow") are reported per pace
-too (see bench/compare.py; the split is the first-generation EPYC's, and on a Zen 5 with AVX-512,
-where the probe reads ~0.5 throughout, every pair is "slow" and the label means nothing). Over a
-run of a minute the pace may change more often than the probes see, so treat the per-pace
-figures as a hint.
+too (see bench/compare.py; the split is the first-generation EPYC's, and on the one Zen 5 with
+AVX-512 measured, where the probe read ~0.5 throughout, every pair was "slow" and the label
+means nothing). Over a run of a minute the pace may change more often than the probes see, so
+treat the per-pace figures as a hint.
 
 The baseline is a liftrl binary (`--baseline path/to/liftrl`) or a git revision of this
 repository (`--baseline-rev f4d1e55`), checked out in a git worktree under

@@ -16,8 +16,8 @@ share of the peak against); l1_fma_gflops the same FMAs with one operand of each
 was measured at ~1.0 when the core's caches serve this process alone and 0.6-0.7 when something
 else shares them (most likely another tenant's hyperthread on the same physical core); the model
 and the simulator then run at ~0.5-0.6 of their rates while the peak does not move, so compare
-figures taken at the same pace. What it reads depends on the CPU: on a Zen 5 with AVX-512 it
-read ~0.5 throughout, whatever the model's rate, and tells nothing apart there.
+figures taken at the same pace. What it reads depends on the CPU: on the one Zen 5 (AVX-512)
+host measured it read ~0.5 throughout, whatever the model's rate, and told nothing apart there.
 
 Example:
   liftrl bench pace --json";

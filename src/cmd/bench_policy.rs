@@ -37,7 +37,7 @@ use shared::nn::{ActMode, ActorCritic, InferWorkspace, ModelConfig};
 /// and the same FMAs fed from the L1 cache: their ratio (`l1_fma_of_peak`, ~1.0 on a
 /// first-generation EPYC core whose caches serve us alone) falls to 0.6–0.7 when something else
 /// shares the core (most likely another tenant's hyperthread), and the model's rates fall with
-/// it: compare runs taken at the same pace (on a Zen 5 with AVX-512 it reads ~0.5 throughout).
+/// it: compare runs taken at the same pace (the one Zen 5 host measured read ~0.5 throughout).
 ///
 /// Example: `liftrl bench policy --preset small --batch 64 --threads 1 --json`
 #[derive(clap::Args, Debug)]

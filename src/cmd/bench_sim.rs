@@ -69,7 +69,7 @@ with the machine's load: the report includes the load average, and the host's pa
 after the run (pace.*.l1_fma_of_peak: FMAs fed from L1 against the register-only FMA peak; on
 the first-generation EPYC ~1.0 when the core's caches serve us alone, 0.6–0.7 when they are
 shared, most likely by another tenant's hyperthread, which slows the simulator too; ~0.5
-throughout on a Zen 5 with AVX-512, where it tells nothing apart).
+throughout on the one Zen 5 (AVX-512) host measured, where it told nothing apart).
 
 Examples:
   liftrl bench sim --envs 64 --threads 1 --seconds 10 --json

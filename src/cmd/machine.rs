@@ -10,9 +10,10 @@ pub fn load_average() -> Option<f64> {
 /// ([`shared::nn::simd_peak`]), the same FMAs fed from L1 ([`shared::nn::simd_l1_rate`]), both
 /// GFLOP/s, and their ratio: on the first-generation EPYC ~1.0 when the core's caches serve us
 /// alone, 0.6–0.7 when they are shared (most likely another tenant's hyperthread); our rates
-/// drop with it, the peak does not. What it reads depends on the CPU: on a Zen 5 with AVX-512
-/// it read 0.44–0.60 throughout (2026-12-25, idle or not, the model's rates moving by 1.8× meanwhile),
-/// so there it does not tell the two paces apart ([`PACE_HINT`]). ~0.4 s.
+/// drop with it, the peak does not. What it reads depends on the CPU: on the one Zen 5 (AVX-512)
+/// host measured it read 0.44–0.60 throughout (2026-12-25, idle or not, the model's rates
+/// moving by 1.8× meanwhile), so there it did not tell the two paces apart ([`PACE_HINT`]).
+/// ~0.4 s.
 pub fn pace() -> serde_json::Value {
     let (peak, l1) = (shared::nn::simd_peak(), shared::nn::simd_l1_rate());
     serde_json::json!({ "peak_gflops": peak, "l1_fma_gflops": l1, "l1_fma_of_peak": l1 / peak })
