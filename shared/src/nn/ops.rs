@@ -99,6 +99,47 @@ simd_fn! {
     }
 }
 
+/// `y = res + x · wᵀ + b` over `n` rows (a residual connection), `y` and `res` feature-major
+/// `[out, ld]`. The product goes into `y` by itself and one pass then adds `res` and `b`:
+/// the same sums in the same order as copying `res` into `y`, accumulating the product and
+/// adding the bias (three passes over `y` before), so the same bits.
+#[allow(clippy::too_many_arguments)]
+pub fn linear_forward_residual(
+    y: &mut [f32], // [out, ld] feature-major
+    res: &[f32],   // [out, ld] feature-major
+    ld: usize,
+    x: MatRef<'_, f32>, // n × in
+    w: &[f32],          // [out, in]
+    b: Option<&[f32]>,  // [out]
+    out: usize,
+) {
+    let (n, inp) = (x.nrows(), x.ncols());
+    matmul(fm_mut(y, n, out, ld), Accum::Replace, x, MatRef::from_row_major_slice(w, out, inp).transpose(), 1.0f32, Par::Seq);
+    add_residual_bias(y, res, ld, b.unwrap_or(&[]), out, n);
+}
+
+simd_fn! {
+    /// `y[o, r] = (res[o, r] + y[o, r]) + b[o]` for features `o < out` and rows `r < n` of
+    /// the feature-major `y`, `res` (feature stride `ld`); an empty `b` adds no bias.
+    pub fn add_residual_bias(y: &mut [f32], res: &[f32], ld: usize, b: &[f32], out: usize, n: usize) {
+        for o in 0..out {
+            let (yo, ro) = (&mut y[o * ld..o * ld + n], &res[o * ld..o * ld + n]);
+            match b.get(o) {
+                Some(&bo) => {
+                    for (v, &r) in yo.iter_mut().zip(ro) {
+                        *v = (r + *v) + bo;
+                    }
+                }
+                None => {
+                    for (v, &r) in yo.iter_mut().zip(ro) {
+                        *v += r;
+                    }
+                }
+            }
+        }
+    }
+}
+
 /// Backward of [`linear_forward`], given `dy` and the forward's input `x`:
 /// `dw += dyᵀ·x`, `db += Σ_rows dy`, and, if asked, `dx (=|+=) dy·w` (feature-major, `dx.2` =
 /// accumulate).
@@ -414,6 +455,53 @@ simd_fn! {
     }
 }
 
+simd_fn! {
+    /// [`gelu_forward`] of `x + b`: `y[o, r] = gelu(x[o, r] + b[o])`, and `x` overwritten with
+    /// `gelu'(x[o, r] + b[o])`, over the contiguous feature-major `[out, n]` buffers
+    /// (`out = b.len()`). The bias of the linear layer before the GELU, added in the same pass
+    /// (the same bits as adding it first).
+    pub fn bias_gelu_forward(y: &mut [f32], x: &mut [f32], b: &[f32]) {
+        let n = x.len() / b.len().max(1);
+        for ((yo, xo), &bo) in y.chunks_exact_mut(n).zip(x.chunks_exact_mut(n)).zip(b) {
+            for (y, x) in yo.iter_mut().zip(xo.iter_mut()) {
+                let v = *x + bo;
+                let t = tanh_fast(SQRT_2_OVER_PI * (v + GELU_C * v * v * v));
+                *y = 0.5 * v * (1.0 + t);
+                *x = 0.5 * (1.0 + t) + 0.5 * v * (1.0 - t * t) * SQRT_2_OVER_PI * (1.0 + 3.0 * GELU_C * v * v);
+            }
+        }
+    }
+}
+
+simd_fn! {
+    /// [`gelu_backward`] and the bias gradient of the linear layer before the GELU in one pass:
+    /// `d *= gelu'(x)` over the contiguous feature-major `[out, n]` buffers
+    /// (`out = db.len()`), then `db[o] += Σ_r d[o, r]` while the rows are in L1 (the sums of
+    /// [`bias_grad`], in its order).
+    pub fn gelu_backward_bias_grad(d: &mut [f32], grad: &[f32], db: &mut [f32]) {
+        let out = db.len();
+        let n = d.len() / out.max(1);
+        let mut o = 0;
+        while o + 4 <= out {
+            for (d, &g) in d[o * n..(o + 4) * n].iter_mut().zip(&grad[o * n..(o + 4) * n]) {
+                *d *= g;
+            }
+            let s = super::simd::sum4(std::array::from_fn(|u| &d[(o + u) * n..(o + u + 1) * n]));
+            for u in 0..4 {
+                db[o + u] += s[u];
+            }
+            o += 4;
+        }
+        for o in o..out {
+            let row = &mut d[o * n..(o + 1) * n];
+            for (d, &g) in row.iter_mut().zip(&grad[o * n..(o + 1) * n]) {
+                *d *= g;
+            }
+            db[o] += super::simd::sum(row);
+        }
+    }
+}
+
 // ---------------------------------------------------------------------------------------------
 // Parameter handles: where a layer's tensors sit in the flat slab
 // ---------------------------------------------------------------------------------------------
@@ -456,6 +544,47 @@ impl Linear {
         debug_assert_eq!(x.ncols(), self.inp);
         let b = self.b_range().map(|r| &p[r]);
         linear_forward(y, ldy, x, &p[self.w_range()], b, self.out, accum);
+    }
+
+    /// `y = res + x · wᵀ + b` ([`linear_forward_residual`]).
+    pub fn forward_residual(&self, p: &[f32], y: &mut [f32], res: &[f32], ld: usize, x: MatRef<'_, f32>) {
+        debug_assert_eq!(x.ncols(), self.inp);
+        let b = self.b_range().map(|r| &p[r]);
+        linear_forward_residual(y, res, ld, x, &p[self.w_range()], b, self.out);
+    }
+
+    /// `act = gelu(x · wᵀ + b)` over the `n = x.nrows()` rows, with `pre` (`[out, n]`) left
+    /// holding `gelu'` of the pre-activation for [`backward_gelu`](Self::backward_gelu).
+    pub fn forward_gelu(&self, p: &[f32], act: &mut [f32], pre: &mut [f32], x: MatRef<'_, f32>) {
+        let len = self.out * x.nrows();
+        linear_forward(pre, x.nrows(), x, &p[self.w_range()], None, self.out, false);
+        let (act, pre) = (&mut act[..len], &mut pre[..len]);
+        match self.b_range() {
+            Some(r) => bias_gelu_forward(act, pre, &p[r]),
+            None => gelu_forward(act, pre),
+        }
+    }
+
+    /// Backward of [`forward_gelu`](Self::forward_gelu) from `d` = dL/d act (`[out, n]`,
+    /// overwritten with dL/d pre-activation) and the `pre` it left: the GELU and the bias
+    /// gradient in one pass, then [`linear_backward`].
+    pub fn backward_gelu(
+        &self,
+        p: &[f32],
+        g: &mut [f32],
+        dx: Option<(&mut [f32], usize, bool)>,
+        d: &mut [f32],
+        pre: &[f32],
+        x: MatRef<'_, f32>,
+    ) {
+        let n = x.nrows();
+        let len = self.out * n;
+        let d = &mut d[..len];
+        match self.b_range() {
+            Some(br) => gelu_backward_bias_grad(d, &pre[..len], &mut g[br]),
+            None => gelu_backward(d, &pre[..len]),
+        }
+        linear_backward(dx, &mut g[self.w_range()], None, d, n, x, &p[self.w_range()], self.out);
     }
 
     /// [`linear_backward`], accumulating this layer's gradients into `g` (same layout as `p`).
@@ -571,6 +700,44 @@ mod tests {
                 let want: f32 = 1.0 + (0..inp).map(|i| w[o * inp + i] * x[r * 9 + 3 + i]).sum::<f32>();
                 assert!((y[o * n + r] - want).abs() < 1e-5);
             }
+        }
+    }
+
+    /// The fused passes give the bits of the passes they replace: a residual linear layer
+    /// (copy, accumulate, bias), bias + GELU, and GELU's backward + the bias gradient — at the
+    /// model's widths and with feature counts that leave a remainder of `sum4`'s four.
+    #[test]
+    fn fused_passes_are_the_separate_passes_bit_for_bit() {
+        let bits = |v: &[f32]| v.iter().map(|x| x.to_bits()).collect::<Vec<_>>();
+        for (n, inp, out) in [(448, 64, 64), (560, 128, 64), (96, 64, 128), (32, 5, 7)] {
+            let ld = n + 16; // a feature stride past the rows the layer writes
+            let x = randn(inp * ld, 1.0, 40);
+            let (w, b) = (randn(out * inp, 0.3, 41), randn(out, 1.0, 42));
+            let res = randn(out * ld, 1.0, 43);
+            let xv = fm(&x, n, inp, ld);
+            let mut want = res.clone();
+            linear_forward(&mut want, ld, xv, &w, Some(&b), out, true);
+            let mut got = vec![f32::NAN; out * ld];
+            linear_forward_residual(&mut got, &res, ld, xv, &w, Some(&b), out);
+            let rows = |v: &[f32]| (0..out).flat_map(|o| bits(&v[o * ld..o * ld + n])).collect::<Vec<_>>();
+            assert_eq!(rows(&got), rows(&want), "residual linear, {n} rows, {inp} → {out}");
+
+            let pre = randn(out * n, 2.0, 44);
+            let (mut want_y, mut want_g) = (vec![0.0; out * n], pre.clone());
+            add_bias(&mut want_g, n, &b, n);
+            gelu_forward(&mut want_y, &mut want_g);
+            let (mut got_y, mut got_g) = (vec![0.0; out * n], pre.clone());
+            bias_gelu_forward(&mut got_y, &mut got_g, &b);
+            assert_eq!((bits(&got_y), bits(&got_g)), (bits(&want_y), bits(&want_g)), "bias + GELU, {out} × {n}");
+
+            let d0 = randn(out * n, 1.0, 45);
+            let (mut want_d, mut want_db) = (d0.clone(), randn(out, 1.0, 46));
+            let mut got_db = want_db.clone();
+            gelu_backward(&mut want_d, &want_g);
+            bias_grad(&mut want_db, &want_d, n, n);
+            let mut got_d = d0.clone();
+            gelu_backward_bias_grad(&mut got_d, &want_g, &mut got_db);
+            assert_eq!((bits(&got_d), bits(&got_db)), (bits(&want_d), bits(&want_db)), "GELU backward + bias gradient, {out} × {n}");
         }
     }
 

@@ -23,7 +23,7 @@ use rayon::prelude::*;
 use super::attention::{attention_backward, attention_forward, AttnDims, LANES};
 use super::config::ENC_TOKENS as E;
 use super::model::{shard_size, sigmoid, ActorCritic, Dims, HeadGrads, Heads, NnError};
-use super::ops::{add_bias, bias_grad, fm, gelu_backward, gelu_forward, sm, LayerNorm, Linear};
+use super::ops::{add_bias, bias_grad, fm, sm, LayerNorm, Linear};
 use super::simd::add_assign;
 use crate::layout::{OBS_DIM, OBS_GROUPS};
 
@@ -65,7 +65,7 @@ struct CrossActs {
 struct FfActs {
     ln: LnStats,
     h: Vec<f32>,       // [C, rows]
-    ff_grad: Vec<f32>, // [F, rows]  gelu'(pre-activation), left by gelu_forward
+    ff_grad: Vec<f32>, // [F, rows]  gelu'(pre-activation), left by Linear::forward_gelu
     ff_act: Vec<f32>,  // [F, rows]
 }
 
@@ -268,8 +268,7 @@ impl TrainShard {
         let x_last = &self.enc_x[d.enc_layers][..c * ne];
         net.enc_ln.forward(p, &mut self.enc_out, x_last, &mut self.enc_lnf.mean, &mut self.enc_lnf.rstd, ne);
         // V(s) from encoder token 0 (the first np rows).
-        net.v.fc1.forward(p, &mut self.v_grad, np, fm(&self.enc_out, np, c, ne), false);
-        gelu_forward(&mut self.v_act[..hh * np], &mut self.v_grad[..hh * np]);
+        net.v.fc1.forward_gelu(p, &mut self.v_act, &mut self.v_grad, fm(&self.enc_out, np, c, ne));
         net.v.fc2.forward(p, &mut self.v_out, np, fm(&self.v_act, np, hh, np), false);
         self.value[..n].copy_from_slice(&self.v_out[..n]);
     }
@@ -302,8 +301,7 @@ impl TrainShard {
             blk.ckv.forward(p, &mut ca.kv, ne, fm(&self.enc_out, ne, c, ne), false);
             let (ck, cv) = ca.kv[..2 * c * ne].split_at(c * ne);
             attention_forward(&mut ca.y, nt, &ca.q, nt, ck, cv, ne, &mut ca.att, cross_dims);
-            ca.x_mid[..c * nt].copy_from_slice(x_mid1);
-            blk.cout.forward(p, &mut ca.x_mid, nt, fm(&ca.y, nt, c, nt), true);
+            blk.cout.forward_residual(p, &mut ca.x_mid, x_mid1, nt, fm(&ca.y, nt, c, nt));
             ff_forward(p, ff, &blk.ln3, &blk.fc1, &blk.fc2, &ca.x_mid[..c * nt], xout, nt, c, f);
         }
         let x_last = &self.dec_x[d.dec_layers][..c * nt];
@@ -322,8 +320,7 @@ impl TrainShard {
         }
         if self.with_q {
             // Q(s, a₁..a_k) from the token after a_k (rows k·np ..).
-            net.q.fc1.forward(p, &mut self.q_grad, np, fm(&self.dec_out[k * np..], np, c, nt), false);
-            gelu_forward(&mut self.q_act[..hh * np], &mut self.q_grad[..hh * np]);
+            net.q.fc1.forward_gelu(p, &mut self.q_act, &mut self.q_grad, fm(&self.dec_out[k * np..], np, c, nt));
             net.q.fc2.forward(p, &mut self.q_out, np, fm(&self.q_act, np, hh, np), false);
             self.q[..n].copy_from_slice(&self.q_out[..n]);
         }
@@ -399,9 +396,8 @@ impl TrainShard {
                 self.d_scalar[n..np].fill(0.0);
                 let d_hid = &mut self.d_hid[..hh * np];
                 net.q.fc2.backward(p, g, Some((&mut *d_hid, np, false)), &self.d_scalar, np, fm(&self.q_act, np, hh, np));
-                gelu_backward(d_hid, &self.q_grad[..hh * np]);
                 let x = fm(&self.dec_out[k * np..], np, c, nt);
-                net.q.fc1.backward(p, g, Some((&mut self.d_h[k * np..], nt, true)), d_hid, np, x);
+                net.q.fc1.backward_gelu(p, g, Some((&mut self.d_h[k * np..], nt, true)), d_hid, &self.q_grad, x);
             }
             // ---- decoder, in reverse; d_x = dL/d residual stream
             let d_x = &mut self.d_x[..c * nt];
@@ -456,10 +452,9 @@ impl TrainShard {
             self.d_scalar[n..np].fill(0.0);
             let d_hid = &mut self.d_hid[..hh * np];
             net.v.fc2.backward(p, g, Some((&mut *d_hid, np, false)), &self.d_scalar, np, fm(&self.v_act, np, hh, np));
-            gelu_backward(d_hid, &self.v_grad[..hh * np]);
             let x = fm(&self.enc_out, np, c, ne);
             let d_enc = scope.encoder.then_some((&mut self.d_enc_out[..], ne, true));
-            net.v.fc1.backward(p, g, d_enc, d_hid, np, x);
+            net.v.fc1.backward_gelu(p, g, d_enc, d_hid, &self.v_grad, x);
         }
         if !scope.encoder {
             return;
@@ -508,8 +503,7 @@ fn self_forward(
     let (q, kv) = sa.qkv[..3 * c * rows].split_at(c * rows);
     let (k, v) = kv.split_at(c * rows);
     attention_forward(&mut sa.y, rows, q, rows, k, v, rows, &mut sa.att, dims);
-    sa.x_mid[..c * rows].copy_from_slice(x_in);
-    out.forward(p, &mut sa.x_mid, rows, fm(&sa.y, rows, c, rows), true);
+    out.forward_residual(p, &mut sa.x_mid, x_in, rows, fm(&sa.y, rows, c, rows));
 }
 
 /// Backward of [`self_forward`]: `d_x` holds dL/dx_mid on entry and dL/dx_in on exit.
@@ -558,10 +552,8 @@ fn ff_forward(
     f: usize,
 ) {
     ln.forward(p, &mut ff.h, x_mid, &mut ff.ln.mean, &mut ff.ln.rstd, rows);
-    fc1.forward(p, &mut ff.ff_grad, rows, fm(&ff.h, rows, c, rows), false);
-    gelu_forward(&mut ff.ff_act[..f * rows], &mut ff.ff_grad[..f * rows]);
-    x_out.copy_from_slice(x_mid);
-    fc2.forward(p, x_out, rows, fm(&ff.ff_act, rows, f, rows), true);
+    fc1.forward_gelu(p, &mut ff.ff_act, &mut ff.ff_grad, fm(&ff.h, rows, c, rows));
+    fc2.forward_residual(p, x_out, x_mid, rows, fm(&ff.ff_act, rows, f, rows));
 }
 
 /// Backward of [`ff_forward`]: `d_x` holds dL/dx_out on entry and dL/dx_mid on exit.
@@ -584,8 +576,7 @@ fn ff_backward(
 ) {
     let d_ff = &mut d_wide[..f * rows];
     fc2.backward(p, g, Some((&mut *d_ff, rows, false)), d_x, rows, fm(&ff.ff_act, rows, f, rows));
-    gelu_backward(d_ff, &ff.ff_grad[..f * rows]);
-    fc1.backward(p, g, Some((&mut *d_h, rows, false)), d_ff, rows, fm(&ff.h, rows, c, rows));
+    fc1.backward_gelu(p, g, Some((&mut *d_h, rows, false)), d_ff, &ff.ff_grad, fm(&ff.h, rows, c, rows));
     ln.backward(p, g, d_x, d_h, &x_mid[..c * rows], &ff.ln.mean, &ff.ln.rstd, scratch, rows);
 }
 
