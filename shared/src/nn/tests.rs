@@ -850,6 +850,9 @@ fn the_fused_step_is_the_two_pass_step_bit_for_bit() {
                     let what = format!("{threads} thread(s), batch {b}, {scope:?}");
                     assert_eq!((bits(h.mu), bits(h.log_std), bits(h.value)), (bits(&mu), bits(&log_std), bits(&value)), "{what}: heads");
                     assert!(want.iter().any(|&g| g != 0.0), "{what}: no gradient");
+                    // The fused step's activations were in the per-thread buffers: none kept.
+                    let again = model.backward_scoped(&mut ws, &d.without_q(), &mut want.clone(), scope);
+                    assert_eq!(again.unwrap_err(), NnError::NoForward, "{what}: a backward after the fused step");
                     assert!(
                         bits(&got) == bits(&want),
                         "{what}: {} gradients differ",

@@ -12,11 +12,14 @@
 //! `t·np + b`). T = k when Q is not wanted (the token of a_k only feeds Q), T = k + 1 with Q.
 //!
 //! Micro-shards and threads: the batch is cut into contiguous micro-shards of at most
-//! [`MICRO_BATCH`] samples, each running the whole pass on its own buffers. On several threads
+//! [`MICRO_BATCH`] samples, each running the whole pass on its own buffers (in the fused step,
+//! on one buffer set per thread, reused from micro-shard to micro-shard). On several threads
 //! every micro-shard's forward is a task of its own, and the backward's tasks are groups of
 //! consecutive micro-shards, each accumulating into its own gradient slab (group 0 into the
 //! caller's), summed in group order at the end: the result does not depend on which thread ran
 //! what (see `Plan`).
+
+use std::sync::Mutex;
 
 use rayon::prelude::*;
 
@@ -147,6 +150,15 @@ pub struct ShardLoss<'a> {
 }
 
 impl TrainShard {
+    /// Copies the last forward's sample count and heads (μ, log σ, V; not Q) into `dst`.
+    fn copy_heads_to(&self, dst: &mut TrainShard) {
+        let (n, ka) = (self.n, self.mu.len() / self.cap.max(1));
+        dst.n = n;
+        dst.mu[..n * ka].copy_from_slice(&self.mu[..n * ka]);
+        dst.log_std[..n * ka].copy_from_slice(&self.log_std[..n * ka]);
+        dst.value[..n].copy_from_slice(&self.value[..n]);
+    }
+
     fn new(d: &Dims, cap: usize) -> Self {
         let (c, f) = (d.c, d.f);
         let tmax = d.k + 1;
@@ -584,7 +596,7 @@ fn ff_backward(
 /// allocation once warmed up at the largest batch).
 ///
 /// The batch is cut into micro-shards of at most [`MICRO_BATCH`] samples, each with its own
-/// buffers; on several threads they are tasks any thread may take (see `Plan`). Small
+/// buffers (and the fused step's micro-shards run in one set per thread); on several threads they are tasks any thread may take (see `Plan`). Small
 /// micro-shards keep each layer's working set in L2 and its matmuls in the size range where
 /// faer runs fastest (a few hundred rows).
 pub struct TrainWorkspace {
@@ -592,7 +604,8 @@ pub struct TrainWorkspace {
     threads: usize,
     micro_cap: usize,
     shards: Vec<TrainShard>,
-    grads: Vec<Vec<f32>>, // gradient slabs of groups 1.., allocated on first use
+    compute: Vec<Mutex<TrainShard>>, // what a fused step's micro-shards run in (see `train_step`)
+    grads: Vec<Vec<f32>>,            // gradient slabs of groups 1.., allocated on first use
     cap: usize,
     // last forward
     batch: usize,
@@ -679,6 +692,7 @@ impl TrainWorkspace {
             threads,
             micro_cap: 0,
             shards: Vec::new(),
+            compute: Vec::new(),
             grads: vec![Vec::new(); GROUPS_PER_THREAD * threads - 1],
             cap: 0,
             batch: 0,
@@ -708,8 +722,30 @@ impl TrainWorkspace {
     /// its gradient group's slab: one group all into `grads`, in shard order; several as tasks
     /// any thread takes (group 0 into `grads`, groups 1.. into slabs of `np` floats kept here),
     /// then the slabs are added into `grads` in group order (see `Plan`).
-    fn accumulate_in_groups(&mut self, plan: Plan, np: usize, grads: &mut [f32], run: impl Fn(usize, &mut TrainShard, &mut [f32]) + Sync) {
+    ///
+    /// With `fused`, `run` (a whole forward and backward) goes into one of the per-thread
+    /// `compute` buffers when one is free, and the micro-shard's heads are copied into its own
+    /// shard for [`gather`](Self::gather): a thread then cycles one shard's activations
+    /// (~7 MB at 112 samples) instead of one set per micro-shard (4 × 7 MB at a minibatch of
+    /// 384: past the L3 by the next step).
+    fn accumulate_in_groups(
+        &mut self,
+        plan: Plan,
+        np: usize,
+        grads: &mut [f32],
+        fused: bool,
+        run: impl Fn(usize, &mut TrainShard, &mut [f32]) + Sync,
+    ) {
         let (count, group, groups) = (plan.count, plan.group, plan.groups());
+        let compute = &self.compute;
+        let free = || if fused { compute.iter().find_map(|c| c.try_lock().ok()) } else { None };
+        let run = |j: usize, s: &mut TrainShard, g: &mut [f32]| match free() {
+            Some(mut c) => {
+                run(j, &mut c, g);
+                c.copy_heads_to(s);
+            }
+            None => run(j, s, g),
+        };
         if groups <= 1 {
             for (j, s) in self.shards[..count].iter_mut().enumerate() {
                 run(j, s, grads);
@@ -761,6 +797,7 @@ impl TrainWorkspace {
         self.micro_cap = shard_size(batch, self.threads).min(MICRO_BATCH);
         let count = Plan::shards(batch, self.threads, self.micro_cap);
         self.shards = (0..count).map(|_| TrainShard::new(&d, self.micro_cap)).collect();
+        self.compute = (0..self.threads).map(|_| Mutex::new(TrainShard::new(&d, self.micro_cap))).collect();
         self.cap = batch;
         let kab = batch * d.k * d.a;
         self.mu = vec![0.0; kab];
@@ -861,7 +898,12 @@ impl ActorCritic {
     /// minibatch's activations (~60 KB per sample: 24 MB at 384), far past L2 and past what L3
     /// keeps on a shared machine, so the backward reads them from memory; here one shard's
     /// (~6 MB at 96) wait. `bench policy --train-only` ran 1.1× faster per sample with one
-    /// micro-shard per thread than with two, Adam's extra steps included (Zen 3).
+    /// micro-shard per thread than with two, Adam's extra steps included (Zen 3). And the
+    /// micro-shards run in one buffer set per thread, not each in its own: the sets of a
+    /// minibatch of 384 (4 × ~7 MB) were past the L3 by the next step, so every step began by
+    /// reading its buffers back from memory (1.06× per sample on 1 thread, 1.11× on 2, the
+    /// medians of 8 alternating pairs of `bench policy --train-only --minibatch 384`, Zen 5).
+    /// The activations are not kept after the step: a `backward` needs a `forward_train`.
     ///
     /// For a loss that is a sum over samples (PPO's: give the loss functions the whole
     /// minibatch's size as their `batch`), the gradients are those of the two passes, bit for
@@ -892,8 +934,10 @@ impl ActorCritic {
             let (lo, hi) = (j * micro, ((j + 1) * micro).min(b));
             s.forward_loss_backward(self, &obs[lo * o..hi * o], &actions[lo * ka..hi * ka], lo..hi, loss, g, scope);
         };
-        ws.accumulate_in_groups(plan, self.num_params(), grads, run);
+        ws.accumulate_in_groups(plan, self.num_params(), grads, true, run);
         ws.gather(plan, b, ka, false);
+        // The activations went into the compute buffers: nothing is kept for a `backward`.
+        ws.ready = false;
         Ok(Heads { mu: &ws.mu[..b * ka], log_std: &ws.log_std[..b * ka], value: &ws.value[..b], q: &[] })
     }
 
@@ -944,7 +988,7 @@ impl ActorCritic {
             value: &d.value[part(d.value, j, 1)],
             q: &d.q[part(d.q, j, 1)],
         };
-        ws.accumulate_in_groups(plan, self.num_params(), grads, |j, s, g| s.backward(self, &shard_grads(j), g, scope));
+        ws.accumulate_in_groups(plan, self.num_params(), grads, false, |j, s, g| s.backward(self, &shard_grads(j), g, scope));
         Ok(())
     }
 }
