@@ -19,7 +19,6 @@ use super::config::ENC_TOKENS as E;
 use super::model::{shard_size, sigmoid, ActMode, ActorCritic, Dims, NnError, HALF_LN_2PI};
 use super::ops::{add_bias, fm, gelu_inplace, sm};
 use super::simd::{exp_fast, simd_fn};
-use super::train::MICRO_BATCH;
 use crate::layout::{OBS_DIM, OBS_GROUPS};
 
 /// One shard's inference buffers, for up to `cap` samples (padded count `np`).
@@ -195,8 +194,14 @@ simd_fn! {
     }
 }
 
+/// Largest micro-shard (samples) of an inference pass: 112, an odd number of lane blocks as
+/// the training pass's [`MICRO_BATCH`](super::MICRO_BATCH) and for the same reason; larger
+/// than it because inference keeps no activations for a backward (its working set per sample
+/// is a fraction of training's), and the actor's batch of 64 stays one micro-shard.
+pub const INFER_MICRO_BATCH: usize = 112;
+
 /// Inference buffers for batches up to a capacity. As in training, a batch is cut into
-/// micro-shards of at most [`MICRO_BATCH`] samples with their own buffers, and each thread runs
+/// micro-shards of at most [`INFER_MICRO_BATCH`] samples with their own buffers, and each thread runs
 /// a contiguous run of them.
 pub struct InferWorkspace {
     fingerprint: u64,
@@ -255,7 +260,7 @@ impl InferWorkspace {
             return;
         }
         let d = model.dims();
-        self.micro_cap = shard_size(batch, self.threads).min(MICRO_BATCH);
+        self.micro_cap = shard_size(batch, self.threads).min(INFER_MICRO_BATCH);
         let count = batch.div_ceil(self.micro_cap).max(self.threads);
         self.shards = (0..count).map(|_| InferShard::new(&d, self.micro_cap)).collect();
         self.cap = batch;

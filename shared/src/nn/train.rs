@@ -625,10 +625,16 @@ pub struct TrainWorkspace {
 /// (tokens × samples), and the per-block kernels (attention, LayerNorm) read one 64-byte line
 /// per feature and token of a block. At 128 samples the stride of an encoder buffer is 40 lines
 /// and of a decoder buffer 32, so those lines fall into 8 (encoder) or 2 (decoder) of the L1's
-/// 64 sets and evict each other; at 112 (35 and 28 lines) they spread over 64 and 16 sets.
-/// Attention alone ran 1.3–1.4× faster per sample at 112 than at 128 (the encoder's, 4 heads
-/// of 16), and the PPO step at a minibatch of 1536 3–9 % faster (Zen 3).
-pub const MICRO_BATCH: usize = 112;
+/// 64 sets and evict each other; at 112 (35 and 28 lines) they spread over 64 and 16 sets, at
+/// 48 (15 and 12 lines) over 64 and 16. Attention alone ran 1.3–1.4× faster per sample at 112
+/// than at 128 (the encoder's, 4 heads of 16; Zen 3).
+///
+/// 48 rather than 112 since the fused step reuses one buffer set per thread (a micro-shard's
+/// activations ~3 MB instead of ~7 MB, the L2 holding more of each layer's between its forward
+/// and its backward): `bench policy --train-only --minibatch 384` ran 1.10× faster per sample on
+/// 1 thread (32.1–33.0k against 29.3–30.1k samples/s, four rounds) and 1.18× on 2 (median of
+/// five rounds, 48 faster in each), with 32, 64 and 80 no better than 48 (Zen 5, 2026-12-25).
+pub const MICRO_BATCH: usize = 48;
 
 /// Parameters per task of the slabs' sum.
 const SUM_CHUNK: usize = 16 * 1024;
@@ -726,7 +732,7 @@ impl TrainWorkspace {
     /// With `fused`, `run` (a whole forward and backward) goes into one of the per-thread
     /// `compute` buffers when one is free, and the micro-shard's heads are copied into its own
     /// shard for [`gather`](Self::gather): a thread then cycles one shard's activations
-    /// (~7 MB at 112 samples) instead of one set per micro-shard (4 × 7 MB at a minibatch of
+    /// (~3 MB at 48 samples) instead of one set per micro-shard (8 × 3 MB at a minibatch of
     /// 384: past the L3 by the next step).
     fn accumulate_in_groups(
         &mut self,
@@ -900,9 +906,10 @@ impl ActorCritic {
     /// (~6 MB at 96) wait. `bench policy --train-only` ran 1.1× faster per sample with one
     /// micro-shard per thread than with two, Adam's extra steps included (Zen 3). And the
     /// micro-shards run in one buffer set per thread, not each in its own: the sets of a
-    /// minibatch of 384 (4 × ~7 MB) were past the L3 by the next step, so every step began by
-    /// reading its buffers back from memory (1.06× per sample on 1 thread, 1.11× on 2, the
-    /// medians of 8 alternating pairs of `bench policy --train-only --minibatch 384`, Zen 5).
+    /// minibatch of 384 (4 × ~7 MB at the micro-shards of 112 then) were past the L3 by the
+    /// next step, so every step began by reading its buffers back from memory (1.06× per
+    /// sample on 1 thread, 1.11× on 2, the medians of 8 alternating pairs of `bench policy
+    /// --train-only --minibatch 384`, Zen 5).
     /// The activations are not kept after the step: a `backward` needs a `forward_train`.
     ///
     /// For a loss that is a sum over samples (PPO's: give the loss functions the whole
@@ -1017,12 +1024,13 @@ mod tests {
                 }
             }
         }
-        // The default config's minibatch: 4 shards of 96 on 2 threads, not 112 + 112 + 112 + 48.
-        assert_eq!(Plan::new(384, 2, MICRO_BATCH), Plan { micro: 96, count: 4, group: 1 });
-        // One thread cuts whole micro-shards, then the rest: 112 + 112 + 76, one group.
-        assert_eq!(Plan::new(300, 1, MICRO_BATCH), Plan { micro: 112, count: 3, group: 3 });
-        // Seed 1's PPO minibatch (1536) on 2 threads: 14 shards of 112 (the last 80), each an
-        // odd number of lane blocks (see `MICRO_BATCH`), 7 per thread.
-        assert_eq!(Plan::new(1536, 2, MICRO_BATCH), Plan { micro: 112, count: 14, group: 3 });
+        // The default config's minibatch on 2 threads: 8 shards of 48 in 4 groups of 2.
+        assert_eq!(Plan::new(384, 2, MICRO_BATCH), Plan { micro: 48, count: 8, group: 2 });
+        // Balanced: 3 shards of 48 on 2 threads would leave one thread a shard behind; 4 of 32.
+        assert_eq!(Plan::new(128, 2, MICRO_BATCH), Plan { micro: 32, count: 4, group: 1 });
+        // One thread cuts whole micro-shards, then the rest: 6 × 48 + 12, one group.
+        assert_eq!(Plan::new(300, 1, MICRO_BATCH), Plan { micro: 48, count: 7, group: 7 });
+        // Seed 1's PPO minibatch (1536) on 2 threads: 32 shards of 48, in groups of 6.
+        assert_eq!(Plan::new(1536, 2, MICRO_BATCH), Plan { micro: 48, count: 32, group: 6 });
     }
 }
