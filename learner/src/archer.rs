@@ -299,7 +299,7 @@ impl Archer {
         let (obs, act) = (batch.obs(), batch.actions());
 
         // Target pass: Q̄(s, A), V̄(s), V̄(s').
-        let th = self.target.forward_train(&mut self.target_ws, obs, act, true)?;
+        let th = self.target.forward_heads(&mut self.target_ws, obs, act, true)?;
         self.q_bar[..b].copy_from_slice(th.q);
         self.v_bar[..b].copy_from_slice(th.value);
         self.target.value(&mut self.value_ws, batch.next_obs(), &mut self.v_next[..b])?;

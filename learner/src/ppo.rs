@@ -846,7 +846,7 @@ impl Ppo {
             self.gather_rows(data, lo, b);
             let m = self.mb.view(b);
             let p = self.prior.as_mut().expect("checked above");
-            let h = p.model.forward_train(&mut self.net.ws, m.obs, m.actions, false)?;
+            let h = p.model.forward_heads(&mut self.net.ws, m.obs, m.actions, false)?;
             p.mu[lo * ka..(lo + b) * ka].copy_from_slice(h.mu);
             p.log_std[lo * ka..(lo + b) * ka].copy_from_slice(h.log_std);
         }
@@ -869,7 +869,7 @@ impl Ppo {
             let b = cap.min(n - lo);
             self.gather_rows(data, lo, b);
             let m = self.mb.view(b);
-            let h = self.net.model.forward_train(&mut self.net.ws, m.obs, m.actions, false)?;
+            let h = self.net.model.forward_heads(&mut self.net.ws, m.obs, m.actions, false)?;
             gaussian_log_prob(h.mu, h.log_std, m.actions, &mut self.logp_old[lo..lo + b]);
         }
         Ok(())
@@ -881,7 +881,7 @@ impl Ppo {
         self.gather_rows(data, 0, p);
         let ka = self.mb.ka;
         let m = self.mb.view(p);
-        let h = self.net.model.forward_train(&mut self.net.ws, m.obs, m.actions, false)?;
+        let h = self.net.model.forward_heads(&mut self.net.ws, m.obs, m.actions, false)?;
         self.probe_mu[..p * ka].copy_from_slice(h.mu);
         self.probe_log_std[..p * ka].copy_from_slice(h.log_std);
         Ok(p)
@@ -892,7 +892,7 @@ impl Ppo {
         let ka = self.mb.ka;
         self.gather_rows(data, 0, p);
         let m = self.mb.view(p);
-        let h = self.net.model.forward_train(&mut self.net.ws, m.obs, m.actions, false)?;
+        let h = self.net.model.forward_heads(&mut self.net.ws, m.obs, m.actions, false)?;
         let kl = gaussian_kl(&self.probe_mu[..p * ka], &self.probe_log_std[..p * ka], h.mu, h.log_std);
         Ok(kl / p.max(1) as f64)
     }

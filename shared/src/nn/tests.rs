@@ -799,6 +799,44 @@ fn dump_reference() {
     std::fs::write(dir.join("outputs.json"), j.to_string()).unwrap();
 }
 
+/// `forward_heads` (the micro-shards in the per-thread buffer sets, nothing kept) gives
+/// `forward_train`'s heads bit for bit, with and without Q, on one thread and on two, for
+/// batches of one to several micro-shards with a ragged last one; a backward after it is
+/// refused, and a `forward_train` after it is backward-ready again.
+#[test]
+fn forward_heads_is_forward_train_bit_for_bit() {
+    let k = 4;
+    let (model, obs_all) = model_with_norm(ModelConfig::preset("small", k).unwrap(), 51, 300);
+    let act_all = randn(300 * k * 8, 0.8, 52);
+    let bits = |v: &[f32]| v.iter().map(|x| x.to_bits()).collect::<Vec<_>>();
+    for threads in [1, 2] {
+        let pool = rayon::ThreadPoolBuilder::new().num_threads(threads).build().unwrap();
+        for b in [16, 100, 300] {
+            for with_q in [false, true] {
+                let (obs, act) = (&obs_all[..b * crate::layout::OBS_DIM], &act_all[..b * k * 8]);
+                pool.install(|| {
+                    let mut ws = TrainWorkspace::with_threads(&model, b, threads);
+                    let want = heads_owned(&model.forward_train(&mut ws, obs, act, with_q).unwrap());
+                    let mut ws = TrainWorkspace::with_threads(&model, b, threads);
+                    let got = heads_owned(&model.forward_heads(&mut ws, obs, act, with_q).unwrap());
+                    let what = format!("{threads} thread(s), batch {b}, Q {with_q}");
+                    assert_eq!(
+                        (bits(&got.0), bits(&got.1), bits(&got.2), bits(&got.3)),
+                        (bits(&want.0), bits(&want.1), bits(&want.2), bits(&want.3)),
+                        "{what}"
+                    );
+                    assert_eq!(got.3.len(), if with_q { b } else { 0 }, "{what}: Q");
+                    let d = HeadGradBuf::new(model.config(), b);
+                    let mut g = vec![0.0; model.num_params()];
+                    assert_eq!(model.backward(&mut ws, &d.without_q(), &mut g).unwrap_err(), NnError::NoForward, "{what}");
+                    model.forward_train(&mut ws, obs, act, with_q).unwrap();
+                    model.backward(&mut ws, &d.without_q(), &mut g).unwrap();
+                });
+            }
+        }
+    }
+}
+
 /// The fused step (`train_step`: forward, loss and backward one micro-shard at a time) gives
 /// the two-pass step's heads and gradients bit for bit, with PPO's loss given the minibatch's
 /// size: on one thread and on two (gradient groups), for batches of one to several

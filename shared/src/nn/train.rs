@@ -150,13 +150,29 @@ pub struct ShardLoss<'a> {
 }
 
 impl TrainShard {
-    /// Copies the last forward's sample count and heads (μ, log σ, V; not Q) into `dst`.
+    /// Copies the last forward's sample count and heads (μ, log σ, V, and Q if it ran) into
+    /// `dst`.
     fn copy_heads_to(&self, dst: &mut TrainShard) {
         let (n, ka) = (self.n, self.mu.len() / self.cap.max(1));
         dst.n = n;
         dst.mu[..n * ka].copy_from_slice(&self.mu[..n * ka]);
         dst.log_std[..n * ka].copy_from_slice(&self.log_std[..n * ka]);
         dst.value[..n].copy_from_slice(&self.value[..n]);
+        if self.with_q {
+            dst.q[..n].copy_from_slice(&self.q[..n]);
+        }
+    }
+
+    /// Runs `f` on a free buffer set of `compute` (one per thread; see `train_step`) and copies
+    /// its heads into `self`, or on `self` when none is free.
+    fn run_in(&mut self, compute: &[Mutex<TrainShard>], f: impl FnOnce(&mut TrainShard)) {
+        match compute.iter().find_map(|c| c.try_lock().ok()) {
+            Some(mut c) => {
+                f(&mut c);
+                c.copy_heads_to(self);
+            }
+            None => f(self),
+        }
     }
 
     fn new(d: &Dims, cap: usize) -> Self {
@@ -743,15 +759,8 @@ impl TrainWorkspace {
         run: impl Fn(usize, &mut TrainShard, &mut [f32]) + Sync,
     ) {
         let (count, group, groups) = (plan.count, plan.group, plan.groups());
-        let compute = &self.compute;
-        let free = || if fused { compute.iter().find_map(|c| c.try_lock().ok()) } else { None };
-        let run = |j: usize, s: &mut TrainShard, g: &mut [f32]| match free() {
-            Some(mut c) => {
-                run(j, &mut c, g);
-                c.copy_heads_to(s);
-            }
-            None => run(j, s, g),
-        };
+        let compute: &[Mutex<TrainShard>] = if fused { &self.compute } else { &[] };
+        let run = |j: usize, s: &mut TrainShard, g: &mut [f32]| s.run_in(compute, |s| run(j, s, g));
         if groups <= 1 {
             for (j, s) in self.shards[..count].iter_mut().enumerate() {
                 run(j, s, grads);
@@ -869,6 +878,26 @@ impl ActorCritic {
     /// Without `with_q` the decoder runs k tokens instead of k + 1 (the token of a_k only
     /// feeds Q) and `Heads::q` is empty.
     pub fn forward_train<'w>(&self, ws: &'w mut TrainWorkspace, obs: &[f32], actions: &[f32], with_q: bool) -> Result<Heads<'w>, NnError> {
+        self.forward_teacher(ws, obs, actions, with_q, true)
+    }
+
+    /// [`forward_train`](Self::forward_train)'s heads without keeping the activations for a
+    /// backward (a probe, log π_old, a target network): the micro-shards run in the
+    /// workspace's per-thread buffer sets, as in [`train_step`](Self::train_step), not each in
+    /// its own, whose sets a step's other micro-shards have pushed out of the caches. The same
+    /// numbers as `forward_train`; a `backward` after it is refused.
+    pub fn forward_heads<'w>(&self, ws: &'w mut TrainWorkspace, obs: &[f32], actions: &[f32], with_q: bool) -> Result<Heads<'w>, NnError> {
+        self.forward_teacher(ws, obs, actions, with_q, false)
+    }
+
+    fn forward_teacher<'w>(
+        &self,
+        ws: &'w mut TrainWorkspace,
+        obs: &[f32],
+        actions: &[f32],
+        with_q: bool,
+        keep: bool,
+    ) -> Result<Heads<'w>, NnError> {
         if ws.fingerprint != self.fingerprint() {
             return Err(NnError::WorkspaceMismatch);
         }
@@ -880,9 +909,10 @@ impl ActorCritic {
         let plan = Plan::new(b, ws.threads, ws.micro_cap);
         let (micro, count) = (plan.micro, plan.count);
         let (ka, o) = (d.k * d.a, OBS_DIM);
+        let compute: &[Mutex<TrainShard>] = if keep { &[] } else { &ws.compute };
         let run = |j: usize, s: &mut TrainShard| {
             let (lo, hi) = (j * micro, ((j + 1) * micro).min(b));
-            s.forward(self, &obs[lo * o..hi * o], &actions[lo * ka..hi * ka], with_q);
+            s.run_in(compute, |s| s.forward(self, &obs[lo * o..hi * o], &actions[lo * ka..hi * ka], with_q));
         };
         if ws.threads <= 1 || count <= 1 {
             ws.shards[..count].iter_mut().enumerate().for_each(|(j, s)| run(j, s));
@@ -891,6 +921,7 @@ impl ActorCritic {
             ws.shards[..count].par_iter_mut().with_max_len(1).enumerate().for_each(|(j, s)| run(j, s));
         }
         ws.gather(plan, b, ka, with_q);
+        ws.ready = keep;
         Ok(Heads { mu: &ws.mu[..b * ka], log_std: &ws.log_std[..b * ka], value: &ws.value[..b], q: if with_q { &ws.q[..b] } else { &[] } })
     }
 
