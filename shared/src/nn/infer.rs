@@ -201,8 +201,8 @@ simd_fn! {
 pub const INFER_MICRO_BATCH: usize = 112;
 
 /// Inference buffers for batches up to a capacity. As in training, a batch is cut into
-/// micro-shards of at most [`INFER_MICRO_BATCH`] samples with their own buffers, and each thread runs
-/// a contiguous run of them.
+/// micro-shards of at most [`INFER_MICRO_BATCH`] samples with their own buffers, and each
+/// thread runs a contiguous run of them.
 pub struct InferWorkspace {
     fingerprint: u64,
     threads: usize,

@@ -62,11 +62,12 @@
 //! (e.g. `(B·5)×C · C×3C` for the encoder QKV, `Par::Seq`), and attention over ≤ 17 tokens,
 //! LayerNorm and GELU are hand-written loops with 16 samples per SIMD vector ([`attention`]),
 //! compiled per instruction set and dispatched at run time (`simd.rs`). Batches are padded to
-//! 16 samples and cut into micro-shards of at most [`MICRO_BATCH`] samples in training (48), 112
-//! in inference (L2-sized working sets, matmuls of a few hundred rows). Inference threads run contiguous runs of
-//! micro-shards; in training every thread gets as many micro-shards, which are tasks any
-//! thread takes, the backward's gradients summed per group in a fixed order (`train.rs`,
-//! `Plan`), so a thread that loses its core holds nothing back and the result is the same.
+//! 16 samples and cut into micro-shards of at most [`MICRO_BATCH`] samples in training (48),
+//! 112 in inference (L2-sized working sets, matmuls of a few hundred rows). Inference threads
+//! run contiguous runs of micro-shards; in training every thread gets as many micro-shards,
+//! which are tasks any thread takes, the backward's gradients summed per group in a fixed order
+//! (`train.rs`, `Plan`), so a thread that loses its core holds nothing back and the result is
+//! the same.
 //! Workspaces are sized once; calls do not allocate after warm-up. `liftrl bench policy`
 //! measures it.
 //!

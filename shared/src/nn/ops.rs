@@ -113,9 +113,8 @@ pub fn linear_forward_residual(
     b: Option<&[f32]>,  // [out]
     out: usize,
 ) {
-    let (n, inp) = (x.nrows(), x.ncols());
-    matmul(fm_mut(y, n, out, ld), Accum::Replace, x, MatRef::from_row_major_slice(w, out, inp).transpose(), 1.0f32, Par::Seq);
-    add_residual_bias(y, res, ld, b.unwrap_or(&[]), out, n);
+    linear_forward(y, ld, x, w, None, out, false);
+    add_residual_bias(y, res, ld, b.unwrap_or(&[]), out, x.nrows());
 }
 
 simd_fn! {
@@ -423,15 +422,19 @@ fn gelu(x: f32) -> f32 {
     0.5 * x * (1.0 + tanh_fast(SQRT_2_OVER_PI * (x + GELU_C * x * x * x)))
 }
 
+/// `(gelu(v), gelu'(v))` with one tanh.
+#[inline(always)]
+fn gelu_with_grad(v: f32) -> (f32, f32) {
+    let t = tanh_fast(SQRT_2_OVER_PI * (v + GELU_C * v * v * v));
+    (0.5 * v * (1.0 + t), 0.5 * (1.0 + t) + 0.5 * v * (1.0 - t * t) * SQRT_2_OVER_PI * (1.0 + 3.0 * GELU_C * v * v))
+}
+
 simd_fn! {
     /// Training forward: `y = gelu(x)`, and `x` is overwritten with `gelu'(x)` — the only thing
     /// the backward needs (one tanh per element in total, none in the backward).
     pub fn gelu_forward(y: &mut [f32], x: &mut [f32]) {
         for (y, x) in y.iter_mut().zip(x.iter_mut()) {
-            let v = *x;
-            let t = tanh_fast(SQRT_2_OVER_PI * (v + GELU_C * v * v * v));
-            *y = 0.5 * v * (1.0 + t);
-            *x = 0.5 * (1.0 + t) + 0.5 * v * (1.0 - t * t) * SQRT_2_OVER_PI * (1.0 + 3.0 * GELU_C * v * v);
+            (*y, *x) = gelu_with_grad(*x);
         }
     }
 }
@@ -464,10 +467,7 @@ simd_fn! {
         let n = x.len() / b.len().max(1);
         for ((yo, xo), &bo) in y.chunks_exact_mut(n).zip(x.chunks_exact_mut(n)).zip(b) {
             for (y, x) in yo.iter_mut().zip(xo.iter_mut()) {
-                let v = *x + bo;
-                let t = tanh_fast(SQRT_2_OVER_PI * (v + GELU_C * v * v * v));
-                *y = 0.5 * v * (1.0 + t);
-                *x = 0.5 * (1.0 + t) + 0.5 * v * (1.0 - t * t) * SQRT_2_OVER_PI * (1.0 + 3.0 * GELU_C * v * v);
+                (*y, *x) = gelu_with_grad(*x + bo);
             }
         }
     }
@@ -476,28 +476,18 @@ simd_fn! {
 simd_fn! {
     /// [`gelu_backward`] and the bias gradient of the linear layer before the GELU in one pass:
     /// `d *= gelu'(x)` over the contiguous feature-major `[out, n]` buffers
-    /// (`out = db.len()`), then `db[o] += Σ_r d[o, r]` while the rows are in L1 (the sums of
-    /// [`bias_grad`], in its order).
+    /// (`out = db.len()`), then [`bias_grad`] of every four rows while they are in L1 (its
+    /// sums are four rows at a time, so the same bits as one call over all of them).
     pub fn gelu_backward_bias_grad(d: &mut [f32], grad: &[f32], db: &mut [f32]) {
-        let out = db.len();
-        let n = d.len() / out.max(1);
-        let mut o = 0;
-        while o + 4 <= out {
-            for (d, &g) in d[o * n..(o + 4) * n].iter_mut().zip(&grad[o * n..(o + 4) * n]) {
-                *d *= g;
-            }
-            let s = super::simd::sum4(std::array::from_fn(|u| &d[(o + u) * n..(o + u + 1) * n]));
-            for u in 0..4 {
-                db[o + u] += s[u];
-            }
-            o += 4;
+        let n = d.len() / db.len().max(1);
+        if n == 0 {
+            return;
         }
-        for o in o..out {
-            let row = &mut d[o * n..(o + 1) * n];
-            for (d, &g) in row.iter_mut().zip(&grad[o * n..(o + 1) * n]) {
+        for ((dc, gc), dbc) in d.chunks_mut(4 * n).zip(grad.chunks(4 * n)).zip(db.chunks_mut(4)) {
+            for (d, &g) in dc.iter_mut().zip(gc) {
                 *d *= g;
             }
-            db[o] += super::simd::sum(row);
+            bias_grad(dbc, dc, n, n);
         }
     }
 }

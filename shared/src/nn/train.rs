@@ -612,9 +612,10 @@ fn ff_backward(
 /// allocation once warmed up at the largest batch).
 ///
 /// The batch is cut into micro-shards of at most [`MICRO_BATCH`] samples, each with its own
-/// buffers (and the fused step's micro-shards run in one set per thread); on several threads they are tasks any thread may take (see `Plan`). Small
-/// micro-shards keep each layer's working set in L2 and its matmuls in the size range where
-/// faer runs fastest (a few hundred rows).
+/// buffers (and the fused step's micro-shards run in one set per thread); on several threads
+/// they are tasks any thread may take (see `Plan`). Small micro-shards keep each layer's
+/// working set in L2 and its matmuls in the size range where faer runs fastest (a few hundred
+/// rows).
 pub struct TrainWorkspace {
     fingerprint: u64,
     threads: usize,
@@ -940,8 +941,8 @@ impl ActorCritic {
     /// minibatch of 384 (4 × ~7 MB at the micro-shards of 112 then) were past the L3 by the
     /// next step, so every step began by reading its buffers back from memory (1.06× per
     /// sample on 1 thread, 1.11× on 2, the medians of 8 alternating pairs of `bench policy
-    /// --train-only --minibatch 384`, Zen 5).
-    /// The activations are not kept after the step: a `backward` needs a `forward_train`.
+    /// --train-only --minibatch 384`, Zen 5). The activations are not kept after the step: a
+    /// `backward` needs a `forward_train`.
     ///
     /// For a loss that is a sum over samples (PPO's: give the loss functions the whole
     /// minibatch's size as their `batch`), the gradients are those of the two passes, bit for
