@@ -41,31 +41,43 @@
 //! [`HeadGradBuf`]: super::HeadGradBuf
 
 use super::model::HALF_LN_2PI;
+use super::simd::{exp_fast, padded, reduce, simd_fn, LANES};
 
-/// `logp[b] = Σ_j −(a−μ)²/(2σ²) − log σ − ln(2π)/2` over the `D = mu.len() / B` dimensions of
-/// sample b (a whole action chunk). Writes (does not add) `logp [B]`.
-pub fn gaussian_log_prob(mu: &[f32], log_std: &[f32], actions: &[f32], logp: &mut [f32]) {
-    let d = mu.len() / logp.len().max(1);
-    for (b, lp) in logp.iter_mut().enumerate() {
-        let mut s = 0.0f32;
-        for j in b * d..(b + 1) * d {
-            let z = (actions[j] - mu[j]) * (-log_std[j]).exp();
-            s -= 0.5 * z * z + log_std[j] + HALF_LN_2PI;
+simd_fn! {
+    /// `logp[b] = Σ_j −(a−μ)²/(2σ²) − log σ − ln(2π)/2` over the `D = mu.len() / B` dimensions
+    /// of sample b (a whole action chunk), the sum over j in [`LANES`] partial sums. Writes (does
+    /// not add) `logp [B]`.
+    pub fn gaussian_log_prob(mu: &[f32], log_std: &[f32], actions: &[f32], logp: &mut [f32]) {
+        let d = mu.len() / logp.len().max(1);
+        let half_ln_2pi = d as f32 * HALF_LN_2PI;
+        for (b, lp) in logp.iter_mut().enumerate() {
+            let mut acc = [0.0f32; LANES];
+            for j0 in (b * d..(b + 1) * d).step_by(LANES) {
+                // A zero-padded tail adds nothing: z = 0 and log σ = 0 there.
+                let r = j0..(j0 + LANES).min((b + 1) * d);
+                let (m, ls, a) = (padded(&mu[r.clone()]), padded(&log_std[r.clone()]), padded(&actions[r]));
+                for l in 0..LANES {
+                    let z = (a[l] - m[l]) * exp_fast(-ls[l]);
+                    acc[l] += (0.5 * z).mul_add(z, ls[l]);
+                }
+            }
+            *lp = -(reduce(acc) + half_ln_2pi);
         }
-        *lp = s;
     }
 }
 
-/// Backward of [`gaussian_log_prob`]: with `z = (a−μ)/σ`, adds `d_logp·z/σ` to `d_mu` and
-/// `d_logp·(z² − 1)` to `d_log_std`.
-pub fn gaussian_log_prob_backward(mu: &[f32], log_std: &[f32], actions: &[f32], d_logp: &[f32], d_mu: &mut [f32], d_log_std: &mut [f32]) {
-    let d = mu.len() / d_logp.len().max(1);
-    for (b, &g) in d_logp.iter().enumerate() {
-        for j in b * d..(b + 1) * d {
-            let inv = (-log_std[j]).exp();
-            let z = (actions[j] - mu[j]) * inv;
-            d_mu[j] += g * z * inv;
-            d_log_std[j] += g * (z * z - 1.0);
+simd_fn! {
+    /// Backward of [`gaussian_log_prob`]: with `z = (a−μ)/σ`, adds `d_logp·z/σ` to `d_mu` and
+    /// `d_logp·(z² − 1)` to `d_log_std`.
+    pub fn gaussian_log_prob_backward(mu: &[f32], log_std: &[f32], actions: &[f32], d_logp: &[f32], d_mu: &mut [f32], d_log_std: &mut [f32]) {
+        let d = mu.len() / d_logp.len().max(1);
+        for (b, &g) in d_logp.iter().enumerate() {
+            for j in b * d..(b + 1) * d {
+                let inv = exp_fast(-log_std[j]);
+                let z = (actions[j] - mu[j]) * inv;
+                d_mu[j] += g * z * inv;
+                d_log_std[j] += g * z.mul_add(z, -1.0);
+            }
         }
     }
 }

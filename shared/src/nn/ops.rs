@@ -398,35 +398,49 @@ const SQRT_2_OVER_PI: f32 = 0.797_884_6;
 const GELU_C: f32 = 0.044_715;
 
 /// tanh as a rational function, Eigen's `generic_fast_tanh_float` (max error a few ulp against
-/// `f64::tanh`, see the test). Unlike libm's `tanhf` it inlines and vectorises.
+/// `f64::tanh`, see the test), its two polynomials in fused multiply-adds. Unlike libm's
+/// `tanhf` it inlines and vectorises.
 #[inline(always)]
 pub(crate) fn tanh_fast(x: f32) -> f32 {
     const CLAMP: f32 = 7.905_311;
     let xc = x.clamp(-CLAMP, CLAMP);
     let x2 = xc * xc;
-    let p = ((((((-2.760_768_5e-16f32 * x2 + 2.000_188e-13) * x2 - 8.604_672e-11) * x2 + 5.122_297e-8) * x2 + 1.485_722_4e-5) * x2
-        + 6.372_619_3e-4)
-        * x2
-        + 4.893_524_6e-3)
-        * xc;
-    let q = ((1.198_258_4e-6f32 * x2 + 1.185_347e-4) * x2 + 2.268_434_6e-3) * x2 + 4.893_525e-3;
+    let mut p = -2.760_768_5e-16f32;
+    for c in [2.000_188e-13, -8.604_672e-11, 5.122_297e-8, 1.485_722_4e-5, 6.372_619_3e-4, 4.893_524_6e-3] {
+        p = p.mul_add(x2, c);
+    }
+    let mut q = 1.198_258_4e-6f32;
+    for c in [1.185_347e-4, 2.268_434_6e-3, 4.893_525e-3] {
+        q = q.mul_add(x2, c);
+    }
     if x.abs() < 4e-4 {
         x
     } else {
-        p / q
+        p * xc / q
     }
+}
+
+/// `√(2/π) · (v + 0.044715 v³)`, the argument of GELU's tanh, from `v` and `v²`.
+#[inline(always)]
+fn gelu_arg(v: f32, v2: f32) -> f32 {
+    v * (SQRT_2_OVER_PI * GELU_C).mul_add(v2, SQRT_2_OVER_PI)
 }
 
 #[inline(always)]
 fn gelu(x: f32) -> f32 {
-    0.5 * x * (1.0 + tanh_fast(SQRT_2_OVER_PI * (x + GELU_C * x * x * x)))
+    let h = 0.5 * x;
+    h.mul_add(tanh_fast(gelu_arg(x, x * x)), h)
 }
 
-/// `(gelu(v), gelu'(v))` with one tanh.
+/// `(gelu(v), gelu'(v))` with one tanh: with `t = tanh(u)`, `gelu = v/2 · (1 + t)` and
+/// `gelu' = (1 + t)/2 + v/2 · (1 − t²) · du/dv`.
 #[inline(always)]
 fn gelu_with_grad(v: f32) -> (f32, f32) {
-    let t = tanh_fast(SQRT_2_OVER_PI * (v + GELU_C * v * v * v));
-    (0.5 * v * (1.0 + t), 0.5 * (1.0 + t) + 0.5 * v * (1.0 - t * t) * SQRT_2_OVER_PI * (1.0 + 3.0 * GELU_C * v * v))
+    let (h, v2) = (0.5 * v, v * v);
+    let t = tanh_fast(gelu_arg(v, v2));
+    let du = (3.0 * SQRT_2_OVER_PI * GELU_C).mul_add(v2, SQRT_2_OVER_PI);
+    let grad = (h * (-t).mul_add(t, 1.0)).mul_add(du, 0.5f32.mul_add(t, 0.5));
+    (h.mul_add(t, h), grad)
 }
 
 simd_fn! {
@@ -644,8 +658,11 @@ mod tests {
             worst = worst.max(e);
         }
         assert!(worst < 5e-7, "max |tanh_fast − tanh| = {worst:e}");
-        assert_eq!(tanh_fast(50.0), 1.0);
-        assert_eq!(tanh_fast(-50.0), -1.0);
+        // Saturated: within an ulp of ±1 (1 − 2⁻²³ with the fused multiply-adds), never beyond.
+        for x in [8.0f32, 50.0, f32::MAX] {
+            let (t, m) = (tanh_fast(x), tanh_fast(-x));
+            assert!((1.0 - 1.2e-7..=1.0).contains(&t) && m == -t, "tanh_fast(±{x}) = {t}, {m}");
+        }
     }
 
     #[test]

@@ -4,8 +4,11 @@
 //! 4 lanes wide. [`simd_fn!`] compiles a function body three times — AVX-512, AVX2+FMA and
 //! baseline — and picks the best the CPU offers at run time (faer does the same for its matmul
 //! kernels). Bodies are written as plain loops over slices with independent lanes (see
-//! [`dot`]), so every variant computes bit-identical results: no fused multiply-adds are
-//! introduced (Rust never contracts `a * b + c`), and reductions use a fixed 16-lane order.
+//! [`dot`]), so every variant computes bit-identical results: Rust never contracts `a * b + c`
+//! into a fused multiply-add, and reductions use a fixed 16-lane order. Where a body asks for
+//! one (`f32::mul_add`: GELU's polynomials, the Gaussian log-probability) the AVX-512 and AVX2
+//! variants issue `vfmadd` and the baseline calls the runtime's `fmaf`, correctly rounded like it
+//! (the same bits, slowly: a CPU without FMA is not one liftrl is tuned for).
 
 /// Instruction-set level picked at run time.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
@@ -350,14 +353,15 @@ pub(crate) fn sum4(a: [&[f32]; 4]) -> [f32; 4] {
 /// `+0.0`), and a tail added lane by lane with a run-time count could take the accumulators
 /// out of registers for the whole loop before it.
 #[inline(always)]
-fn padded(tail: &[f32]) -> [f32; LANES] {
+pub(crate) fn padded(tail: &[f32]) -> [f32; LANES] {
     let mut t = [0.0f32; LANES];
     t[..tail.len()].copy_from_slice(tail);
     t
 }
 
+/// The sum of a block of partial sums, pairwise (the fixed order of [`dot`] and [`sum`]).
 #[inline(always)]
-fn reduce(mut acc: [f32; LANES]) -> f32 {
+pub(crate) fn reduce(mut acc: [f32; LANES]) -> f32 {
     let mut w = LANES / 2;
     while w > 0 {
         for l in 0..w {
