@@ -7,7 +7,8 @@
 //! for samples `b .. b+16` is one contiguous run of 16 floats. For each (head, query token) and
 //! each block of 16 samples, the scores against the ≤ 32 keys, the softmax and the weighted sum
 //! are plain vertical vector arithmetic — no transposes, no horizontal reductions — with up to
-//! eight independent sums in registers at a time ([`in_groups`]).
+//! eight independent sums in registers at a time ([`in_groups`]), for up to three query (or key)
+//! tokens side by side ([`in_tiles`]), which share each load of the other operand.
 //!
 //! Addressing (feature stride `ld`, `n` samples per token, `n` a multiple of [`LANES`]):
 //! - queries `q[c·ldq + i·n + b]`, `i < tq`;
@@ -135,6 +136,49 @@ macro_rules! in_groups {
     }};
 }
 
+/// Widest tile of queries (or keys) the kernels run side by side (see [`in_tiles`]).
+const TILE: usize = 3;
+
+/// The tile width for this CPU: [`TILE`] with AVX-512, where a tile of 3 tokens × a group of
+/// 8 sums is 24 of the 32 zmm registers and each load of the other operand serves all three
+/// (the kernels ran 1.1–1.5× faster than one token at a time on Zen 5; a tile of 4, 2 KB of
+/// accumulators, 15–20× slower: LLVM no longer kept them in registers); one token below it,
+/// where a group already takes the 16 ymm registers.
+#[inline]
+fn tile_width() -> usize {
+    match super::simd::level() {
+        super::simd::Level::V4 => TILE,
+        _ => 1,
+    }
+}
+
+/// Runs `$body` for consecutive tiles `[$i0, $i0 + $q)` covering `0..$len`, each at most
+/// `$width` (≤ [`TILE`]) wide, `$q` a constant (as [`in_groups`]).
+macro_rules! in_tiles {
+    ($width:expr, $len:expr, |$i0:ident, $q:ident| $body:expr) => {{
+        let (width, len): (usize, usize) = ($width, $len);
+        let mut $i0 = 0usize;
+        while $i0 < len {
+            let w = (len - $i0).min(width);
+            match w {
+                3 => {
+                    const $q: usize = 3;
+                    $body
+                }
+                2 => {
+                    const $q: usize = 2;
+                    $body
+                }
+                _ => {
+                    const $q: usize = 1;
+                    $body
+                }
+            }
+            $i0 += w;
+        }
+    }};
+}
+
 /// One block of 16 samples of one head: where its rows sit. Feature `e` of token `t` of the
 /// block is at `e·ld + t·n + b` in every buffer.
 #[derive(Clone, Copy)]
@@ -181,67 +225,110 @@ unsafe fn get_mut(s: &mut [f32], at: usize) -> &mut [f32; LANES] {
 // more than the arithmetic (a compare per load, and the address registers they hold spilled),
 // so each kernel checks its whole span once and then reads unchecked.
 
-/// `s[j] = Σ_e a_e·m_je` for the keys `j` in `j0..j0+G` of the head (`a` = token `ta` of one
-/// buffer, `m_j` = token `j` of another).
+/// `s[r·ls + j] = Σ_e a_e(ta + r)·m_je` for the `Q` tokens `ta..ta+Q` of one buffer
+/// (`a_e(t)` = feature `e` of token `t`) and the keys `j` in `j0..j0+G` of another (`m_j` =
+/// token `j`): `Q × G` dot products over the head's features, each load of one operand
+/// shared by the `G` (or `Q`) sums it enters.
 #[inline(always)]
 #[allow(clippy::too_many_arguments)]
-fn dots<const G: usize>(s: &mut [[f32; LANES]], j0: usize, a: &[f32], lda: usize, ta: usize, m: &[f32], ldm: usize, bl: Block) {
+fn dots<const Q: usize, const G: usize>(
+    s: &mut [[f32; LANES]],
+    ls: usize,
+    ta: usize,
+    j0: usize,
+    a: &[f32],
+    lda: usize,
+    m: &[f32],
+    ldm: usize,
+    bl: Block,
+) {
     let (ao, mo) = (bl.at(ta), bl.at(j0));
-    check_span(a.len(), lda, bl.e1, ao);
+    check_span(a.len(), lda, bl.e1, bl.at(ta + Q - 1));
     check_span(m.len(), ldm, bl.e1, bl.at(j0 + G - 1));
-    let mut acc = [[0.0f32; LANES]; G];
+    let mut acc = [[[0.0f32; LANES]; G]; Q];
     for e in bl.e0..bl.e1 {
-        // SAFETY: e < e1 and j0 + u < j0 + G lie within the spans checked above.
-        let ae = unsafe { get(a, e * lda + ao) };
+        // SAFETY: e < e1, ta + r < ta + Q and j0 + u < j0 + G lie within the spans checked.
+        let ae: [[f32; LANES]; Q] = std::array::from_fn(|r| unsafe { get(a, e * lda + ao + r * bl.n) });
         for u in 0..G {
             let me = unsafe { get(m, e * ldm + mo + u * bl.n) };
-            for l in 0..LANES {
-                acc[u][l] += ae[l] * me[l];
+            for r in 0..Q {
+                for l in 0..LANES {
+                    acc[r][u][l] += ae[r][l] * me[l];
+                }
             }
         }
     }
-    s[j0..j0 + G].copy_from_slice(&acc);
+    for r in 0..Q {
+        s[r * ls + j0..][..G].copy_from_slice(&acc[r]);
+    }
 }
 
-/// `out_e = Σ_i w_i·m_e(t0 + i)` for the features `e` in `e0..e0+G` (`out` = token `to` of one
-/// buffer, `m_e(t)` = feature `e` of token `t` of another): one weighted sum of tokens, each
-/// feature's sum over the tokens in order.
+/// `out_e(to + r) = Σ_i w[r·lw + i]·m_e(t0 + i)`, `i < len`, for the `Q` tokens `to..to+Q` of
+/// one buffer and the features `e` in `e0..e0+G` (`m_e(t)` = feature `e` of token `t` of
+/// another): `Q` weighted sums of tokens side by side, each feature's sum over the tokens in
+/// order.
 #[inline(always)]
 #[allow(clippy::too_many_arguments)]
-fn weighted<const G: usize>(
+fn weighted<const Q: usize, const G: usize>(
     out: &mut [f32],
     ldo: usize,
     to: usize,
     e0: usize,
     w: &[[f32; LANES]],
+    lw: usize,
+    len: usize,
     m: &[f32],
     ldm: usize,
     t0: usize,
     bl: Block,
 ) {
     let (oo, mo) = (bl.at(to), bl.at(t0));
-    check_span(out.len(), ldo, e0 + G, oo);
-    check_span(m.len(), ldm, e0 + G, bl.at(t0 + w.len().max(1) - 1));
-    let mut acc = [[0.0f32; LANES]; G];
-    for (i, wi) in w.iter().enumerate() {
+    check_span(out.len(), ldo, e0 + G, bl.at(to + Q - 1));
+    check_span(m.len(), ldm, e0 + G, bl.at(t0 + len.max(1) - 1));
+    assert!((Q - 1) * lw + len <= w.len(), "attention: weights out of bounds");
+    let mut acc = [[[0.0f32; LANES]; G]; Q];
+    for i in 0..len {
+        // SAFETY: r·lw + i < (Q − 1)·lw + len (checked above).
+        let wi: [[f32; LANES]; Q] = std::array::from_fn(|r| unsafe { *w.get_unchecked(r * lw + i) });
         for u in 0..G {
-            // SAFETY: e0 + u < e0 + G and t0 + i < t0 + w.len() lie within the span checked.
+            // SAFETY: e0 + u < e0 + G and t0 + i < t0 + len lie within the span checked.
             let me = unsafe { get(m, (e0 + u) * ldm + mo + i * bl.n) };
-            for l in 0..LANES {
-                acc[u][l] += wi[l] * me[l];
+            for r in 0..Q {
+                for l in 0..LANES {
+                    acc[r][u][l] += wi[r][l] * me[l];
+                }
             }
         }
     }
-    for u in 0..G {
-        // SAFETY: as above.
-        *unsafe { get_mut(out, (e0 + u) * ldo + oo) } = acc[u];
+    for r in 0..Q {
+        for u in 0..G {
+            // SAFETY: as above.
+            *unsafe { get_mut(out, (e0 + u) * ldo + oo + r * bl.n) } = acc[r][u];
+        }
     }
 }
 
+/// `y = softmax(q·kᵀ/√dh [+ causal mask]) · v` for every sample, head and query. If `att` is
+/// not empty it receives the probabilities (zeros where masked) for the backward.
+#[allow(clippy::too_many_arguments)]
+pub fn attention_forward(
+    y: &mut [f32],
+    ldy: usize,
+    q: &[f32],
+    ldq: usize,
+    k: &[f32],
+    v: &[f32],
+    ldkv: usize,
+    att: &mut [f32],
+    d: AttnDims,
+) {
+    forward_tiled(y, ldy, q, ldq, k, v, ldkv, att, d, tile_width());
+}
+
 simd_fn! {
-    /// `y = softmax(q·kᵀ/√dh [+ causal mask]) · v` for every sample, head and query. If `att`
-    /// is not empty it receives the probabilities (zeros where masked) for the backward.
-    pub fn attention_forward(
+    /// [`attention_forward`] with tiles of `tw` queries (≤ [`TILE`]; the same bits at every
+    /// width).
+    fn forward_tiled(
         y: &mut [f32], // [C, ldy]
         ldy: usize,
         q: &[f32], // [C, ldq]
@@ -251,67 +338,95 @@ simd_fn! {
         ldkv: usize,
         att: &mut [f32], // [heads, tq, tk, n] or empty
         d: AttnDims,
+        tw: usize,
     ) {
         let (n, dh) = (d.n, d.dh);
         debug_assert!(n % LANES == 0 && d.tk <= MAX_KEYS);
         let scale = 1.0 / (dh as f32).sqrt();
-        let gw = group_width();
-        let mut s = [[0.0f32; LANES]; MAX_KEYS];
+        let (gw, tk) = (group_width(), d.tk);
+        assert!((1..=TILE).contains(&tw), "attention: tile width {tw}");
+        // The scores, then probabilities, of one tile of queries: `s[r·tk + j]`.
+        let mut s = [[0.0f32; LANES]; TILE * MAX_KEYS];
         // Head, then sample block, then query: one (head, block)'s q, k and v (16 features × a
         // few tokens × 64 bytes) stay in L1 for all its queries.
         for h in 0..d.heads {
             for b in (0..n).step_by(LANES) {
                 let bl = Block { n, b, e0: h * dh, e1: (h + 1) * dh };
-                for i in 0..d.tq {
-                    let jn = d.visible(i);
-                    // Scores: s[j] = Σ_e q_e·k_je (scaled in the softmax), lanes = samples.
-                    in_groups!(gw, jn, |j0, G| dots::<G>(&mut s, j0, q, ldq, i, k, ldkv, bl));
-                    // Softmax over j, per lane.
-                    let mut mx = [f32::NEG_INFINITY; LANES];
-                    for sj in &s[..jn] {
+                in_tiles!(tw, d.tq, |i0, Q| {
+                    // The keys the tile's last query sees (causal: the others see fewer).
+                    let jt = d.visible(i0 + Q - 1);
+                    // Scores: s[r·tk + j] = Σ_e q_e·k_je (scaled in the softmax), lanes = samples.
+                    in_groups!(gw, jt, |j0, G| dots::<Q, G>(&mut s, tk, i0, j0, q, ldq, k, ldkv, bl));
+                    for r in 0..Q {
+                        let (jn, sr) = (d.visible(i0 + r), &mut s[r * tk..(r + 1) * tk]);
+                        // Softmax over j, per lane.
+                        let mut mx = [f32::NEG_INFINITY; LANES];
+                        for sj in &sr[..jn] {
+                            for l in 0..LANES {
+                                mx[l] = mx[l].max(sj[l]);
+                            }
+                        }
+                        let mut z = [0.0f32; LANES];
+                        for sj in &mut sr[..jn] {
+                            for l in 0..LANES {
+                                sj[l] = exp_fast((sj[l] - mx[l]) * scale);
+                                z[l] += sj[l];
+                            }
+                        }
                         for l in 0..LANES {
-                            mx[l] = mx[l].max(sj[l]);
+                            z[l] = 1.0 / z[l];
+                        }
+                        for sj in &mut sr[..jn] {
+                            for l in 0..LANES {
+                                sj[l] *= z[l];
+                            }
+                        }
+                        // Masked keys: probability 0.
+                        sr[jn..].fill([0.0; LANES]);
+                        if !att.is_empty() {
+                            for (j, p) in sr.iter().enumerate() {
+                                *load_mut(att, ((h * d.tq + i0 + r) * tk + j) * n + b) = *p;
+                            }
                         }
                     }
-                    let mut z = [0.0f32; LANES];
-                    for sj in &mut s[..jn] {
-                        for l in 0..LANES {
-                            sj[l] = exp_fast((sj[l] - mx[l]) * scale);
-                            z[l] += sj[l];
-                        }
-                    }
-                    for l in 0..LANES {
-                        z[l] = 1.0 / z[l];
-                    }
-                    for sj in &mut s[..jn] {
-                        for l in 0..LANES {
-                            sj[l] *= z[l];
-                        }
-                    }
-                    // y_e = Σ_j p_j v_je.
-                    in_groups!(gw, dh, |e0, G| weighted::<G>(y, ldy, i, h * dh + e0, &s[..jn], v, ldkv, 0, bl));
-                    if !att.is_empty() {
-                        for j in 0..d.tk {
-                            let p = if j < jn { s[j] } else { [0.0; LANES] };
-                            *load_mut(att, ((h * d.tq + i) * d.tk + j) * n + b) = p;
-                        }
-                    }
-                }
+                    // y_e = Σ_j p_j v_je (+ 0 for the keys masked for the tile's first queries).
+                    in_groups!(gw, dh, |e0, G| weighted::<Q, G>(y, ldy, i0, h * dh + e0, &s, tk, jt, v, ldkv, 0, bl));
+                });
             }
         }
     }
 }
 
+/// Backward of [`attention_forward`] from the cached probabilities `att` and the forward's
+/// inputs. With `p = att` and `dp_j = dy·v_j`: `dv_j = Σ_i p_ij dy_i`,
+/// `ds_ij = p_ij (dp_ij − Σ_j' p_ij' dp_ij') / √dh`, `dq_i = Σ_j ds_ij k_j`,
+/// `dk_j = Σ_i ds_ij q_i`. Replaces the first `tk` key tokens of `dk`, `dv` and all of `dq`
+/// (`dq` has `q`'s layout, `dk`/`dv` have `k`'s).
+///
+/// Per (head, sample block) in two passes: by query tile (`ds` and `dq`), then by key tile
+/// (`dk` and `dv` as sums over the queries in registers, each written once).
+#[allow(clippy::too_many_arguments)]
+pub fn attention_backward(
+    dq: &mut [f32],
+    dk: &mut [f32],
+    dv: &mut [f32],
+    dy: &[f32],
+    ldy: usize,
+    q: &[f32],
+    ldq: usize,
+    k: &[f32],
+    v: &[f32],
+    ldkv: usize,
+    att: &[f32],
+    d: AttnDims,
+) {
+    backward_tiled(dq, dk, dv, dy, ldy, q, ldq, k, v, ldkv, att, d, tile_width());
+}
+
 simd_fn! {
-    /// Backward of [`attention_forward`] from the cached probabilities `att` and the forward's
-    /// inputs. With `p = att` and `dp_j = dy·v_j`: `dv_j = Σ_i p_ij dy_i`,
-    /// `ds_ij = p_ij (dp_ij − Σ_j' p_ij' dp_ij') / √dh`, `dq_i = Σ_j ds_ij k_j`,
-    /// `dk_j = Σ_i ds_ij q_i`. Replaces the first `tk` key tokens of `dk`, `dv` and all of `dq`
-    /// (`dq` has `q`'s layout, `dk`/`dv` have `k`'s).
-    ///
-    /// Per (head, sample block) in two passes: by query (`ds` and `dq`), then by key (`dk` and
-    /// `dv` as sums over the queries in registers, each written once).
-    pub fn attention_backward(
+    /// [`attention_backward`] with tiles of `tw` queries, then keys (≤ [`TILE`]; the same bits
+    /// at every width).
+    fn backward_tiled(
         dq: &mut [f32],
         dk: &mut [f32],
         dv: &mut [f32],
@@ -324,51 +439,64 @@ simd_fn! {
         ldkv: usize,
         att: &[f32], // [heads, tq, tk, n]
         d: AttnDims,
+        tw: usize,
     ) {
         let (n, dh, tq, tk) = (d.n, d.dh, d.tq, d.tk);
         assert!(n % LANES == 0 && tk <= MAX_KEYS && tq * tk <= MAX_PAIRS);
         let scale = 1.0 / (dh as f32).sqrt();
         let gw = group_width();
+        assert!((1..=TILE).contains(&tw), "attention: tile width {tw}");
         // p and ds of one (head, block), key-major (`[j·tq + i]`): the by-key pass reads a
         // key's column over the queries as one slice.
         let mut pt = [[0.0f32; LANES]; MAX_PAIRS];
         let mut dst = [[0.0f32; LANES]; MAX_PAIRS];
-        let (mut p, mut ds) = ([[0.0f32; LANES]; MAX_KEYS], [[0.0f32; LANES]; MAX_KEYS]);
+        // p and ds of one tile of queries, `[r·tk + j]`.
+        let (mut p, mut ds) = ([[0.0f32; LANES]; TILE * MAX_KEYS], [[0.0f32; LANES]; TILE * MAX_KEYS]);
         for h in 0..d.heads {
             for b in (0..n).step_by(LANES) {
                 let bl = Block { n, b, e0: h * dh, e1: (h + 1) * dh };
-                for i in 0..tq {
-                    let jn = d.visible(i);
-                    for (j, pj) in p[..jn].iter_mut().enumerate() {
-                        *pj = *load(att, ((h * tq + i) * tk + j) * n + b);
+                in_tiles!(tw, tq, |i0, Q| {
+                    let jt = d.visible(i0 + Q - 1);
+                    for r in 0..Q {
+                        for (j, pj) in p[r * tk..(r + 1) * tk].iter_mut().enumerate() {
+                            *pj = *load(att, ((h * tq + i0 + r) * tk + j) * n + b);
+                        }
                     }
                     // dp_j = Σ_e dy_e·v_je (into ds).
-                    in_groups!(gw, jn, |j0, G| dots::<G>(&mut ds, j0, dy, ldy, i, v, ldkv, bl));
-                    // ds_j = p_j (dp_j − Σ p·dp) / √dh.
-                    let mut sp = [0.0f32; LANES];
-                    for j in 0..jn {
-                        for l in 0..LANES {
-                            sp[l] += p[j][l] * ds[j][l];
+                    in_groups!(gw, jt, |j0, G| dots::<Q, G>(&mut ds, tk, i0, j0, dy, ldy, v, ldkv, bl));
+                    for r in 0..Q {
+                        let (i, jn) = (i0 + r, d.visible(i0 + r));
+                        let (pr, dsr) = (&p[r * tk..(r + 1) * tk], &mut ds[r * tk..(r + 1) * tk]);
+                        // ds_j = p_j (dp_j − Σ p·dp) / √dh, 0 where masked.
+                        let mut sp = [0.0f32; LANES];
+                        for j in 0..jn {
+                            for l in 0..LANES {
+                                sp[l] += pr[j][l] * dsr[j][l];
+                            }
                         }
-                    }
-                    for j in 0..jn {
-                        for l in 0..LANES {
-                            ds[j][l] = p[j][l] * (ds[j][l] - sp[l]) * scale;
+                        for j in 0..jn {
+                            for l in 0..LANES {
+                                dsr[j][l] = pr[j][l] * (dsr[j][l] - sp[l]) * scale;
+                            }
                         }
-                        pt[j * tq + i] = p[j];
-                        dst[j * tq + i] = ds[j];
+                        dsr[jn..].fill([0.0; LANES]);
+                        for j in 0..tk {
+                            pt[j * tq + i] = pr[j];
+                            dst[j * tq + i] = dsr[j];
+                        }
                     }
                     // dq_e = Σ_j ds_j k_je.
-                    in_groups!(gw, dh, |e0, G| weighted::<G>(dq, ldq, i, h * dh + e0, &ds[..jn], k, ldkv, 0, bl));
-                }
+                    in_groups!(gw, dh, |e0, G| weighted::<Q, G>(dq, ldq, i0, h * dh + e0, &ds, tk, jt, k, ldkv, 0, bl));
+                });
                 // dv_je = Σ_i p_ij dy_ie, dk_je = Σ_i ds_ij q_ie over the queries that see key j
-                // (i ≥ j when causal), in query order.
-                for j in 0..tk {
-                    let i0 = if d.causal { j } else { 0 };
-                    let (pj, dsj) = (&pt[j * tq + i0..(j + 1) * tq], &dst[j * tq + i0..(j + 1) * tq]);
-                    in_groups!(gw, dh, |e0, G| weighted::<G>(dv, ldkv, j, h * dh + e0, pj, dy, ldy, i0, bl));
-                    in_groups!(gw, dh, |e0, G| weighted::<G>(dk, ldkv, j, h * dh + e0, dsj, q, ldq, i0, bl));
-                }
+                // (i ≥ j when causal; a tile of keys from the first one's, where the others' p
+                // and ds are 0), in query order.
+                in_tiles!(tw, tk, |j0, Q| {
+                    let i0 = if d.causal { j0 } else { 0 };
+                    let (pj, dsj) = (&pt[j0 * tq + i0..], &dst[j0 * tq + i0..]);
+                    in_groups!(gw, dh, |e0, G| weighted::<Q, G>(dv, ldkv, j0, h * dh + e0, pj, tq, tq - i0, dy, ldy, i0, bl));
+                    in_groups!(gw, dh, |e0, G| weighted::<Q, G>(dk, ldkv, j0, h * dh + e0, dsj, tq, tq - i0, q, ldq, i0, bl));
+                });
             }
         }
     }
@@ -500,6 +628,37 @@ mod tests {
                 project(&wy, &y)
             };
             check_grad(&format!("17-token attention, causal {causal}"), &mut qkv, &g, 1e-2, f);
+        }
+    }
+
+    /// Tiles of 2 and 3 tokens give the bits of one token at a time, forward and backward —
+    /// full, causal (the tiles' masked pairs) and cross, with remainders of a tile — whatever
+    /// width this CPU runs.
+    #[test]
+    fn tiles_are_one_token_at_a_time_bit_for_bit() {
+        let bits = |v: &[f32]| v.iter().map(|x| x.to_bits()).collect::<Vec<_>>();
+        for (tq, tk, causal) in [(5, 5, false), (5, 5, true), (4, 5, false), (2, 2, true), (7, 7, true), (17, 17, true), (1, 5, false)] {
+            let (n, heads, dh) = (32, 2, 16);
+            let c = heads * dh;
+            let (nq, nk) = (n * tq, n * tk);
+            let d = AttnDims { n, tq, tk, heads, dh, causal };
+            let (q, kv, dy) = (randn(c * nq, 1.0, 40), randn(2 * c * nk, 1.0, 41), randn(c * nq, 1.0, 42));
+            let run = |tw: usize| {
+                let (mut y, mut att) = (vec![0.0; c * nq], vec![f32::NAN; heads * tq * tk * n]);
+                forward_tiled(&mut y, nq, &q, nq, &kv, &kv[c * nk..], nk, &mut att, d, tw);
+                let (mut dq, mut dkv) = (vec![f32::NAN; c * nq], vec![f32::NAN; 2 * c * nk]);
+                let (dk, dv) = dkv.split_at_mut(c * nk);
+                backward_tiled(&mut dq, dk, dv, &dy, nq, &q, nq, &kv, &kv[c * nk..], nk, &att, d, tw);
+                [bits(&y), bits(&att), bits(&dq), bits(&dkv)]
+            };
+            let one = run(1);
+            assert!(one.iter().all(|b| b.iter().all(|&x| f32::from_bits(x).is_finite())), "{tq}x{tk}: a value left unwritten");
+            for tw in 2..=TILE {
+                let got = run(tw);
+                for (what, (a, b)) in ["y", "att", "dq", "dk, dv"].iter().zip(got.iter().zip(&one)) {
+                    assert!(a == b, "{tq}x{tk} causal {causal}, tiles of {tw}: {what} differs from one token at a time");
+                }
+            }
         }
     }
 
