@@ -17,7 +17,7 @@ use rayon::prelude::*;
 use super::attention::{attention_forward, AttnDims, LANES};
 use super::config::ENC_TOKENS as E;
 use super::model::{shard_size, sigmoid, ActMode, ActorCritic, Dims, NnError, HALF_LN_2PI};
-use super::ops::{add_bias, fm, gelu_inplace, sm};
+use super::ops::{add_bias, fm, sm};
 use super::simd::{exp_fast, simd_fn};
 use crate::layout::{OBS_DIM, OBS_GROUPS};
 
@@ -98,13 +98,11 @@ impl InferShard {
             attention_forward(&mut self.y, ne, q, ne, k, v, ne, &mut [], dims);
             blk.out.forward(p, x, ne, fm(&self.y, ne, c, ne), true);
             blk.ln2.forward(p, &mut self.h, x, &mut self.mean, &mut self.rstd, ne);
-            blk.fc1.forward(p, &mut self.wide, ne, fm(&self.h, ne, c, ne), false);
-            gelu_inplace(&mut self.wide[..f * ne]);
+            blk.fc1.forward_gelu_inplace(p, &mut self.wide[..f * ne], fm(&self.h, ne, c, ne));
             blk.fc2.forward(p, x, ne, fm(&self.wide, ne, f, ne), true);
         }
         net.enc_ln.forward(p, &mut self.enc_out, x, &mut self.mean, &mut self.rstd, ne);
-        net.v.fc1.forward(p, &mut self.hid, np, fm(&self.enc_out, np, c, ne), false);
-        gelu_inplace(&mut self.hid[..hh * np]);
+        net.v.fc1.forward_gelu_inplace(p, &mut self.hid[..hh * np], fm(&self.enc_out, np, c, ne));
         net.v.fc2.forward(p, &mut self.v_out, np, fm(&self.hid, np, hh, np), false);
         np
     }
@@ -146,8 +144,7 @@ impl InferShard {
                 blk.cout.forward(p, xt, np, fm(&self.yt, np, c, np), true);
                 // Feed-forward.
                 blk.ln3.forward(p, &mut self.ht, xt, &mut self.mean, &mut self.rstd, np);
-                blk.fc1.forward(p, &mut self.wide, np, fm(&self.ht, np, c, np), false);
-                gelu_inplace(&mut self.wide[..f * np]);
+                blk.fc1.forward_gelu_inplace(p, &mut self.wide[..f * np], fm(&self.ht, np, c, np));
                 blk.fc2.forward(p, xt, np, fm(&self.wide, np, f, np), true);
             }
             net.dec_ln.forward(p, &mut self.ht, xt, &mut self.mean, &mut self.rstd, np);

@@ -463,6 +463,20 @@ simd_fn! {
 }
 
 simd_fn! {
+    /// [`gelu_inplace`] of `x + b`: `x[o, r] = gelu(x[o, r] + b[o])` over the contiguous
+    /// feature-major `[out, n]` buffer (`out = b.len()`; inference: the bias of the linear layer
+    /// before the GELU in the same pass, the same bits as adding it first).
+    pub fn bias_gelu_inplace(x: &mut [f32], b: &[f32]) {
+        let n = x.len() / b.len().max(1);
+        for (xo, &bo) in x.chunks_exact_mut(n).zip(b) {
+            for v in xo.iter_mut() {
+                *v = gelu(*v + bo);
+            }
+        }
+    }
+}
+
+simd_fn! {
     /// Backward of [`gelu_forward`] from the derivative it left behind: `d *= gelu'(x)`, in
     /// place (dL/d output becomes dL/d input).
     pub fn gelu_backward(d: &mut [f32], grad: &[f32]) {
@@ -566,6 +580,17 @@ impl Linear {
         match self.b_range() {
             Some(r) => bias_gelu_forward(act, pre, &p[r]),
             None => gelu_forward(act, pre),
+        }
+    }
+
+    /// `y = gelu(x · wᵀ + b)` into the contiguous `[out, n]` buffer `y`, keeping nothing for a
+    /// backward (inference): the product, then the bias and the GELU in one pass.
+    pub fn forward_gelu_inplace(&self, p: &[f32], y: &mut [f32], x: MatRef<'_, f32>) {
+        let len = self.out * x.nrows();
+        linear_forward(y, x.nrows(), x, &p[self.w_range()], None, self.out, false);
+        match self.b_range() {
+            Some(r) => bias_gelu_inplace(&mut y[..len], &p[r]),
+            None => gelu_inplace(&mut y[..len]),
         }
     }
 
@@ -711,7 +736,8 @@ mod tests {
     }
 
     /// The fused passes give the bits of the passes they replace: a residual linear layer
-    /// (copy, accumulate, bias), bias + GELU, and GELU's backward + the bias gradient — at the
+    /// (copy, accumulate, bias), bias + GELU (training's and inference's), and GELU's backward
+    /// + the bias gradient — at the
     /// model's widths and with feature counts that leave a remainder of `sum4`'s four.
     #[test]
     fn fused_passes_are_the_separate_passes_bit_for_bit() {
@@ -736,6 +762,9 @@ mod tests {
             let (mut got_y, mut got_g) = (vec![0.0; out * n], pre.clone());
             bias_gelu_forward(&mut got_y, &mut got_g, &b);
             assert_eq!((bits(&got_y), bits(&got_g)), (bits(&want_y), bits(&want_g)), "bias + GELU, {out} × {n}");
+            let mut got_inf = pre.clone();
+            bias_gelu_inplace(&mut got_inf, &b);
+            assert_eq!(bits(&got_inf), bits(&want_y), "bias + GELU in place (inference), {out} × {n}");
 
             let d0 = randn(out * n, 1.0, 45);
             let (mut want_d, mut want_db) = (d0.clone(), randn(out, 1.0, 46));
