@@ -737,8 +737,8 @@ mod tests {
 
     /// The fused passes give the bits of the passes they replace: a residual linear layer
     /// (copy, accumulate, bias), bias + GELU (training's and inference's), and GELU's backward
-    /// + the bias gradient — at the
-    /// model's widths and with feature counts that leave a remainder of `sum4`'s four.
+    /// with the bias gradient — at the model's widths and with feature counts that leave a
+    /// remainder of `sum4`'s four.
     #[test]
     fn fused_passes_are_the_separate_passes_bit_for_bit() {
         let bits = |v: &[f32]| v.iter().map(|x| x.to_bits()).collect::<Vec<_>>();
