@@ -84,6 +84,30 @@ fn group_width() -> usize {
 const MAX_PAIRS: usize = (MAX_CHUNK_LEN + 1) * (MAX_CHUNK_LEN + 1);
 const _: () = assert!(ENC_TOKENS <= MAX_CHUNK_LEN + 1 && MAX_CHUNK_LEN < MAX_KEYS);
 
+/// Runs `$body` for consecutive runs `[$i0, $i0 + $w)` covering `0..$len`, each at most
+/// `$width` wide, with `$w` a constant — one of the listed widths, or 1 — so that a run's
+/// accumulators are registers. [`in_groups`] and [`in_tiles`] are this with their widths.
+macro_rules! in_runs {
+    ($width:expr, $len:expr, [$($n:literal),*], |$i0:ident, $w:ident| $body:expr) => {{
+        let (width, len): (usize, usize) = ($width, $len);
+        let mut $i0 = 0usize;
+        while $i0 < len {
+            let run = (len - $i0).min(width);
+            match run {
+                $($n => {
+                    const $w: usize = $n;
+                    $body
+                })*
+                _ => {
+                    const $w: usize = 1;
+                    $body
+                }
+            }
+            $i0 += run;
+        }
+    }};
+}
+
 /// Runs `$body` for consecutive groups `[$j0, $j0 + $g)` covering `0..$len`, each at most
 /// `$width` (≤ [`GROUP`]) wide, with `$g` a constant so the group's accumulators are registers.
 ///
@@ -92,48 +116,9 @@ const _: () = assert!(ENC_TOKENS <= MAX_CHUNK_LEN + 1 && MAX_CHUNK_LEN < MAX_KEY
 /// runs G chains side by side — G keys' scores, or G features' outputs — each still summed in
 /// the same order, so the results are the same bits as one chain at a time.
 macro_rules! in_groups {
-    ($width:expr, $len:expr, |$j0:ident, $g:ident| $body:expr) => {{
-        let (width, len): (usize, usize) = ($width, $len);
-        let mut $j0 = 0usize;
-        while $j0 < len {
-            let w = (len - $j0).min(width);
-            match w {
-                8 => {
-                    const $g: usize = 8;
-                    $body
-                }
-                7 => {
-                    const $g: usize = 7;
-                    $body
-                }
-                6 => {
-                    const $g: usize = 6;
-                    $body
-                }
-                5 => {
-                    const $g: usize = 5;
-                    $body
-                }
-                4 => {
-                    const $g: usize = 4;
-                    $body
-                }
-                3 => {
-                    const $g: usize = 3;
-                    $body
-                }
-                2 => {
-                    const $g: usize = 2;
-                    $body
-                }
-                _ => {
-                    const $g: usize = 1;
-                    $body
-                }
-            }
-            $j0 += w;
-        }
-    }};
+    ($width:expr, $len:expr, |$j0:ident, $g:ident| $body:expr) => {
+        in_runs!($width, $len, [8, 7, 6, 5, 4, 3, 2], |$j0, $g| $body)
+    };
 }
 
 /// Widest tile of queries (or keys) the kernels run side by side (see [`in_tiles`]).
@@ -155,28 +140,9 @@ fn tile_width() -> usize {
 /// Runs `$body` for consecutive tiles `[$i0, $i0 + $q)` covering `0..$len`, each at most
 /// `$width` (≤ [`TILE`]) wide, `$q` a constant (as [`in_groups`]).
 macro_rules! in_tiles {
-    ($width:expr, $len:expr, |$i0:ident, $q:ident| $body:expr) => {{
-        let (width, len): (usize, usize) = ($width, $len);
-        let mut $i0 = 0usize;
-        while $i0 < len {
-            let w = (len - $i0).min(width);
-            match w {
-                3 => {
-                    const $q: usize = 3;
-                    $body
-                }
-                2 => {
-                    const $q: usize = 2;
-                    $body
-                }
-                _ => {
-                    const $q: usize = 1;
-                    $body
-                }
-            }
-            $i0 += w;
-        }
-    }};
+    ($width:expr, $len:expr, |$i0:ident, $q:ident| $body:expr) => {
+        in_runs!($width, $len, [3, 2], |$i0, $q| $body)
+    };
 }
 
 /// One block of 16 samples of one head: where its rows sit. Feature `e` of token `t` of the
