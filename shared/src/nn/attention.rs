@@ -313,8 +313,8 @@ simd_fn! {
         assert!((1..=TILE).contains(&tw), "attention: tile width {tw}");
         // The scores, then probabilities, of one tile of queries: `s[r·tk + j]`.
         let mut s = [[0.0f32; LANES]; TILE * MAX_KEYS];
-        // Head, then sample block, then query: one (head, block)'s q, k and v (16 features × a
-        // few tokens × 64 bytes) stay in L1 for all its queries.
+        // Head, then sample block, then query tile: one (head, block)'s q, k and v (16 features
+        // × a few tokens × 64 bytes) stay in L1 for all its queries.
         for h in 0..d.heads {
             for b in (0..n).step_by(LANES) {
                 let bl = Block { n, b, e0: h * dh, e1: (h + 1) * dh };

@@ -426,10 +426,11 @@ fn gelu_arg(v: f32, v2: f32) -> f32 {
     v * (SQRT_2_OVER_PI * GELU_C).mul_add(v2, SQRT_2_OVER_PI)
 }
 
+/// GELU alone: [`gelu_with_grad`]'s value (the derivative's arithmetic is dead code once
+/// inlined), so that training and inference compute the same bits by construction.
 #[inline(always)]
 fn gelu(x: f32) -> f32 {
-    let h = 0.5 * x;
-    h.mul_add(tanh_fast(gelu_arg(x, x * x)), h)
+    gelu_with_grad(x).0
 }
 
 /// `(gelu(v), gelu'(v))` with one tanh: with `t = tanh(u)`, `gelu = v/2 · (1 + t)` and

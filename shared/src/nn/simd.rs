@@ -396,11 +396,13 @@ pub(crate) fn exp_fast(x: f32) -> f32 {
     e * f32::from_bits(biased << 23)
 }
 
-/// `y[i] += x[i]`.
-#[inline(always)]
-pub(crate) fn add_assign(y: &mut [f32], x: &[f32]) {
-    for (y, &x) in y.iter_mut().zip(x) {
-        *y += x;
+simd_fn! {
+    /// `y[i] += x[i]`, dispatched (the gradient slabs' sum; a plain loop in a closure would
+    /// compile for the baseline).
+    pub(crate) fn add_assign(y: &mut [f32], x: &[f32]) {
+        for (y, &x) in y.iter_mut().zip(x) {
+            *y += x;
+        }
     }
 }
 

@@ -27,7 +27,7 @@ use super::attention::{attention_backward, attention_forward, AttnDims, LANES};
 use super::config::ENC_TOKENS as E;
 use super::model::{shard_size, sigmoid, ActorCritic, Dims, HeadGrads, Heads, NnError};
 use super::ops::{add_bias, bias_grad, fm, sm, LayerNorm, Linear};
-use super::simd::{add_assign, simd_fn};
+use super::simd::add_assign;
 use crate::layout::{OBS_DIM, OBS_GROUPS};
 
 /// Cached LayerNorm statistics.
@@ -653,13 +653,6 @@ pub struct TrainWorkspace {
 /// five rounds, 48 faster in each), with 32, 64 and 80 no better than 48 (Zen 5, 2026-12-25).
 pub const MICRO_BATCH: usize = 48;
 
-simd_fn! {
-    /// `g += s` at the CPU's vector width (a closure's body would compile for the baseline).
-    fn add_slab(g: &mut [f32], s: &[f32]) {
-        add_assign(g, s);
-    }
-}
-
 /// Parameters per task of the slabs' sum.
 const SUM_CHUNK: usize = 16 * 1024;
 
@@ -793,7 +786,7 @@ impl TrainWorkspace {
         let slabs = &self.grads[..groups - 1];
         grads.par_chunks_mut(SUM_CHUNK).enumerate().for_each(|(ci, g)| {
             for s in slabs {
-                add_slab(g, &s[ci * SUM_CHUNK..ci * SUM_CHUNK + g.len()]);
+                add_assign(g, &s[ci * SUM_CHUNK..ci * SUM_CHUNK + g.len()]);
             }
         });
     }
